@@ -16,8 +16,8 @@
 //!
 //! ```
 //! use dice_server::envs::{make_env, make_expert};
-//! let mut env = make_env("builtin").unwrap();
-//! let mut expert = make_expert("builtin", 0.0).unwrap();
+//! let mut env = make_env("builtin")?;
+//! let mut expert = make_expert("builtin", 0.0)?;
 //! let mut obs = env.reset(42);
 //! expert.reset(42);
 //! let mut solved = false;
@@ -30,6 +30,7 @@
 //!     }
 //! }
 //! assert!(solved);
+//! # Ok::<(), dice_server::envs::EnvError>(())
 //! ```
 
 mod demos;
@@ -81,14 +82,21 @@ pub enum EnvError {
     },
 }
 
-impl EnvError {
-    /// Builds an [`EnvError::InvalidConfig`] from displayable parts.
-    pub(crate) fn invalid(field: &'static str, expected: impl Into<String>, got: impl std::fmt::Display) -> Self {
-        Self::InvalidConfig {
+/// Returns an [`EnvError::InvalidConfig`] naming `field` unless `ok` holds.
+pub(crate) fn check(
+    ok: bool,
+    field: &'static str,
+    expected: impl Into<String>,
+    got: impl std::fmt::Display,
+) -> Result<(), EnvError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(EnvError::InvalidConfig {
             field,
             expected: expected.into(),
             got: got.to_string(),
-        }
+        })
     }
 }
 
@@ -217,7 +225,9 @@ mod tests {
 
     #[test]
     fn make_expert_rejects_negative_noise() {
-        let err = make_expert(BUILTIN_TASK, -0.1).err().expect("negative noise must fail");
+        let err = make_expert(BUILTIN_TASK, -0.1)
+            .err()
+            .expect("negative noise must fail");
         assert!(err.to_string().contains("noise_std"), "{err}");
     }
 

@@ -1,0 +1,201 @@
+//! Checkpoints: one folder of safetensors files (prior EMA weights, actor, critics, target
+//! critics, both optimisers) plus `manifest.json` (config, normaliser, counters, versions).
+//! Every file is written to a temporary name and renamed; the manifest goes last, so a
+//! folder with a manifest is always complete.
+
+use super::normalize::Normalizer;
+use super::{Agent, Counters};
+use crate::config::Config;
+use crate::error::{DiceError, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use tch::nn::VarStore;
+use tch::{Device, Tensor};
+
+/// Manifest format version; bump on incompatible layout changes.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// `manifest.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Always `dice-checkpoint`.
+    pub format: String,
+    /// [`FORMAT_VERSION`] at write time.
+    pub format_version: u32,
+    /// `dice-server` version that wrote it.
+    pub dice_version: String,
+    /// `tch` version it was written with.
+    pub tch_version: String,
+    /// The resolved config as TOML.
+    pub config: String,
+    /// Normalisation statistics.
+    pub normalizer: Normalizer,
+    /// Counters at save time.
+    pub counters: Counters,
+    /// Files of the checkpoint with their sizes in bytes.
+    pub files: Vec<(String, u64)>,
+}
+
+const FILES: [&str; 6] = [
+    "prior",
+    "actor",
+    "critic",
+    "target",
+    "actor_opt",
+    "critic_opt",
+];
+
+/// Writes named tensors to `path` atomically (temporary file + rename).
+pub fn write_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<()> {
+    let tmp = path.with_extension("safetensors.tmp");
+    let cpu: Vec<(String, Tensor)> = tensors
+        .iter()
+        .map(|(n, t)| (n.clone(), t.to_device(Device::Cpu).contiguous()))
+        .collect();
+    Tensor::write_safetensors(&cpu, &tmp)?;
+    std::fs::rename(&tmp, path).map_err(|e| DiceError::io(path, e))
+}
+
+/// Writes every variable of `vs` to `path` atomically.
+pub fn save_var_store(vs: &VarStore, path: &Path) -> Result<()> {
+    let mut named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    write_tensors(&named, path)
+}
+
+fn read_tensors(path: &Path) -> Result<Vec<(String, Tensor)>> {
+    if !path.exists() {
+        return Err(DiceError::NotFound(format!(
+            "checkpoint file {}",
+            path.display()
+        )));
+    }
+    Tensor::read_safetensors(path).map_err(|e| DiceError::Corrupt {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    })
+}
+
+fn load_var_store(vs: &mut VarStore, path: &Path) -> Result<()> {
+    let tensors = read_tensors(path)?;
+    let vars = vs.variables();
+    for (name, dst) in &vars {
+        let src = tensors
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, t)| t)
+            .ok_or_else(|| DiceError::Corrupt {
+                path: path.display().to_string(),
+                reason: format!("missing tensor `{name}`"),
+            })?;
+        if src.size() != dst.size() {
+            return Err(DiceError::Corrupt {
+                path: path.display().to_string(),
+                reason: format!(
+                    "`{name}`: expected shape {:?}, got {:?}",
+                    dst.size(),
+                    src.size()
+                ),
+            });
+        }
+        tch::no_grad(|| dst.shallow_clone().copy_(src));
+    }
+    Ok(())
+}
+
+impl Agent {
+    /// Saves the agent into folder `dir` (created if needed).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| DiceError::io(dir, e))?;
+        let p = |name: &str| dir.join(format!("{name}.safetensors"));
+        save_var_store(&self.nets.prior_vs, &p("prior"))?;
+        save_var_store(&self.nets.actor_vs, &p("actor"))?;
+        save_var_store(&self.nets.critic_vs, &p("critic"))?;
+        save_var_store(&self.nets.target_vs, &p("target"))?;
+        write_tensors(&self.actor_opt.state(), &p("actor_opt"))?;
+        write_tensors(&self.critic_opt.state(), &p("critic_opt"))?;
+        let files = FILES
+            .iter()
+            .map(|f| {
+                let path = p(f);
+                let len = std::fs::metadata(&path)
+                    .map_err(|e| DiceError::io(&path, e))?
+                    .len();
+                Ok((format!("{f}.safetensors"), len))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let manifest = Manifest {
+            format: "dice-checkpoint".into(),
+            format_version: FORMAT_VERSION,
+            dice_version: env!("CARGO_PKG_VERSION").into(),
+            tch_version: "0.27.0".into(),
+            config: self.cfg.to_toml(),
+            normalizer: self.norm.clone(),
+            counters: self.counters.clone(),
+            files,
+        };
+        let path = dir.join("manifest.json");
+        let tmp = dir.join("manifest.json.tmp");
+        let text =
+            serde_json::to_string_pretty(&manifest).expect("manifest serialises. This is a bug.");
+        std::fs::write(&tmp, text).map_err(|e| DiceError::io(&tmp, e))?;
+        std::fs::rename(&tmp, &path).map_err(|e| DiceError::io(&path, e))
+    }
+
+    /// Reads a checkpoint's manifest.
+    pub fn read_manifest(dir: &Path) -> Result<Manifest> {
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| DiceError::io(&path, e))?;
+        let m: Manifest = serde_json::from_str(&text).map_err(|e| DiceError::Corrupt {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        if m.format != "dice-checkpoint" || m.format_version > FORMAT_VERSION {
+            return Err(DiceError::Corrupt {
+                path: path.display().to_string(),
+                reason: format!(
+                    "format {} v{} is not readable by v{FORMAT_VERSION}",
+                    m.format, m.format_version
+                ),
+            });
+        }
+        for (name, len) in &m.files {
+            let f = dir.join(name);
+            let actual = std::fs::metadata(&f)
+                .map_err(|e| DiceError::io(&f, e))?
+                .len();
+            if actual != *len {
+                return Err(DiceError::Corrupt {
+                    path: f.display().to_string(),
+                    reason: format!("expected {len} bytes, found {actual} (truncated?)"),
+                });
+            }
+        }
+        Ok(m)
+    }
+
+    /// Loads an agent saved by [`Agent::save`] onto `device` (replay buffers start empty).
+    pub fn load(dir: &Path, device: Device) -> Result<Self> {
+        let m = Self::read_manifest(dir)?;
+        let cfg = Config::from_toml(&m.config)?;
+        let mut agent = Agent::new(cfg, device, m.normalizer)?;
+        let p = |name: &str| dir.join(format!("{name}.safetensors"));
+        load_var_store(&mut agent.nets.prior_vs, &p("prior"))?;
+        load_var_store(&mut agent.nets.actor_vs, &p("actor"))?;
+        load_var_store(&mut agent.nets.critic_vs, &p("critic"))?;
+        load_var_store(&mut agent.nets.target_vs, &p("target"))?;
+        for (opt, name) in [
+            (&mut agent.actor_opt, "actor_opt"),
+            (&mut agent.critic_opt, "critic_opt"),
+        ] {
+            let t = read_tensors(&p(name))?;
+            opt.load_state(&t).map_err(|reason| DiceError::Corrupt {
+                path: p(name).display().to_string(),
+                reason,
+            })?;
+        }
+        agent.counters = m.counters;
+        agent.counters.policy_version += 1;
+        Ok(agent)
+    }
+}

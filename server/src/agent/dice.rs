@@ -1,0 +1,338 @@
+//! The equations of DICE-RL (ALGORITHM.md, "One gradient step" and "Acting"), one function
+//! each. Shapes: `E` heads, `B` states, `K` latents per state, `C = h*A` chunk width.
+//! No replay indexing, I/O or transport types belong here.
+
+use crate::config::{FilterVariant, HeadReductionKind};
+use tch::nn::VarStore;
+use tch::{Kind, Tensor};
+
+/// How the ensemble axis (dim 0) is collapsed; one helper for every use (target, actor,
+/// filter, best-of-N) so a switch changes all of them together.
+#[derive(Debug, Clone, Copy)]
+pub struct HeadReduction {
+    kind: HeadReductionKind,
+    /// Heads of the random pair (drawn once per gradient step, REDQ/RLPD style).
+    pair: (i64, i64),
+}
+
+impl HeadReduction {
+    /// A reduction; `pair` is only used by `random_pair`.
+    pub fn new(kind: HeadReductionKind, pair: (i64, i64)) -> Self {
+        Self { kind, pair }
+    }
+
+    /// Minimum over all heads: the reference code's choice everywhere.
+    pub fn min() -> Self {
+        Self::new(HeadReductionKind::Min, (0, 1))
+    }
+
+    /// `q` `[E, ...]` -> `[...]`.
+    pub fn reduce(&self, q: &Tensor) -> Tensor {
+        match self.kind {
+            HeadReductionKind::Min => q.amin(0, false),
+            HeadReductionKind::Mean => q.mean_dim(0, false, Kind::Float),
+            HeadReductionKind::RandomPair => q.get(self.pair.0).minimum(&q.get(self.pair.1)),
+        }
+    }
+}
+
+/// Executed chunk `a = pi_pre(s, z) + r_theta(s, z)`, all `[.., C]`.
+pub fn residual_action(a_pre: &Tensor, residual: &Tensor) -> Tensor {
+    a_pre + residual
+}
+
+/// n-step chunk TD target
+/// `y = sum_{j<n} gamma^j R_{t+jh} + gamma^n (1 - done) * mean_k reduce_i Q'_i(s', a'_k)`.
+/// The first term is `nstep_return` `[B]` and `gamma^n (1 - done)` is `discount` `[B]`
+/// (both precomputed by the replay); `q_next` is `[E, B, K_target]`. Call under no_grad.
+pub fn td_target(
+    nstep_return: &Tensor,
+    discount: &Tensor,
+    q_next: &Tensor,
+    red: HeadReduction,
+) -> Tensor {
+    let q_bar = red.reduce(q_next).mean_dim(-1, false, Kind::Float);
+    nstep_return + discount * q_bar
+}
+
+/// Critic loss: sum over heads of the MSE to `y`, on the buffer action. `q` `[E, B]`, `y` `[B]`.
+pub fn critic_loss(q: &Tensor, y: &Tensor) -> Tensor {
+    (q - y.unsqueeze(0))
+        .square()
+        .mean_dim(-1, false, Kind::Float)
+        .sum(Kind::Float)
+}
+
+/// RL term of the actor: `-mean_{b,k} Q(s_b, a_cur_bk)` over rows with `rl_mask` = 1,
+/// scaled by `1 / mean|Q|` (detached) when `q_normalize`. `q_cur` `[B, K]` (reduced over
+/// heads), `rl_mask` `[B]`. Zero when no row is selected.
+pub fn actor_rl_loss(q_cur: &Tensor, rl_mask: &Tensor, q_normalize: bool) -> Tensor {
+    let w = rl_mask.unsqueeze(-1).expand_as(q_cur);
+    let count = w.sum(Kind::Float).clamp_min(1.0);
+    let mean_q = (q_cur * &w).sum(Kind::Float) / &count;
+    if q_normalize {
+        let scale = ((q_cur.abs() * &w).sum(Kind::Float) / &count)
+            .detach()
+            .clamp_min(1e-6);
+        -mean_q / scale
+    } else {
+        -mean_q
+    }
+}
+
+/// Inputs of the BC filter.
+pub struct FilterInputs<'a> {
+    /// `reduce_i Q_i(s, a_cur_k)` `[B, K]`.
+    pub q_cur: &'a Tensor,
+    /// `reduce_i Q_i(s, a_pre_k)` `[B, K]`.
+    pub q_pre: &'a Tensor,
+    /// `reduce_i Q_i(s, a_buffer)` `[B]`.
+    pub q_buffer: &'a Tensor,
+    /// Monte-Carlo return `G_hat(s)` `[B]`.
+    pub mc_return: &'a Tensor,
+    /// 1 for demo rows `[B]`.
+    pub is_demo: &'a Tensor,
+}
+
+/// BC filter `F_{b,k}` (1 = BC dropped):
+/// `F = [Q(s, a_cur) > Q(s, a_pre)] and [Q(s, a_x) - G_hat(s) < eps]`, where `a_x` is the
+/// buffer action (reference) or `a_cur` (paper, Eq. 5). All zeros while `!active`
+/// (warm-up); zero on demo rows when `demo_keep_bc`. Returns `[B, K]` floats.
+pub fn bc_filter(
+    x: &FilterInputs<'_>,
+    eps: f64,
+    variant: FilterVariant,
+    active: bool,
+    demo_keep_bc: bool,
+) -> Tensor {
+    if !active {
+        return x.q_cur.zeros_like();
+    }
+    let improves = x.q_cur.gt_tensor(x.q_pre);
+    let consistent = match variant {
+        FilterVariant::BufferAction => (x.q_buffer - x.mc_return)
+            .lt(eps)
+            .unsqueeze(-1)
+            .expand_as(x.q_cur),
+        FilterVariant::CurrentAction => (x.q_cur - x.mc_return.unsqueeze(-1)).le(eps),
+    };
+    let mut f = improves.logical_and(&consistent).to_kind(Kind::Float);
+    if demo_keep_bc {
+        f = f * (-x.is_demo + 1.0).unsqueeze(-1);
+    }
+    f
+}
+
+/// Filtered BC term `beta * mean_{b,k}[(1 - F_bk) * mean_C (a_cur_bk - a_pre_bk)^2]`.
+/// `a_cur`, `a_pre` `[B, K, C]`, `filter` `[B, K]`.
+pub fn bc_loss(a_cur: &Tensor, a_pre: &Tensor, filter: &Tensor, beta: f64) -> Tensor {
+    let per_sample = (a_cur - a_pre).square().mean_dim(-1, false, Kind::Float);
+    ((-filter + 1.0) * per_sample).mean(Kind::Float) * beta
+}
+
+/// Best-of-N: index of the highest-valued candidate per state. `q` `[S, K]` -> `[S]`.
+pub fn best_of_n(q: &Tensor) -> Tensor {
+    q.argmax(-1, false)
+}
+
+/// Polyak averaging `target <- (1 - tau) target + tau online`, variable by variable (also
+/// the EMA of pretraining with `tau = 1 - decay`).
+pub fn polyak_update(target: &VarStore, online: &VarStore, tau: f64) {
+    let src = online.variables();
+    tch::no_grad(|| {
+        for (name, mut dst) in target.variables() {
+            if let Some(s) = src.get(&name) {
+                let _ = dst.g_mul_scalar_(1.0 - tau).g_add_(&(s * tau));
+            }
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    fn t(v: &[f32]) -> Tensor {
+        Tensor::from_slice(v)
+    }
+
+    fn vals(x: &Tensor) -> Vec<f32> {
+        Vec::try_from(x.flatten(0, -1)).unwrap()
+    }
+
+    #[test]
+    fn td_target_takes_min_over_heads_then_mean_over_latents() {
+        // Two heads, one state, two next latents: min -> [1, 2], mean -> 1.5.
+        let q_next = t(&[1.0, 4.0, 3.0, 2.0]).view([2, 1, 2]);
+        let y = td_target(&t(&[0.5]), &t(&[0.9]), &q_next, HeadReduction::min());
+        assert!((vals(&y)[0] - (0.5 + 0.9 * 1.5)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn td_target_respects_done_through_discount() {
+        let q_next = Tensor::ones([3, 2, 4], (Kind::Float, Device::Cpu)) * 7.0;
+        let y = td_target(
+            &t(&[1.0, 1.0]),
+            &t(&[0.0, 0.5]),
+            &q_next,
+            HeadReduction::min(),
+        );
+        assert_eq!(vals(&y), vec![1.0, 4.5]);
+    }
+
+    #[test]
+    fn head_reductions_min_mean_and_pair() {
+        let q = t(&[1.0, 5.0, 3.0, 2.0, 4.0, 0.0]).view([3, 2]);
+        assert_eq!(vals(&HeadReduction::min().reduce(&q)), vec![1.0, 0.0]);
+        assert_eq!(
+            vals(&HeadReduction::new(HeadReductionKind::Mean, (0, 1)).reduce(&q)),
+            vec![8.0 / 3.0, 7.0 / 3.0]
+        );
+        assert_eq!(
+            vals(&HeadReduction::new(HeadReductionKind::RandomPair, (1, 2)).reduce(&q)),
+            vec![3.0, 0.0]
+        );
+    }
+
+    #[test]
+    fn critic_loss_sums_heads_of_mse() {
+        let q = t(&[1.0, 2.0, 0.0, 0.0]).view([2, 2]);
+        let loss = critic_loss(&q, &t(&[1.0, 0.0]));
+        // head 0: (0 + 4)/2 = 2; head 1: (1 + 0)/2 = 0.5.
+        assert!((f64::try_from(loss).unwrap() - 2.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn actor_rl_loss_uses_only_online_rows_and_normalises() {
+        let q = t(&[2.0, 4.0, 100.0, 100.0]).view([2, 2]);
+        let mask = t(&[1.0, 0.0]);
+        let plain = f64::try_from(actor_rl_loss(&q, &mask, false)).unwrap();
+        assert!((plain + 3.0).abs() < 1e-6);
+        let norm = f64::try_from(actor_rl_loss(&q, &mask, true)).unwrap();
+        assert!((norm + 1.0).abs() < 1e-6);
+        let none = f64::try_from(actor_rl_loss(&q, &t(&[0.0, 0.0]), true)).unwrap();
+        assert_eq!(none, 0.0);
+    }
+
+    #[test]
+    fn bc_filter_truth_table() {
+        // Rows: (improves, consistent) = (T,T), (T,F), (F,T), (F,F); eps = -0.5.
+        let q_cur = t(&[1.0, 1.0, 0.0, 0.0]).view([4, 1]);
+        let q_pre = t(&[0.0, 0.0, 1.0, 1.0]).view([4, 1]);
+        let q_buf = t(&[0.0, 1.0, 0.0, 1.0]);
+        let mc = t(&[1.0, 1.0, 1.0, 1.0]);
+        let demo = t(&[0.0, 0.0, 0.0, 0.0]);
+        let x = FilterInputs {
+            q_cur: &q_cur,
+            q_pre: &q_pre,
+            q_buffer: &q_buf,
+            mc_return: &mc,
+            is_demo: &demo,
+        };
+        let f = bc_filter(&x, -0.5, FilterVariant::BufferAction, true, true);
+        assert_eq!(vals(&f), vec![1.0, 0.0, 0.0, 0.0]);
+        let off = bc_filter(&x, -0.5, FilterVariant::BufferAction, false, true);
+        assert_eq!(vals(&off), vec![0.0; 4]);
+    }
+
+    #[test]
+    fn bc_filter_keeps_bc_on_demo_rows() {
+        let q_cur = t(&[1.0, 1.0]).view([2, 1]);
+        let q_pre = t(&[0.0, 0.0]).view([2, 1]);
+        let q_buf = t(&[0.0, 0.0]);
+        let mc = t(&[1.0, 1.0]);
+        let demo = t(&[1.0, 0.0]);
+        let x = FilterInputs {
+            q_cur: &q_cur,
+            q_pre: &q_pre,
+            q_buffer: &q_buf,
+            mc_return: &mc,
+            is_demo: &demo,
+        };
+        assert_eq!(
+            vals(&bc_filter(
+                &x,
+                -0.5,
+                FilterVariant::BufferAction,
+                true,
+                true
+            )),
+            vec![0.0, 1.0]
+        );
+        assert_eq!(
+            vals(&bc_filter(
+                &x,
+                -0.5,
+                FilterVariant::BufferAction,
+                true,
+                false
+            )),
+            vec![1.0, 1.0]
+        );
+    }
+
+    #[test]
+    fn bc_filter_current_action_variant_scores_a_cur() {
+        // q_cur - G = 1.0 - 2.0 = -1.0 <= -0.5 passes; q_buffer is ignored.
+        let q_cur = t(&[1.0]).view([1, 1]);
+        let q_pre = t(&[0.0]).view([1, 1]);
+        let q_buf = t(&[10.0]);
+        let mc = t(&[2.0]);
+        let demo = t(&[0.0]);
+        let x = FilterInputs {
+            q_cur: &q_cur,
+            q_pre: &q_pre,
+            q_buffer: &q_buf,
+            mc_return: &mc,
+            is_demo: &demo,
+        };
+        assert_eq!(
+            vals(&bc_filter(
+                &x,
+                -0.5,
+                FilterVariant::CurrentAction,
+                true,
+                true
+            )),
+            vec![1.0]
+        );
+        assert_eq!(
+            vals(&bc_filter(
+                &x,
+                -0.5,
+                FilterVariant::BufferAction,
+                true,
+                true
+            )),
+            vec![0.0]
+        );
+    }
+
+    #[test]
+    fn bc_loss_drops_filtered_samples() {
+        let a_pre = Tensor::zeros([1, 2, 2], (Kind::Float, Device::Cpu));
+        let a_cur = t(&[1.0, 1.0, 2.0, 2.0]).view([1, 2, 2]);
+        let keep_all = bc_loss(&a_cur, &a_pre, &t(&[0.0, 0.0]).view([1, 2]), 10.0);
+        assert!((f64::try_from(keep_all).unwrap() - 25.0).abs() < 1e-5);
+        let drop_second = bc_loss(&a_cur, &a_pre, &t(&[0.0, 1.0]).view([1, 2]), 10.0);
+        assert!((f64::try_from(drop_second).unwrap() - 5.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn best_of_n_picks_the_argmax() {
+        let q = t(&[0.1, 0.9, 0.3, 2.0, 1.0, 3.0]).view([2, 3]);
+        let idx: Vec<i64> = Vec::try_from(best_of_n(&q)).unwrap();
+        assert_eq!(idx, vec![1, 2]);
+    }
+
+    #[test]
+    fn polyak_update_moves_target_by_tau() {
+        let target = VarStore::new(Device::Cpu);
+        let online = VarStore::new(Device::Cpu);
+        let w_t = target.root().var("w", &[2], tch::nn::Init::Const(0.0));
+        let _w_o = online.root().var("w", &[2], tch::nn::Init::Const(10.0));
+        polyak_update(&target, &online, 0.01);
+        assert!(vals(&w_t).iter().all(|v| (v - 0.1).abs() < 1e-6));
+    }
+}

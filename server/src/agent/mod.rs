@@ -1,0 +1,417 @@
+//! The DICE-RL agent: frozen prior, residual actor, critic ensemble with targets, their
+//! optimisers, the normaliser and the replay buffers.
+//!
+//! `dice.rs` holds the equations, `learner.rs` composes them into one gradient step,
+//! `act.rs` turns observations into chunks, `checkpoint.rs` saves and loads all of it.
+
+pub mod act;
+pub mod checkpoint;
+pub mod dice;
+pub mod learner;
+pub mod noise;
+pub mod normalize;
+pub mod schedule;
+
+use crate::config::{Config, PriorKind, ResidualBound};
+use crate::error::{DiceError, Result};
+use crate::nets::{EnsembleMlp, Mlp};
+use crate::optim::Adam;
+use crate::prior::pretrain::{pretrain, BcData, PretrainModels, PretrainReport};
+use crate::prior::{build_prior, Prior};
+use crate::replay::{
+    self, build_chunk_transitions, Batch, ChunkTransitions, Episode, EpisodeStager, MixedReplay,
+    ReplayBuffer,
+};
+use normalize::Normalizer;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use tch::nn::{Module, VarStore};
+use tch::{Device, Kind, Tensor};
+
+/// Monotonic counters of one agent (stored in checkpoints).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Gradient steps taken.
+    pub grad_steps: u64,
+    /// Actor updates taken.
+    pub actor_updates: u64,
+    /// Online env steps observed.
+    pub env_steps: u64,
+    /// Online episodes committed.
+    pub episodes: u64,
+    /// Bumped whenever acting weights change (every gradient step, every load).
+    pub policy_version: u64,
+}
+
+/// The networks of an agent. The prior lives in its own frozen store, never shared with a
+/// trainable one.
+pub struct Nets {
+    /// Frozen prior weights (the EMA weights of pretraining).
+    pub prior_vs: VarStore,
+    /// The prior over `prior_vs`.
+    pub prior: Box<dyn Prior>,
+    /// Residual actor weights.
+    pub actor_vs: VarStore,
+    actor: Mlp,
+    /// Critic weights.
+    pub critic_vs: VarStore,
+    critic: EnsembleMlp,
+    /// Target critic weights (Polyak averages of `critic_vs`).
+    pub target_vs: VarStore,
+    target: EnsembleMlp,
+    bound: ResidualBound,
+    sees_base_chunk: bool,
+}
+
+impl Nets {
+    /// Builds fresh networks for `cfg` on `device` (seeded by `cfg.seed`).
+    pub fn new(cfg: &Config, device: Device) -> Self {
+        tch::manual_seed(cfg.seed as i64);
+        let (o, c) = (cfg.task.obs_dim, cfg.chunk_dim());
+        let prior_vs = VarStore::new(device);
+        let prior = build_prior(&(prior_vs.root() / "prior"), cfg);
+        let actor_vs = VarStore::new(device);
+        let actor_in = o + c + if cfg.actor.sees_base_chunk { c } else { 0 };
+        let actor = Mlp::new(
+            &(actor_vs.root() / "actor"),
+            actor_in,
+            &cfg.actor.hidden,
+            c,
+            cfg.actor.zero_init,
+        );
+        let critic_vs = VarStore::new(device);
+        let critic = EnsembleMlp::new(
+            &(critic_vs.root() / "critic"),
+            cfg.critic.ensemble_size,
+            o + c,
+            &cfg.critic.hidden,
+        );
+        let mut target_vs = VarStore::new(device);
+        let target = EnsembleMlp::new(
+            &(target_vs.root() / "critic"),
+            cfg.critic.ensemble_size,
+            o + c,
+            &cfg.critic.hidden,
+        );
+        target_vs
+            .copy(&critic_vs)
+            .expect("target and critic share one architecture. This is a bug.");
+        target_vs.freeze();
+        let mut nets = Self {
+            prior_vs,
+            prior,
+            actor_vs,
+            actor,
+            critic_vs,
+            critic,
+            target_vs,
+            target,
+            bound: cfg.actor.bound,
+            sees_base_chunk: cfg.actor.sees_base_chunk,
+        };
+        nets.prior_vs.freeze();
+        nets
+    }
+
+    /// Residual `r_theta(s, z)` (optionally also seeing the base chunk), bounded as
+    /// configured. `obs` `[N, obs_dim]`, `z` and `a_pre` `[N, C]` -> `[N, C]`.
+    pub fn residual(&self, obs: &Tensor, z: &Tensor, a_pre: &Tensor) -> Tensor {
+        let input = if self.sees_base_chunk {
+            Tensor::cat(&[obs, z, a_pre], -1)
+        } else {
+            Tensor::cat(&[obs, z], -1)
+        };
+        let r = self.actor.forward(&input);
+        match self.bound {
+            ResidualBound::None => r,
+            ResidualBound::Tanh { scale } => r.tanh() * scale,
+        }
+    }
+
+    /// Q of every head: `obs` `[N, obs_dim]`, `chunk` `[N, C]` -> `[E, N]`.
+    pub fn q(&self, obs: &Tensor, chunk: &Tensor) -> Tensor {
+        self.critic.forward(&Tensor::cat(&[obs, chunk], -1))
+    }
+
+    /// Target-critic Q of every head, `[E, N]`.
+    pub fn q_target(&self, obs: &Tensor, chunk: &Tensor) -> Tensor {
+        self.target.forward(&Tensor::cat(&[obs, chunk], -1))
+    }
+
+    /// Number of critic heads.
+    pub fn heads(&self) -> i64 {
+        self.critic.heads()
+    }
+}
+
+/// The agent: networks, optimisers, normaliser, replay and counters.
+pub struct Agent {
+    /// Resolved configuration.
+    pub cfg: Config,
+    /// Compute device.
+    pub device: Device,
+    /// Observation/action normaliser.
+    pub norm: Normalizer,
+    /// Networks.
+    pub nets: Nets,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    /// Counters.
+    pub counters: Counters,
+    /// Demo and online buffers.
+    pub replay: MixedReplay,
+    stager: EpisodeStager,
+    rng: StdRng,
+    batch: Batch,
+}
+
+impl Agent {
+    /// A fresh agent (untrained prior) for `cfg` with normaliser `norm`.
+    pub fn new(cfg: Config, device: Device, norm: Normalizer) -> Result<Self> {
+        cfg.validate()?;
+        if norm.obs.dim() != cfg.task.obs_dim || norm.act.dim() != cfg.task.act_dim {
+            return Err(DiceError::invalid(
+                "normalizer",
+                format!(
+                    "obs dim {} and act dim {}",
+                    cfg.task.obs_dim, cfg.task.act_dim
+                ),
+                format!("{} and {}", norm.obs.dim(), norm.act.dim()),
+            ));
+        }
+        let nets = Nets::new(&cfg, device);
+        let (l, r) = (&cfg.learner, &cfg.replay);
+        let actor_opt = Adam::new(&nets.actor_vs, l.lr, l.weight_decay);
+        let critic_opt = Adam::new(&nets.critic_vs, l.lr, l.weight_decay);
+        let rcfg = replay_config(&cfg);
+        let online = ReplayBuffer::new(rcfg.clone())?;
+        let demo = ReplayBuffer::new_demo(replay::ReplayConfig {
+            capacity: r.capacity.max(1),
+            ..rcfg.clone()
+        })?;
+        let stager = EpisodeStager::new(&replay::ReplayConfig {
+            proposals: 0,
+            ..rcfg.clone()
+        })?;
+        let batch = Batch::new(&rcfg, l.batch_size);
+        Ok(Self {
+            rng: StdRng::seed_from_u64(cfg.seed ^ 0x5eed),
+            cfg,
+            device,
+            norm,
+            nets,
+            actor_opt,
+            critic_opt,
+            counters: Counters::default(),
+            replay: MixedReplay::new(demo, online)?,
+            stager,
+            batch,
+        })
+    }
+
+    /// Pretrains the prior by BC on raw (unnormalised) demonstration episodes, keeps the
+    /// selected EMA weights as the frozen prior, and returns the report.
+    pub fn pretrain(
+        &mut self,
+        demos: &[Episode],
+        ckpt_dir: Option<&Path>,
+        progress: bool,
+    ) -> Result<PretrainReport> {
+        if self.cfg.prior.kind == PriorKind::External {
+            return Err(DiceError::FailedPrecondition(
+                "an external prior is not pretrained here".into(),
+            ));
+        }
+        let n_val = ((demos.len() as f64) * self.cfg.pretrain.val_fraction).round() as usize;
+        let n_val = n_val.min(demos.len().saturating_sub(1));
+        let (val, train) = demos.split_at(n_val);
+        let train = self.bc_data(train)?;
+        let val = self.bc_data(val)?;
+        let train_vs = VarStore::new(self.device);
+        let train_prior = build_prior(&(train_vs.root() / "prior"), &self.cfg);
+        self.nets.prior_vs.unfreeze();
+        let models = PretrainModels {
+            train_vs: &train_vs,
+            train: train_prior.as_ref(),
+            ema_vs: &mut self.nets.prior_vs,
+            ema: self.nets.prior.as_ref(),
+        };
+        let report = pretrain(
+            &self.cfg.pretrain,
+            models,
+            &train,
+            &val,
+            ckpt_dir,
+            self.cfg.seed,
+            progress,
+        );
+        self.nets.prior_vs.freeze();
+        self.counters.policy_version += 1;
+        report
+    }
+
+    /// Normalised BC pairs (every start step, padded chunks) from raw episodes.
+    fn bc_data(&self, episodes: &[Episode]) -> Result<BcData> {
+        let cfg = replay_config(&self.cfg);
+        let (mut obs, mut chunks) = (Vec::new(), Vec::new());
+        for ep in episodes {
+            let tr = build_chunk_transitions(&cfg, &self.normalize_episode(ep))?;
+            obs.extend_from_slice(&tr.obs);
+            chunks.extend_from_slice(&tr.actions);
+        }
+        let (o, c) = (self.cfg.task.obs_dim as i64, self.cfg.chunk_dim() as i64);
+        let n = obs.len() as i64 / o;
+        Ok(BcData {
+            obs: Tensor::from_slice(&obs).view([n, o]).to_device(self.device),
+            chunks: Tensor::from_slice(&chunks)
+                .view([n, c])
+                .to_device(self.device),
+        })
+    }
+
+    /// A copy of `ep` with normalised observations and actions.
+    fn normalize_episode(&self, ep: &Episode) -> Episode {
+        let mut ep = ep.clone();
+        self.norm.obs.normalize(&mut ep.obs);
+        self.norm.act.normalize(&mut ep.actions);
+        ep
+    }
+
+    /// Adds raw demonstration episodes to the demo buffer; returns transitions added.
+    pub fn add_demos(&mut self, demos: &[Episode]) -> Result<usize> {
+        let cfg = replay_config(&self.cfg);
+        let mut added = 0;
+        for ep in demos {
+            let mut tr = build_chunk_transitions(&cfg, &self.normalize_episode(ep))?;
+            self.attach_proposals(&mut tr)?;
+            self.replay.demo.insert(&tr)?;
+            added += tr.len;
+        }
+        Ok(added)
+    }
+
+    /// Stages one raw online step of environment `env_id`; when it ends the episode, the
+    /// episode is committed as overlapping chunk transitions. Returns the transitions added.
+    #[allow(clippy::too_many_arguments)]
+    pub fn observe(
+        &mut self,
+        env_id: u64,
+        obs: &[f32],
+        action: &[f32],
+        reward: f32,
+        terminated: bool,
+        truncated: bool,
+        next_obs: &[f32],
+    ) -> Result<usize> {
+        let (mut o, mut a, mut no) = (obs.to_vec(), action.to_vec(), next_obs.to_vec());
+        self.norm.obs.normalize(&mut o);
+        self.norm.act.normalize(&mut a);
+        self.norm.obs.normalize(&mut no);
+        let finished = self
+            .stager
+            .push_step(env_id, &o, &a, reward, terminated, truncated, &no)?;
+        self.counters.env_steps += 1;
+        let Some(ep) = finished else { return Ok(0) };
+        let mut tr = build_chunk_transitions(&replay_config(&self.cfg), &ep)?;
+        self.attach_proposals(&mut tr)?;
+        self.replay.online.insert(&tr)?;
+        self.counters.episodes += 1;
+        Ok(tr.len)
+    }
+
+    /// With the proposal cache on, stores `M` prior proposals `(z, a_pre)` for every state
+    /// and next state of `tr`, computed in one prior call.
+    fn attach_proposals(&mut self, tr: &mut ChunkTransitions) -> Result<()> {
+        let m = self.cfg.replay.proposal_cache;
+        if m == 0 {
+            return Ok(());
+        }
+        let (o, c) = (self.cfg.task.obs_dim as i64, self.cfg.chunk_dim() as i64);
+        let n = tr.len as i64;
+        let states = Tensor::cat(
+            &[
+                Tensor::from_slice(&tr.obs).view([n, o]),
+                Tensor::from_slice(&tr.next_obs).view([n, o]),
+            ],
+            0,
+        )
+        .to_device(self.device);
+        let z = self.latents(2 * n * m as i64)?.view([2 * n, m as i64, c]);
+        let obs_rep = states
+            .unsqueeze(1)
+            .expand([2 * n, m as i64, o], false)
+            .reshape([-1, o]);
+        let a_pre = self
+            .nets
+            .prior
+            .sample(&obs_rep, &z.reshape([-1, c]))?
+            .view([2 * n, m as i64, c]);
+        let both = Tensor::cat(&[z, a_pre], -1)
+            .to_device(Device::Cpu)
+            .contiguous();
+        let flat: Vec<f32> = Vec::try_from(both.flatten(0, -1))?;
+        let half = flat.len() / 2;
+        tr.next_proposals = Some(flat[half..].to_vec());
+        tr.proposals = Some(flat[..half].to_vec());
+        Ok(())
+    }
+
+    /// `n` standard-normal latents from the agent's own seeded stream, on the device.
+    fn latents(&mut self, n: i64) -> Result<Tensor> {
+        Ok(noise::gaussian(&mut self.rng, n as usize).to_device(self.device))
+    }
+
+    /// Env steps staged but not yet committed (open episodes).
+    pub fn staged_steps(&self) -> usize {
+        self.stager.staged_steps()
+    }
+}
+
+/// The replay shapes implied by an agent config. Each stored proposal is `z` and the base
+/// chunk it made, `2 * h * A` floats.
+pub fn replay_config(cfg: &Config) -> replay::ReplayConfig {
+    replay::ReplayConfig {
+        obs_dim: cfg.task.obs_dim,
+        act_dim: cfg.task.act_dim,
+        horizon: cfg.task.horizon,
+        gamma: cfg.learner.gamma as f32,
+        n_step: cfg.learner.n_step,
+        capacity: cfg.replay.capacity,
+        timeout_as_terminal: cfg.replay.timeout_as_terminal,
+        proposals: cfg.replay.proposal_cache,
+        proposal_dim: 2 * cfg.chunk_dim(),
+    }
+}
+
+/// Converts a flat `f32` slice to a `[rows, cols]` tensor on `device`.
+pub fn to_tensor(data: &[f32], cols: usize, device: Device) -> Tensor {
+    let rows = (data.len() / cols.max(1)) as i64;
+    Tensor::from_slice(data)
+        .view([rows, cols as i64])
+        .to_device(device)
+}
+
+/// A `[rows]` tensor on `device`.
+pub fn to_tensor1(data: &[f32], device: Device) -> Tensor {
+    Tensor::from_slice(data).to_device(device)
+}
+
+/// Repeats each row `k` times: `[N, D]` -> `[N*k, D]` (row-major, latents vary fastest).
+pub fn repeat_rows(x: &Tensor, k: i64) -> Tensor {
+    let s = x.size();
+    x.unsqueeze(1)
+        .expand([s[0], k, s[1]], false)
+        .reshape([s[0] * k, s[1]])
+}
+
+/// Reads a float tensor back to the host.
+pub fn to_vec(x: &Tensor) -> Result<Vec<f32>> {
+    Ok(Vec::try_from(
+        x.to_device(Device::Cpu)
+            .to_kind(Kind::Float)
+            .contiguous()
+            .flatten(0, -1),
+    )?)
+}

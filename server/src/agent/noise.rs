@@ -1,0 +1,18 @@
+//! Seeded latent noise generated on the host, so an action depends only on its seed and
+//! never on the global libtorch generator (which other threads may advance).
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use tch::Tensor;
+
+/// `n` standard-normal values from `rng` as a 1-D CPU tensor.
+pub fn gaussian(rng: &mut impl Rng, n: usize) -> Tensor {
+    let v: Vec<f32> = (0..n).map(|_| rng.sample(StandardNormal)).collect();
+    Tensor::from_slice(&v)
+}
+
+/// `n` standard-normal values that are a pure function of `seed`.
+pub fn gaussian_seeded(seed: u64, n: usize) -> Tensor {
+    gaussian(&mut StdRng::seed_from_u64(seed), n)
+}

@@ -1,0 +1,132 @@
+//! Min-max normalisation of observations and actions to [-1, 1] with statistics from the
+//! demonstrations (ALGORITHM.md, "Objects"); the statistics travel with every checkpoint.
+
+use crate::error::{DiceError, Result};
+use serde::{Deserialize, Serialize};
+
+/// Below this range a coordinate is treated as constant (maps to 0, no division by ~0).
+const MIN_RANGE: f32 = 1e-6;
+
+/// Per-coordinate bounds of one quantity.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MinMax {
+    /// Lower bounds.
+    pub lo: Vec<f32>,
+    /// Upper bounds.
+    pub hi: Vec<f32>,
+}
+
+impl MinMax {
+    /// Bounds of the rows of `data` (`dim` columns).
+    pub fn fit(data: &[f32], dim: usize) -> Result<Self> {
+        if dim == 0 || data.is_empty() || data.len() % dim != 0 {
+            return Err(DiceError::invalid(
+                "normalisation data",
+                format!("a non-empty multiple of {dim} values"),
+                data.len(),
+            ));
+        }
+        let mut lo = vec![f32::INFINITY; dim];
+        let mut hi = vec![f32::NEG_INFINITY; dim];
+        for row in data.chunks_exact(dim) {
+            for (j, &v) in row.iter().enumerate() {
+                lo[j] = lo[j].min(v);
+                hi[j] = hi[j].max(v);
+            }
+        }
+        Ok(Self { lo, hi })
+    }
+
+    /// The identity map on [-1, 1].
+    pub fn identity(dim: usize) -> Self {
+        Self {
+            lo: vec![-1.0; dim],
+            hi: vec![1.0; dim],
+        }
+    }
+
+    /// Dimension.
+    pub fn dim(&self) -> usize {
+        self.lo.len()
+    }
+
+    /// `2 (x - lo) / (hi - lo) - 1` in place, row-major with `dim` columns.
+    pub fn normalize(&self, x: &mut [f32]) {
+        let d = self.dim();
+        for (i, v) in x.iter_mut().enumerate() {
+            let (lo, hi) = (self.lo[i % d], self.hi[i % d]);
+            let range = hi - lo;
+            *v = if range < MIN_RANGE {
+                0.0
+            } else {
+                2.0 * (*v - lo) / range - 1.0
+            };
+        }
+    }
+
+    /// Inverse of [`MinMax::normalize`] in place.
+    pub fn denormalize(&self, x: &mut [f32]) {
+        let d = self.dim();
+        for (i, v) in x.iter_mut().enumerate() {
+            let (lo, hi) = (self.lo[i % d], self.hi[i % d]);
+            *v = if hi - lo < MIN_RANGE {
+                lo
+            } else {
+                (*v + 1.0) * 0.5 * (hi - lo) + lo
+            };
+        }
+    }
+}
+
+/// Observation and action normalisers of one agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalizer {
+    /// Observation bounds.
+    pub obs: MinMax,
+    /// Per-step action bounds (applied to every step of a chunk).
+    pub act: MinMax,
+}
+
+impl Normalizer {
+    /// Fits both from demonstration rows.
+    pub fn fit(obs: &[f32], obs_dim: usize, actions: &[f32], act_dim: usize) -> Result<Self> {
+        Ok(Self {
+            obs: MinMax::fit(obs, obs_dim)?,
+            act: MinMax::fit(actions, act_dim)?,
+        })
+    }
+
+    /// Identity normalisers (data already in [-1, 1]).
+    pub fn identity(obs_dim: usize, act_dim: usize) -> Self {
+        Self {
+            obs: MinMax::identity(obs_dim),
+            act: MinMax::identity(act_dim),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn minmax_maps_demo_range_to_unit_box_and_back() {
+        let data = [0.0, 10.0, 2.0, 30.0, 1.0, 20.0];
+        let mm = MinMax::fit(&data, 2).unwrap();
+        let mut x = data;
+        mm.normalize(&mut x);
+        assert_eq!(x, [-1.0, -1.0, 1.0, 1.0, 0.0, 0.0]);
+        mm.denormalize(&mut x);
+        assert_eq!(x, data);
+    }
+
+    #[test]
+    fn constant_coordinates_map_to_zero() {
+        let mm = MinMax::fit(&[5.0, 5.0], 1).unwrap();
+        let mut x = [5.0];
+        mm.normalize(&mut x);
+        assert_eq!(x, [0.0]);
+        mm.denormalize(&mut x);
+        assert_eq!(x, [5.0]);
+    }
+}

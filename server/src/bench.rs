@@ -1,0 +1,251 @@
+//! `dice bench`: learner step and acting latency at the paper's shapes, and env
+//! throughput. Prints one JSON object per config; `bench/learner.sh` compares the numbers
+//! with PyTorch references measured in the same run.
+
+use crate::agent::act::{ActMode, ActRequest};
+use crate::agent::normalize::Normalizer;
+use crate::agent::Agent;
+use crate::config::Config;
+use crate::error::Result;
+use crate::replay::ChunkTransitions;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// One benchmark configuration of the learner.
+#[derive(Debug, Clone, Copy)]
+pub struct LearnerCase {
+    /// Name (`cpu-small`, `cpu-ens`, `paper`).
+    pub name: &'static str,
+    /// Actor and critic width (3 hidden layers).
+    pub hidden: usize,
+    /// Critic heads.
+    pub heads: usize,
+}
+
+/// The configs of issue #2: B=256, K=16/4, the authors' Can state prior (8.6M, 10 steps).
+pub const CASES: [LearnerCase; 3] = [
+    LearnerCase {
+        name: "cpu-small",
+        hidden: 256,
+        heads: 2,
+    },
+    LearnerCase {
+        name: "cpu-ens",
+        hidden: 256,
+        heads: 10,
+    },
+    LearnerCase {
+        name: "paper",
+        hidden: 1024,
+        heads: 10,
+    },
+];
+
+/// Result of one learner case.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnerBench {
+    /// Case name.
+    pub config: String,
+    /// Width.
+    pub hidden: usize,
+    /// Heads.
+    pub ensemble: usize,
+    /// Prior parameters.
+    pub prior_params: i64,
+    /// Median gradient-step time, fresh prior samples (ms).
+    pub step_ms_median: f64,
+    /// `1000 / step_ms_median`.
+    pub steps_per_s: f64,
+    /// Median time of the one prior call inside a fresh step (ms).
+    pub prior_ms_median: f64,
+    /// Share of the step spent in the prior.
+    pub prior_share: f64,
+    /// Median step time with the proposal cache (ms).
+    pub cached_step_ms_median: f64,
+    /// `1000 / cached_step_ms_median`.
+    pub cached_steps_per_s: f64,
+    /// Best-of-16 for one state (ms, median).
+    pub act_ms_1: f64,
+    /// Best-of-16 for 64 states (ms, median).
+    pub act_ms_64: f64,
+    /// Estimated GFLOP per fresh step (matmuls only).
+    pub step_gflop: f64,
+    /// Achieved GFLOP/s of the fresh step.
+    pub step_gflops: f64,
+    /// This machine's sgemm GFLOP/s (1024^3 matmul, median).
+    pub sgemm_gflops: f64,
+    /// Intra-op threads.
+    pub threads: i32,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// Median milliseconds of `f` over `reps` runs after one warm-up.
+fn time_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut t = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let s = Instant::now();
+        f()?;
+        t.push(s.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(median(t))
+}
+
+/// sgemm throughput of this machine in GFLOP/s.
+pub fn sgemm_gflops() -> Result<f64> {
+    let a = Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu));
+    let b = Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu));
+    let ms = time_ms(10, || {
+        let _ = a.matmul(&b);
+        Ok(())
+    })?;
+    Ok(2.0 * 1024f64.powi(3) / (ms * 1e-3) / 1e9)
+}
+
+/// The bench agent config for a case (Can shapes), optionally with the proposal cache.
+pub fn case_config(case: LearnerCase, cache: usize) -> Result<Config> {
+    let ov = vec![
+        "task.obs_dim=23".to_string(),
+        "task.act_dim=7".into(),
+        "task.horizon=4".into(),
+        format!("actor.hidden=[{0}, {0}, {0}]", case.hidden),
+        format!("critic.hidden=[{0}, {0}, {0}]", case.hidden),
+        format!("critic.ensemble_size={}", case.heads),
+        "learner.batch_size=256".into(),
+        "learner.k_actor=16".into(),
+        "learner.k_target=4".into(),
+        "learner.filter_warmup_env_steps=0".into(),
+        "replay.capacity=20000".into(),
+        format!("replay.proposal_cache={cache}"),
+    ];
+    Config::resolve("default", &ov)
+}
+
+/// An agent with random weights and `n` random transitions in each buffer (cached
+/// proposals are random too: the bench times the step, not the cache fill).
+fn bench_agent(cfg: Config, n: usize) -> Result<Agent> {
+    let (o, c, m) = (cfg.task.obs_dim, cfg.chunk_dim(), cfg.replay.proposal_cache);
+    let mut agent = Agent::new(
+        cfg.clone(),
+        Device::Cpu,
+        Normalizer::identity(o, cfg.task.act_dim),
+    )?;
+    // A zero-initialised output layer would make the prior trivially cheap to reason about
+    // but not to compute; randomise it so the numbers match a trained prior.
+    tch::no_grad(|| {
+        for (name, mut t) in agent.nets.prior_vs.variables() {
+            if name.contains("out.") {
+                let _ = t.normal_(0.0, 0.02);
+            }
+        }
+    });
+    let mut rng = StdRng::seed_from_u64(0);
+    let mut u = |len: usize| {
+        (0..len)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect::<Vec<f32>>()
+    };
+    let tr = ChunkTransitions {
+        len: n,
+        obs: u(n * o),
+        actions: u(n * c),
+        chunk_reward: u(n),
+        nstep_return: u(n),
+        discount: vec![0.97; n],
+        next_obs: u(n * o),
+        mc_return: u(n),
+        proposals: (m > 0).then(|| u(n * m * 2 * c)),
+        next_proposals: (m > 0).then(|| u(n * m * 2 * c)),
+    };
+    agent.replay.demo.insert(&tr)?;
+    agent.replay.online.insert(&tr)?;
+    agent.counters.env_steps = 100_000;
+    Ok(agent)
+}
+
+/// Runs one learner case: `steps` timed gradient steps each way, acting latencies.
+pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBench> {
+    let cfg = case_config(case, 0)?;
+    let mut agent = bench_agent(cfg.clone(), 2048)?;
+    let prior_params = crate::nets::num_params(&agent.nets.prior_vs);
+    let step_ms = time_ms(steps, || agent.train_step().map(|_| ()))?;
+    let (b, c, o) = (256i64, cfg.chunk_dim() as i64, cfg.task.obs_dim as i64);
+    let rows = b * (16 + 4);
+    let states = Tensor::randn([rows, o], (Kind::Float, Device::Cpu));
+    let z = Tensor::randn([rows, c], (Kind::Float, Device::Cpu));
+    let prior_ms = time_ms(steps, || agent.nets.prior.sample(&states, &z).map(|_| ()))?;
+    let obs1: Vec<f32> = vec![0.1; 23];
+    let obs64: Vec<f32> = vec![0.1; 23 * 64];
+    let mut act = |obs: &[f32]| {
+        let req = ActRequest {
+            obs,
+            mode: ActMode::BestOfN,
+            k: Some(16),
+            seed: None,
+            return_candidates: false,
+            external: None,
+        };
+        agent.act(&req).map(|_| ())
+    };
+    let act_ms_1 = time_ms(20, || act(&obs1))?;
+    let act_ms_64 = time_ms(10, || act(&obs64))?;
+    let mut cached = bench_agent(case_config(case, 32)?, 2048)?;
+    let cached_ms = time_ms(steps, || cached.train_step().map(|_| ()))?;
+    let gflop = step_gflop(&cfg, prior_params);
+    Ok(LearnerBench {
+        config: case.name.into(),
+        hidden: case.hidden,
+        ensemble: case.heads,
+        prior_params,
+        step_ms_median: step_ms,
+        steps_per_s: 1e3 / step_ms,
+        prior_ms_median: prior_ms,
+        prior_share: prior_ms / step_ms,
+        cached_step_ms_median: cached_ms,
+        cached_steps_per_s: 1e3 / cached_ms,
+        act_ms_1,
+        act_ms_64,
+        step_gflop: gflop,
+        step_gflops: gflop / (step_ms * 1e-3),
+        sgemm_gflops: sgemm_gflops()?,
+        threads: tch::get_num_threads(),
+    })
+}
+
+/// Matmul FLOPs of one fresh step: prior ODE over all candidates, actor and critic
+/// forward/backward passes (2 FLOP per MAC, backward = 2x forward).
+pub fn step_gflop(cfg: &Config, prior_params: i64) -> f64 {
+    let (b, ka, kt) = (
+        cfg.learner.batch_size as f64,
+        cfg.learner.k_actor as f64,
+        cfg.learner.k_target as f64,
+    );
+    let (o, c) = (cfg.task.obs_dim as f64, cfg.chunk_dim() as f64);
+    let mlp = |input: f64, hidden: &[usize], out: f64| {
+        let mut w = input;
+        let mut macs = 0.0;
+        for &h in hidden {
+            macs += w * h as f64;
+            w = h as f64;
+        }
+        macs + w * out
+    };
+    let actor = mlp(o + c, &cfg.actor.hidden, c);
+    let critic = mlp(o + c, &cfg.critic.hidden, 1.0) * cfg.critic.ensemble_size as f64;
+    let prior = prior_params as f64 * cfg.prior.sample_steps as f64 * b * (ka + kt);
+    let target = b * kt * (actor + critic);
+    let actor_pass = b * ka * (3.0 * actor + 3.0 * critic + critic);
+    let critic_pass = b * 3.0 * critic;
+    2.0 * (prior + target + actor_pass + critic_pass) / 1e9
+}

@@ -1,0 +1,636 @@
+//! Configuration: one serde struct per concern, TOML presets as small diffs over the
+//! defaults, and `section.key=value` overrides from the command line.
+//!
+//! Defaults follow the authors' reference code where it and the paper disagree
+//! (ALGORITHM.md); every such choice is a named enum switch.
+
+use crate::error::{DiceError, Result};
+use serde::{Deserialize, Serialize};
+
+/// The full, resolved configuration of one agent (stored in every checkpoint manifest).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Master seed: networks, latents, replay sampling and evaluation seeds derive from it.
+    pub seed: u64,
+    /// Observation/action shapes and the chunk length.
+    pub task: TaskConfig,
+    /// The frozen generative prior.
+    pub prior: PriorConfig,
+    /// Behaviour-cloning pretraining of the prior.
+    pub pretrain: PretrainConfig,
+    /// The residual actor.
+    pub actor: ActorConfig,
+    /// The critic ensemble.
+    pub critic: CriticConfig,
+    /// The DICE-RL gradient step.
+    pub learner: LearnerConfig,
+    /// Replay buffers.
+    pub replay: ReplayConfig,
+    /// Acting (best-of-N).
+    pub act: ActConfig,
+    /// The online finetuning loop of `dice demo` / `dice finetune`.
+    pub finetune: FinetuneConfig,
+}
+
+/// Shapes of the task.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskConfig {
+    /// Task id: `builtin` (the pure-Rust slot insertion) or an external name.
+    pub name: String,
+    /// Observation dimension (flat state or encoder latent). Default 6 (builtin).
+    pub obs_dim: usize,
+    /// Action dimension per step. Default 2 (builtin).
+    pub act_dim: usize,
+    /// Chunk length h (steps per chunk). Paper: 4 (Can, Square), 8 (Transport, Tool Hang).
+    pub horizon: usize,
+}
+
+impl Default for TaskConfig {
+    fn default() -> Self {
+        Self {
+            name: "builtin".into(),
+            obs_dim: 6,
+            act_dim: 2,
+            horizon: 4,
+        }
+    }
+}
+
+/// Which generative family the prior belongs to.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PriorKind {
+    /// Rectified flow, forward Euler (default; the paper's main prior).
+    Flow,
+    /// DDPM training, deterministic DDIM (eta = 0) sampling.
+    Diffusion,
+    /// Proposals computed by the client (VLA mode); nothing sampled server-side.
+    External,
+}
+
+/// The velocity / noise-prediction network of the prior.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PriorNet {
+    /// Residual MLP with time-modulated blocks (state tasks).
+    ResMlp,
+    /// 1D U-Net over the chunk axis with FiLM (pixel tasks in the paper).
+    Unet1d,
+}
+
+/// The frozen prior.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PriorConfig {
+    /// Generative family. Default flow.
+    pub kind: PriorKind,
+    /// Network. Default res_mlp.
+    pub net: PriorNet,
+    /// Residual-MLP width. Paper (Can): 512.
+    pub width: usize,
+    /// Number of time-modulated blocks. Paper (Can): 4 (about 8.6M parameters).
+    pub blocks: usize,
+    /// Feed-forward expansion inside a block (512 -> 2048 -> 512 is 4).
+    pub ffn_mult: usize,
+    /// Sinusoidal time-embedding width. Paper: 64.
+    pub time_embed_dim: usize,
+    /// Euler steps (flow) or DDIM steps (diffusion) at sampling. Paper: 10 state, 20 pixels.
+    pub sample_steps: usize,
+    /// DDPM training timesteps (diffusion only). Default 100.
+    pub diffusion_train_steps: usize,
+    /// U-Net base channels. Paper: 128.
+    pub unet_base: usize,
+    /// U-Net channel multipliers per level. Paper: [1, 2, 2].
+    pub unet_mults: Vec<usize>,
+}
+
+impl Default for PriorConfig {
+    fn default() -> Self {
+        Self {
+            kind: PriorKind::Flow,
+            net: PriorNet::ResMlp,
+            width: 512,
+            blocks: 4,
+            ffn_mult: 4,
+            time_embed_dim: 64,
+            sample_steps: 10,
+            diffusion_train_steps: 100,
+            unet_base: 128,
+            unet_mults: vec![1, 2, 2],
+        }
+    }
+}
+
+/// Behaviour-cloning pretraining.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainConfig {
+    /// Gradient steps. Default 20000.
+    pub steps: usize,
+    /// Batch size. Paper: 256 (64 for pixels).
+    pub batch_size: usize,
+    /// Adam learning rate. Paper: 1e-4.
+    pub lr: f64,
+    /// EMA decay of the weights used for sampling. Default 0.999.
+    pub ema_decay: f64,
+    /// Fraction of demo episodes held out for the validation loss. Default 0.1.
+    pub val_fraction: f64,
+    /// Steps between validation-loss evaluations and periodic checkpoints. Default 1000.
+    pub checkpoint_every: usize,
+    /// Which periodic checkpoint to keep as the prior: `last` or `best_val`. Default last.
+    pub select: PretrainSelect,
+}
+
+/// Which pretraining checkpoint becomes the prior.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum PretrainSelect {
+    /// The final EMA weights.
+    Last,
+    /// The periodic checkpoint with the lowest validation loss.
+    BestVal,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 20_000,
+            batch_size: 256,
+            lr: 1e-4,
+            ema_decay: 0.999,
+            val_fraction: 0.1,
+            checkpoint_every: 1000,
+            select: PretrainSelect::Last,
+        }
+    }
+}
+
+/// How the residual output is bounded.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(rename_all = "snake_case", tag = "type")]
+pub enum ResidualBound {
+    /// Linear output (reference code).
+    None,
+    /// `scale * tanh(x)`.
+    Tanh {
+        /// Maximum magnitude per coordinate, in normalised action units.
+        scale: f64,
+    },
+}
+
+/// The residual actor `r_theta(s, z)`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// Hidden widths. Paper: [1024, 1024, 1024].
+    pub hidden: Vec<usize>,
+    /// Output bounding. Reference: none.
+    pub bound: ResidualBound,
+    /// Zero-initialise the output layer so the residual starts at 0. Reference: false.
+    pub zero_init: bool,
+    /// Also feed the base chunk `pi_pre(s, z)` to the actor. Reference: false.
+    pub sees_base_chunk: bool,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![1024; 3],
+            bound: ResidualBound::None,
+            zero_init: false,
+            sees_base_chunk: false,
+        }
+    }
+}
+
+/// The critic ensemble.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CriticConfig {
+    /// Hidden widths. Paper: [1024, 1024, 1024].
+    pub hidden: Vec<usize>,
+    /// Number of heads N_Q. Paper: 10.
+    pub ensemble_size: usize,
+}
+
+impl Default for CriticConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![1024; 3],
+            ensemble_size: 10,
+        }
+    }
+}
+
+/// How the ensemble is reduced to one value.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum HeadReductionKind {
+    /// Minimum over all heads (reference, everywhere).
+    #[default]
+    Min,
+    /// Mean over heads.
+    Mean,
+    /// Minimum over a random pair of heads (REDQ / RLPD).
+    RandomPair,
+}
+
+/// Which action the filter's Monte-Carlo consistency check scores.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FilterVariant {
+    /// `min Q(s, a_buffer) - G_hat(s) < eps` (reference code).
+    BufferAction,
+    /// `min Q(s, a_cur) - G_hat(s) <= eps` (paper, Eq. 5).
+    CurrentAction,
+}
+
+/// Learning-rate schedule.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(rename_all = "snake_case", tag = "type")]
+pub enum LrSchedule {
+    /// Constant learning rate (default).
+    Constant,
+    /// Cosine annealing with warm restarts (reference code: cycle 1000).
+    CosineRestarts {
+        /// Gradient steps per cycle.
+        cycle: u64,
+        /// Floor as a fraction of the base lr.
+        min_factor: f64,
+    },
+}
+
+/// The DICE-RL gradient step (ALGORITHM.md, "One gradient step").
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Batch size B. Paper: 256.
+    pub batch_size: usize,
+    /// Discount per chunk. Paper: 0.99.
+    pub gamma: f64,
+    /// n of the n-step return, in chunks. Paper: 3 (Can/Square/Transport), 5 (Tool Hang).
+    pub n_step: usize,
+    /// Latents per state in the actor loss. Paper: 16.
+    pub k_actor: usize,
+    /// Latents per next state in the TD target. Reference: 4.
+    pub k_target: usize,
+    /// Ensemble reduction for every use. Reference: min.
+    pub reduction: HeadReductionKind,
+    /// Scale the RL term by `1 / mean|Q|` (detached). Reference: true.
+    pub q_normalize: bool,
+    /// BC weight beta. Paper: 50-100.
+    pub bc_weight: f64,
+    /// Use the BC filter at all.
+    pub filter: bool,
+    /// Filter margin eps (negative). Paper: -0.25 to -0.75.
+    pub filter_eps: f64,
+    /// Which action the MC check scores. Reference: buffer_action.
+    pub filter_variant: FilterVariant,
+    /// Env steps before the filter may drop BC. Reference: 2000-5000.
+    pub filter_warmup_env_steps: u64,
+    /// Demo rows always keep BC. Reference: true.
+    pub demo_rows_keep_bc: bool,
+    /// RL term only on online rows (demo rows contribute BC only). Reference: true.
+    pub rl_on_online_rows_only: bool,
+    /// Adam learning rate (actor and critic). Paper: 1e-4.
+    pub lr: f64,
+    /// Adam L2 weight decay. Reference: 1e-5.
+    pub weight_decay: f64,
+    /// Gradient-norm clip. Reference: 1.0.
+    pub grad_clip_norm: f64,
+    /// Learning-rate schedule. Default constant.
+    pub lr_schedule: LrSchedule,
+    /// Actor update every this many gradient steps. Default 1.
+    pub actor_update_period: u64,
+    /// Polyak rate of the target critics. Paper: 0.01.
+    pub tau: f64,
+    /// RLPD demo ratio at the start. Paper: 0.5-0.9.
+    pub ratio_start: f64,
+    /// RLPD demo ratio at the end. Paper: 0.1.
+    pub ratio_end: f64,
+    /// Env steps over which the ratio decays linearly. Paper: 160k-640k.
+    pub ratio_steps: u64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 256,
+            gamma: 0.99,
+            n_step: 3,
+            k_actor: 16,
+            k_target: 4,
+            reduction: HeadReductionKind::Min,
+            q_normalize: true,
+            bc_weight: 50.0,
+            filter: true,
+            filter_eps: -0.5,
+            filter_variant: FilterVariant::BufferAction,
+            filter_warmup_env_steps: 2000,
+            demo_rows_keep_bc: true,
+            rl_on_online_rows_only: true,
+            lr: 1e-4,
+            weight_decay: 1e-5,
+            grad_clip_norm: 1.0,
+            lr_schedule: LrSchedule::Constant,
+            actor_update_period: 1,
+            tau: 0.01,
+            ratio_start: 0.7,
+            ratio_end: 0.1,
+            ratio_steps: 160_000,
+        }
+    }
+}
+
+/// Replay buffers.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Capacity of the online buffer in chunk transitions (FIFO eviction).
+    pub capacity: usize,
+    /// Treat time-outs as terminal (reference) instead of bootstrapping through them.
+    pub timeout_as_terminal: bool,
+    /// Prior proposals cached per stored state (0 = fresh samples every step, the default).
+    pub proposal_cache: usize,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 1_000_000,
+            timeout_as_terminal: true,
+            proposal_cache: 0,
+        }
+    }
+}
+
+/// Acting.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActConfig {
+    /// Candidates in best-of-N. Paper: 16.
+    pub k: usize,
+    /// Env steps acting with a single latent before best-of-N. Reference: 1000.
+    pub warmup_env_steps: u64,
+    /// Largest K a request may ask for.
+    pub max_k: usize,
+}
+
+impl Default for ActConfig {
+    fn default() -> Self {
+        Self {
+            k: 16,
+            warmup_env_steps: 1000,
+            max_k: 256,
+        }
+    }
+}
+
+/// The online loop run by `dice demo`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinetuneConfig {
+    /// Parallel environments. Paper: 4-8.
+    pub num_envs: usize,
+    /// Total env steps of online interaction.
+    pub env_steps: u64,
+    /// Gradient steps per vector-env chunk step (update-to-data). Paper: 10-20.
+    pub utd: usize,
+    /// Env steps collected before the first gradient step.
+    pub learning_starts: u64,
+    /// Demonstrations collected from the scripted expert.
+    pub demos: usize,
+    /// Gaussian noise std of the scripted expert.
+    pub demo_noise: f64,
+    /// Evaluation episodes (fixed seeds, same for prior and finetuned).
+    pub eval_episodes: usize,
+    /// Best-of-N acting during evaluation of the finetuned policy.
+    pub eval_best_of_n: bool,
+}
+
+impl Default for FinetuneConfig {
+    fn default() -> Self {
+        Self {
+            num_envs: 4,
+            env_steps: 200_000,
+            utd: 10,
+            learning_starts: 1000,
+            demos: 20,
+            demo_noise: 0.3,
+            eval_episodes: 100,
+            eval_best_of_n: true,
+        }
+    }
+}
+
+/// Preset names and their TOML diffs over the defaults.
+pub const PRESETS: &[(&str, &str)] = &[
+    ("default", ""),
+    ("can", include_str!("../presets/can.toml")),
+    ("square", include_str!("../presets/square.toml")),
+    ("transport", include_str!("../presets/transport.toml")),
+    ("tool_hang", include_str!("../presets/tool_hang.toml")),
+    ("builtin", include_str!("../presets/builtin.toml")),
+    ("cpu-small", include_str!("../presets/cpu-small.toml")),
+];
+
+impl Config {
+    /// Resolves a preset and `section.key=value` overrides into a validated config.
+    pub fn resolve(preset: &str, overrides: &[String]) -> Result<Self> {
+        let diff = PRESETS
+            .iter()
+            .find(|(n, _)| *n == preset)
+            .map(|(_, d)| *d)
+            .ok_or_else(|| {
+                let names: Vec<_> = PRESETS.iter().map(|(n, _)| *n).collect();
+                DiceError::invalid("preset", format!("one of {}", names.join(", ")), preset)
+            })?;
+        let mut value = toml::Value::try_from(Config::default())
+            .map_err(|e| DiceError::FailedPrecondition(format!("default config: {e}")))?;
+        let diff: toml::Table = toml::from_str(diff)
+            .map_err(|e| DiceError::invalid(format!("preset {preset}"), "valid TOML", e))?;
+        merge(&mut value, toml::Value::Table(diff));
+        for ov in overrides {
+            apply_override(&mut value, ov)?;
+        }
+        let cfg: Config = value.try_into().map_err(|e: toml::de::Error| {
+            DiceError::invalid("config", "known keys with valid types", e.message())
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Parses a full TOML config (e.g. from a manifest) and validates it.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let cfg: Config = toml::from_str(text)
+            .map_err(|e| DiceError::invalid("config", "valid TOML config", e))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The config as TOML text.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("Config serialises to TOML. This is a bug.")
+    }
+
+    /// Checks cross-field constraints, naming the field that breaks one.
+    pub fn validate(&self) -> Result<()> {
+        let pos = |field: &str, v: usize| {
+            if v == 0 {
+                Err(DiceError::invalid(field, "a positive integer", v))
+            } else {
+                Ok(())
+            }
+        };
+        pos("task.obs_dim", self.task.obs_dim)?;
+        pos("task.act_dim", self.task.act_dim)?;
+        pos("task.horizon", self.task.horizon)?;
+        pos("learner.batch_size", self.learner.batch_size)?;
+        pos("learner.n_step", self.learner.n_step)?;
+        pos("learner.k_actor", self.learner.k_actor)?;
+        pos("learner.k_target", self.learner.k_target)?;
+        pos("critic.ensemble_size", self.critic.ensemble_size)?;
+        pos("act.k", self.act.k)?;
+        pos("prior.sample_steps", self.prior.sample_steps)?;
+        if self.learner.reduction == HeadReductionKind::RandomPair && self.critic.ensemble_size < 2
+        {
+            return Err(DiceError::invalid(
+                "critic.ensemble_size",
+                ">= 2 for random_pair",
+                self.critic.ensemble_size,
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.learner.ratio_start)
+            || !(0.0..=1.0).contains(&self.learner.ratio_end)
+        {
+            return Err(DiceError::invalid(
+                "learner.ratio_start/ratio_end",
+                "values in [0, 1]",
+                format!("{} / {}", self.learner.ratio_start, self.learner.ratio_end),
+            ));
+        }
+        if self.prior.net == PriorNet::Unet1d {
+            let down = 1usize << self.prior.unet_mults.len().saturating_sub(1);
+            if self.task.horizon % down != 0 {
+                return Err(DiceError::invalid(
+                    "task.horizon",
+                    format!(
+                        "a multiple of {down} for a {}-level U-Net",
+                        self.prior.unet_mults.len()
+                    ),
+                    self.task.horizon,
+                ));
+            }
+        }
+        if self.act.k > self.act.max_k {
+            return Err(DiceError::invalid(
+                "act.k",
+                format!("<= act.max_k = {}", self.act.max_k),
+                self.act.k,
+            ));
+        }
+        Ok(())
+    }
+
+    /// Flat chunk width `h * A`.
+    pub fn chunk_dim(&self) -> usize {
+        self.task.horizon * self.task.act_dim
+    }
+}
+
+/// Recursively merges `over` into `base` (tables merge, everything else replaces).
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
+}
+
+/// Applies one `section.key=value` override; the value is TOML (`50`, `true`, `"min"`,
+/// `[256, 256]`), and a bare word is taken as a string.
+fn apply_override(value: &mut toml::Value, ov: &str) -> Result<()> {
+    let (path, raw) = ov
+        .split_once('=')
+        .ok_or_else(|| DiceError::invalid("override", "section.key=value", ov))?;
+    let parsed = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let mut nested = parsed;
+    for key in path.trim().rsplit('.') {
+        let mut t = toml::Table::new();
+        t.insert(key.to_string(), nested);
+        nested = toml::Value::Table(t);
+    }
+    merge(value, nested);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_resolves() {
+        for (name, _) in PRESETS {
+            Config::resolve(name, &[]).unwrap_or_else(|e| panic!("preset {name}: {e}"));
+        }
+    }
+
+    #[test]
+    fn overrides_set_nested_keys_and_enums() {
+        let cfg = Config::resolve(
+            "can",
+            &[
+                "learner.bc_weight=75".into(),
+                "learner.reduction=mean".into(),
+                "actor.hidden=[64, 64]".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(cfg.learner.bc_weight, 75.0);
+        assert_eq!(cfg.learner.reduction, HeadReductionKind::Mean);
+        assert_eq!(cfg.actor.hidden, vec![64, 64]);
+    }
+
+    #[test]
+    fn unknown_override_key_is_rejected_with_its_name() {
+        let err = Config::resolve("default", &["learner.bc_wieght=1".into()]).unwrap_err();
+        assert!(err.to_string().contains("bc_wieght"), "{err}");
+    }
+
+    #[test]
+    fn paper_presets_match_the_appendix_table() {
+        let sq = Config::resolve("square", &[]).unwrap();
+        assert_eq!(
+            (
+                sq.learner.ratio_start,
+                sq.learner.ratio_steps,
+                sq.learner.filter_eps
+            ),
+            (0.5, 320_000, -0.25)
+        );
+        let th = Config::resolve("tool_hang", &[]).unwrap();
+        assert_eq!(
+            (th.learner.n_step, th.prior.sample_steps, th.task.horizon),
+            (5, 20, 8)
+        );
+    }
+
+    #[test]
+    fn config_round_trips_through_toml() {
+        let cfg = Config::resolve("builtin", &[]).unwrap();
+        assert_eq!(Config::from_toml(&cfg.to_toml()).unwrap(), cfg);
+    }
+}

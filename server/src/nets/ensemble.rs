@@ -1,0 +1,162 @@
+//! The critic ensemble as one network with a leading ensemble dimension: every layer is a
+//! batched matmul over `[E, N, in] x [E, in, out]`, never a loop over heads (RLPD
+//! `networks/ensemble.py`).
+
+use tch::nn;
+#[cfg(test)]
+use tch::Kind;
+use tch::Tensor;
+
+/// One dense layer of all heads at once.
+#[derive(Debug)]
+struct EnsembleLinear {
+    /// `[E, in, out]`.
+    w: Tensor,
+    /// `[E, 1, out]`.
+    b: Tensor,
+}
+
+impl EnsembleLinear {
+    fn new(p: &nn::Path, e: i64, input: i64, output: i64) -> Self {
+        // PyTorch's nn.Linear default: U(-1/sqrt(in), 1/sqrt(in)) for weights and biases.
+        let bound = 1.0 / (input as f64).sqrt();
+        let init = nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        Self {
+            w: p.var("weight", &[e, input, output], init),
+            b: p.var("bias", &[e, 1, output], init),
+        }
+    }
+}
+
+/// Per-head LayerNorm affine parameters.
+#[derive(Debug)]
+struct EnsembleLayerNorm {
+    /// `[E, 1, out]`.
+    gain: Tensor,
+    /// `[E, 1, out]`.
+    shift: Tensor,
+}
+
+/// `E` MLPs of identical shape: hidden layers Linear -> LayerNorm -> GELU, scalar output.
+#[derive(Debug)]
+pub struct EnsembleMlp {
+    heads: i64,
+    input: i64,
+    hidden: Vec<(EnsembleLinear, EnsembleLayerNorm)>,
+    out: EnsembleLinear,
+}
+
+impl EnsembleMlp {
+    /// Builds `heads` independent critics of widths `hidden` under `p`.
+    pub fn new(p: &nn::Path, heads: usize, input: usize, hidden: &[usize]) -> Self {
+        let e = heads as i64;
+        let mut width = input as i64;
+        let mut layers = Vec::with_capacity(hidden.len());
+        for (i, &h) in hidden.iter().enumerate() {
+            let lin = EnsembleLinear::new(&(p / format!("l{i}")), e, width, h as i64);
+            let lnp = p / format!("ln{i}");
+            let ln = EnsembleLayerNorm {
+                gain: lnp.var("weight", &[e, 1, h as i64], nn::Init::Const(1.0)),
+                shift: lnp.var("bias", &[e, 1, h as i64], nn::Init::Const(0.0)),
+            };
+            layers.push((lin, ln));
+            width = h as i64;
+        }
+        let out = EnsembleLinear::new(&(p / "out"), e, width, 1);
+        Self {
+            heads: e,
+            input: input as i64,
+            hidden: layers,
+            out,
+        }
+    }
+
+    /// Number of heads `E`.
+    pub fn heads(&self) -> i64 {
+        self.heads
+    }
+
+    /// Q-values of every head: `x` `[N, in]` (shared by all heads) -> `[E, N]`.
+    ///
+    /// The first layer runs as one GEMM `[N, in] x [in, E*out]` since all heads see the same
+    /// input; the rest are batched matmuls.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let n = x.size()[0];
+        let mut h = match self.hidden.first() {
+            Some((lin, ln)) => {
+                let out = lin.w.size()[2];
+                let w = lin
+                    .w
+                    .permute([1, 0, 2])
+                    .reshape([self.input, self.heads * out]);
+                let h = x.matmul(&w).view([n, self.heads, out]).permute([1, 0, 2]) + &lin.b;
+                layer_norm_gelu(&h, ln)
+            }
+            None => x.unsqueeze(0).expand([self.heads, n, self.input], false),
+        };
+        for (lin, ln) in self.hidden.iter().skip(1) {
+            h = layer_norm_gelu(&lin.b.baddbmm(&h, &lin.w, 1.0, 1.0), ln);
+        }
+        self.out
+            .b
+            .baddbmm(&h, &self.out.w, 1.0, 1.0)
+            .squeeze_dim(-1)
+    }
+
+    /// The same computation head by head (a plain loop), for tests of the batched path.
+    pub fn forward_naive(&self, x: &Tensor) -> Tensor {
+        let per_head: Vec<Tensor> = (0..self.heads)
+            .map(|i| {
+                let mut h = x.shallow_clone();
+                for (lin, ln) in &self.hidden {
+                    let y = h.matmul(&lin.w.get(i)) + lin.b.get(i);
+                    let y =
+                        y.layer_norm([y.size()[1]], None::<Tensor>, None::<Tensor>, 1e-5, false);
+                    h = (y * ln.gain.get(i) + ln.shift.get(i)).gelu("none");
+                }
+                (h.matmul(&self.out.w.get(i)) + self.out.b.get(i)).squeeze_dim(-1)
+            })
+            .collect();
+        Tensor::stack(&per_head, 0)
+    }
+}
+
+fn layer_norm_gelu(h: &Tensor, ln: &EnsembleLayerNorm) -> Tensor {
+    let d = *h
+        .size()
+        .last()
+        .expect("ensemble activations have a feature axis. This is a bug.");
+    let y = h.layer_norm([d], None::<Tensor>, None::<Tensor>, 1e-5, false);
+    (y * &ln.gain + &ln.shift).gelu("none")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn batched_ensemble_equals_per_head_loop() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let net = EnsembleMlp::new(&vs.root(), 5, 7, &[16, 16, 8]);
+        let x = Tensor::randn([9, 7], (Kind::Float, tch::Device::Cpu));
+        let fast = net.forward(&x);
+        assert_eq!(fast.size(), vec![5, 9]);
+        let slow = net.forward_naive(&x);
+        let diff = f64::try_from((fast - slow).abs().max()).unwrap();
+        assert!(diff < 1e-5, "max diff {diff}");
+    }
+
+    #[test]
+    fn heads_are_initialised_differently() {
+        tch::manual_seed(1);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let net = EnsembleMlp::new(&vs.root(), 3, 4, &[8]);
+        let q = net.forward(&Tensor::ones([2, 4], (Kind::Float, tch::Device::Cpu)));
+        let spread = f64::try_from(q.std_dim(0, true, false).mean(Kind::Float)).unwrap();
+        assert!(spread > 1e-4, "heads collapsed: {spread}");
+    }
+}

@@ -1,0 +1,51 @@
+//! Rectified-flow prior: `x_t = t a + (1 - t) eps`, target velocity `a - eps`,
+//! `t ~ U(0, 1)`, MSE; sampling by forward Euler on a uniform grid 0 -> 1 (the same
+//! integrator in training-time sampling and inference, ALGORITHM.md).
+
+use super::Prior;
+use crate::config::PriorKind;
+use crate::error::Result;
+use crate::nets::ChunkNet;
+use tch::{Kind, Tensor};
+
+/// Flow-matching prior integrated with `steps` Euler steps.
+pub struct FlowPrior {
+    net: Box<dyn ChunkNet>,
+    steps: usize,
+}
+
+impl FlowPrior {
+    /// Wraps a velocity network.
+    pub fn new(net: Box<dyn ChunkNet>, steps: usize) -> Self {
+        Self { net, steps }
+    }
+}
+
+impl Prior for FlowPrior {
+    fn kind(&self) -> PriorKind {
+        PriorKind::Flow
+    }
+
+    fn sample(&self, obs: &Tensor, z: &Tensor) -> Result<Tensor> {
+        Ok(tch::no_grad(|| {
+            let cond = self.net.condition(obs);
+            let dt = 1.0 / self.steps as f64;
+            let mut x = z.shallow_clone();
+            for i in 0..self.steps {
+                let t = Tensor::full([1], i as f64 * dt, (Kind::Float, z.device()));
+                x = &x + self.net.forward(&x, &cond, &t) * dt;
+            }
+            x
+        }))
+    }
+
+    fn bc_loss(&self, obs: &Tensor, chunk: &Tensor) -> Result<Tensor> {
+        let n = chunk.size()[0];
+        let eps = chunk.randn_like();
+        let t = Tensor::rand([n], (Kind::Float, chunk.device()));
+        let tc = t.unsqueeze(-1);
+        let x_t = &tc * chunk + (-&tc + 1.0) * &eps;
+        let v = self.net.forward(&x_t, &self.net.condition(obs), &t);
+        Ok((v - (chunk - eps)).square().mean(Kind::Float))
+    }
+}

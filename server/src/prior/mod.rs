@@ -1,0 +1,68 @@
+//! Frozen generative priors behind one trait: flow matching, diffusion (DDPM/DDIM) and
+//! external (client-supplied proposals, the VLA mode).
+//!
+//! Every prior works in normalised action space ([-1, 1]) and is deterministic given its
+//! latent `z` `[N, h*A]`.
+
+mod diffusion;
+mod external;
+mod flow;
+pub mod pretrain;
+
+pub use diffusion::DiffusionPrior;
+pub use external::ExternalPrior;
+pub use flow::FlowPrior;
+
+use crate::config::{Config, PriorKind, PriorNet};
+use crate::error::Result;
+use crate::nets::{ChunkNet, ResMlpNet, Unet1d};
+use tch::{nn, Tensor};
+
+/// A generative policy over action chunks.
+pub trait Prior: Send {
+    /// Which family this is.
+    fn kind(&self) -> PriorKind;
+    /// Deterministic chunks from latents: `obs` `[N, obs_dim]`, `z` `[N, h*A]` -> `[N, h*A]`.
+    /// Runs without building a graph.
+    fn sample(&self, obs: &Tensor, z: &Tensor) -> Result<Tensor>;
+    /// The behaviour-cloning loss on normalised `(obs, chunk)` pairs, with fresh noise.
+    fn bc_loss(&self, obs: &Tensor, chunk: &Tensor) -> Result<Tensor>;
+}
+
+/// Builds the chunk network the config names under `p`.
+pub fn build_net(p: &nn::Path, cfg: &Config) -> Box<dyn ChunkNet> {
+    let (pc, t) = (&cfg.prior, &cfg.task);
+    match pc.net {
+        PriorNet::ResMlp => Box::new(ResMlpNet::new(
+            p,
+            cfg.chunk_dim(),
+            t.obs_dim,
+            pc.width,
+            pc.blocks,
+            pc.ffn_mult,
+            pc.time_embed_dim,
+        )),
+        PriorNet::Unet1d => Box::new(Unet1d::new(
+            p,
+            t.horizon,
+            t.act_dim,
+            t.obs_dim,
+            pc.unet_base,
+            &pc.unet_mults,
+            pc.time_embed_dim,
+        )),
+    }
+}
+
+/// Builds the prior the config names, with its variables under `p`.
+pub fn build_prior(p: &nn::Path, cfg: &Config) -> Box<dyn Prior> {
+    match cfg.prior.kind {
+        PriorKind::Flow => Box::new(FlowPrior::new(build_net(p, cfg), cfg.prior.sample_steps)),
+        PriorKind::Diffusion => Box::new(DiffusionPrior::new(
+            build_net(p, cfg),
+            cfg.prior.diffusion_train_steps,
+            cfg.prior.sample_steps,
+        )),
+        PriorKind::External => Box::new(ExternalPrior),
+    }
+}

@@ -1,0 +1,167 @@
+//! Behaviour-cloning pretraining of a prior on demonstrations: Adam, EMA weights, a held-out
+//! validation loss, and periodic checkpoints so an intermediate one can be chosen (the
+//! paper finds early-stopped priors finetune best).
+
+use super::Prior;
+use crate::config::{PretrainConfig, PretrainSelect};
+use crate::error::{DiceError, Result};
+use crate::optim::Adam;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::Path;
+use tch::nn::VarStore;
+use tch::{Kind, Tensor};
+
+/// Normalised `(obs, chunk)` pairs for BC.
+pub struct BcData {
+    /// `[N, obs_dim]`.
+    pub obs: Tensor,
+    /// `[N, h*A]`.
+    pub chunks: Tensor,
+}
+
+impl BcData {
+    /// Number of pairs.
+    pub fn len(&self) -> i64 {
+        self.obs.size()[0]
+    }
+
+    /// True when there are no pairs.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// What pretraining did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PretrainReport {
+    /// `(step, training loss)` at every checkpoint.
+    pub train_loss: Vec<(usize, f64)>,
+    /// `(step, validation loss of the EMA weights)` at every checkpoint.
+    pub val_loss: Vec<(usize, f64)>,
+    /// The step whose EMA weights became the prior.
+    pub chosen_step: usize,
+}
+
+/// A model under training and its EMA copy (same architecture, separate stores).
+pub struct PretrainModels<'a> {
+    /// Trained weights.
+    pub train_vs: &'a VarStore,
+    /// The prior over `train_vs`.
+    pub train: &'a dyn Prior,
+    /// EMA weights: these become the frozen prior.
+    pub ema_vs: &'a mut VarStore,
+    /// The prior over `ema_vs`.
+    pub ema: &'a dyn Prior,
+}
+
+/// Mean BC loss of `prior` on `data` with fixed noise (seeded), in batches.
+pub fn validation_loss(prior: &dyn Prior, data: &BcData, seed: i64) -> Result<f64> {
+    if data.is_empty() {
+        return Ok(f64::NAN);
+    }
+    tch::manual_seed(seed);
+    tch::no_grad(|| {
+        let mut total = 0.0;
+        let mut start = 0;
+        while start < data.len() {
+            let n = (data.len() - start).min(4096);
+            let loss = prior.bc_loss(
+                &data.obs.narrow(0, start, n),
+                &data.chunks.narrow(0, start, n),
+            )?;
+            total += f64::try_from(loss)? * n as f64;
+            start += n;
+        }
+        Ok(total / data.len() as f64)
+    })
+}
+
+/// Trains `models.train` on `train`, tracks EMA weights in `models.ema_vs`, evaluates on
+/// `val` every `cfg.checkpoint_every` steps, writes `prior_step{N}.safetensors` files into
+/// `ckpt_dir` when given, and leaves the selected EMA weights in `models.ema_vs`.
+pub fn pretrain(
+    cfg: &PretrainConfig,
+    models: PretrainModels<'_>,
+    train: &BcData,
+    val: &BcData,
+    ckpt_dir: Option<&Path>,
+    seed: u64,
+    show_progress: bool,
+) -> Result<PretrainReport> {
+    if train.is_empty() {
+        return Err(DiceError::FailedPrecondition(
+            "pretraining needs at least one demonstration chunk".into(),
+        ));
+    }
+    tch::manual_seed(seed as i64);
+    tch::no_grad(|| models.ema_vs.copy(models.train_vs))?;
+    let mut opt = Adam::new(models.train_vs, cfg.lr, 0.0);
+    let pb = if show_progress {
+        ProgressBar::new(cfg.steps as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    pb.set_style(
+        ProgressStyle::with_template("pretrain {bar:30} {pos}/{len} {msg} [{elapsed}<{eta}]")
+            .expect("static template. This is a bug."),
+    );
+    let mut report = PretrainReport {
+        train_loss: vec![],
+        val_loss: vec![],
+        chosen_step: cfg.steps,
+    };
+    let mut best: Option<(f64, Vec<(String, Tensor)>)> = None;
+    let mut running = 0.0;
+    let n = train.len();
+    let device = train.obs.device();
+    for step in 1..=cfg.steps {
+        let idx = Tensor::randint(n, [cfg.batch_size as i64], (Kind::Int64, device));
+        let loss = models.train.bc_loss(
+            &train.obs.index_select(0, &idx),
+            &train.chunks.index_select(0, &idx),
+        )?;
+        let grads = opt.grads(&loss);
+        opt.step(&grads);
+        crate::agent::dice::polyak_update(models.ema_vs, models.train_vs, 1.0 - cfg.ema_decay);
+        running += f64::try_from(&loss)?;
+        if step % cfg.checkpoint_every.max(1) == 0 || step == cfg.steps {
+            let every = (step - 1) % cfg.checkpoint_every.max(1) + 1;
+            let train_loss = running / every as f64;
+            running = 0.0;
+            let v = validation_loss(models.ema, val, seed as i64 + 1)?;
+            tch::manual_seed(seed as i64 + step as i64);
+            report.train_loss.push((step, train_loss));
+            report.val_loss.push((step, v));
+            pb.set_message(format!("loss {train_loss:.4} val {v:.4}"));
+            if let Some(dir) = ckpt_dir {
+                crate::agent::checkpoint::save_var_store(
+                    models.ema_vs,
+                    &dir.join(format!("prior_step{step}.safetensors")),
+                )?;
+            }
+            if cfg.select == PretrainSelect::BestVal && best.as_ref().is_none_or(|(b, _)| v < *b) {
+                let snapshot = models
+                    .ema_vs
+                    .variables()
+                    .into_iter()
+                    .map(|(k, t)| (k, t.copy()))
+                    .collect();
+                best = Some((v, snapshot));
+                report.chosen_step = step;
+            }
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    if let Some((_, snapshot)) = best {
+        let vars = models.ema_vs.variables();
+        tch::no_grad(|| {
+            for (k, t) in snapshot {
+                if let Some(dst) = vars.get(&k) {
+                    dst.shallow_clone().copy_(&t);
+                }
+            }
+        });
+    }
+    Ok(report)
+}
