@@ -1,6 +1,6 @@
 """Plain-PyTorch reference timing of one DICE-RL gradient step on CPU.
 
-Two styles of the same step (docs/ALGORITHM.md, "One gradient step"):
+Two styles of the same step (ALGORITHM.md, "One gradient step"):
   authors  critics in an nn.ModuleList looped in Python, a fresh prior call per use
            (4096 actor + 1024 target + 256 unused = 5,376 ODE samples), critic grads
            computed during the actor backward, an extra no-grad logging pass;

@@ -165,112 +165,33 @@ impl Agent {
     /// The DICE-RL step: target, actor (with the pre-update critic), critic, Polyak.
     fn update(&mut self, batch: &DeviceBatch) -> Result<UpdateInfo> {
         let cfg = self.cfg.learner.clone();
-        let (k_a, k_t) = (cfg.k_actor as i64, cfg.k_target as i64);
-        let (b, c) = (batch.obs.size()[0], self.cfg.chunk_dim() as i64);
-        let heads = self.nets.heads();
-        let pair = if heads >= 2 {
-            let i = self.rng.random_range(0..heads);
-            let j = (i + self.rng.random_range(1..heads)) % heads;
-            (i, j)
-        } else {
-            (0, 0)
-        };
-        let red = HeadReduction::new(cfg.reduction, pair);
+        let red = self.draw_reduction();
         let lr = learning_rate(cfg.lr_schedule, cfg.lr, self.counters.grad_steps);
         self.actor_opt.lr = lr;
         self.critic_opt.lr = lr;
-
-        let [(z, a_pre), (z_next, a_pre_next)] = match &batch.proposals {
-            Some((p, np)) => [
-                self.proposals_for(&batch.obs, k_a, Some(p))?,
-                self.proposals_for(&batch.next_obs, k_t, Some(np))?,
-            ],
-            None => self.fresh_proposals(&batch.obs, &batch.next_obs, k_a, k_t)?,
-        };
+        let p = self.step_proposals(batch)?;
 
         // 1. TD target from the target critics on residual-corrected next chunks.
-        let y = tch::no_grad(|| {
-            let s_next = repeat_rows(&batch.next_obs, k_t);
-            let a_next = dice::residual_action(
-                &a_pre_next,
-                &self.nets.residual(&s_next, &z_next, &a_pre_next),
-            );
-            let q_next = self.nets.q_target(&s_next, &a_next).view([heads, b, k_t]);
-            dice::td_target(&batch.nstep_return, &batch.discount, &q_next, red)
-        });
+        let y = tch::no_grad(|| self.target_values(batch, &p, red));
 
         // Critic on buffer actions, with graph: its value also feeds the filter below. The
         // actor step does not touch critic weights, so this graph stays valid for step 3.
         let q_buffer_heads = self.nets.q(&batch.obs, &batch.actions);
         let critic_loss = dice::critic_loss(&q_buffer_heads, &y);
         let q_buffer = red.reduce(&q_buffer_heads.detach());
+        let mut stats = vec![critic_loss.detach(), q_buffer.mean(Kind::Float), y.mean(Kind::Float)];
 
-        // 2. Actor step against the PRE-update critic (updating the critic first would let
-        // the actor chase a target it has not been evaluated on).
-        let mut info = UpdateInfo {
-            lr,
-            ..Default::default()
-        };
+        // 2. Actor step against the PRE-update critic: the filter and the RL term must score
+        // the same critic that produced the TD error this step.
         let actor_due = self.counters.grad_steps % cfg.actor_update_period.max(1) == 0;
-        let mut stats = vec![
-            critic_loss.detach(),
-            q_buffer.mean(Kind::Float),
-            y.mean(Kind::Float),
-        ];
         if actor_due {
-            let s_rep = repeat_rows(&batch.obs, k_a);
-            let residual = self.nets.residual(&s_rep, &z, &a_pre);
-            let a_cur = dice::residual_action(&a_pre, &residual);
-            let q_cur = red.reduce(&self.nets.q(&s_rep, &a_cur)).view([b, k_a]);
-            let q_pre = tch::no_grad(|| red.reduce(&self.nets.q(&s_rep, &a_pre)).view([b, k_a]));
-            let filter_active =
-                cfg.filter && self.counters.env_steps >= cfg.filter_warmup_env_steps;
-            let inputs = FilterInputs {
-                q_cur: &q_cur.detach(),
-                q_pre: &q_pre,
-                q_buffer: &q_buffer,
-                mc_return: &batch.mc_return,
-                is_demo: &batch.is_demo,
-            };
-            let filter = dice::bc_filter(
-                &inputs,
-                cfg.filter_eps,
-                cfg.filter_variant,
-                filter_active,
-                cfg.demo_rows_keep_bc,
-            );
-            let rl_mask = if cfg.rl_on_online_rows_only {
-                -&batch.is_demo + 1.0
-            } else {
-                batch.is_demo.ones_like()
-            };
-            let rl = dice::actor_rl_loss(&q_cur, &rl_mask, cfg.q_normalize);
-            let bc = dice::bc_loss(
-                &a_cur.view([b, k_a, c]),
-                &a_pre.view([b, k_a, c]),
-                &filter,
-                cfg.bc_weight,
-            );
-            let loss = &rl + &bc;
-            let mut grads = self.actor_opt.grads(&loss);
-            let gn = clip_grad_norm(&mut grads, cfg.grad_clip_norm);
-            self.actor_opt.step(&grads);
-            self.counters.actor_updates += 1;
-            info.actor_updated = true;
-            stats.extend([
-                rl.detach(),
-                bc.detach(),
-                filter.mean(Kind::Float),
-                residual.detach().square().mean(Kind::Float).sqrt(),
-                gn,
-            ]);
+            stats.extend(self.actor_update(batch, &p, &q_buffer, red)?);
         }
 
         // 3. Critic step.
         let mut grads = self.critic_opt.grads(&critic_loss);
-        let cgn = clip_grad_norm(&mut grads, cfg.grad_clip_norm);
+        stats.push(clip_grad_norm(&mut grads, cfg.grad_clip_norm));
         self.critic_opt.step(&grads);
-        stats.push(cgn);
 
         // 4. Polyak update of the target critics.
         dice::polyak_update(&self.nets.target_vs, &self.nets.critic_vs, cfg.tau);
@@ -278,28 +199,155 @@ impl Agent {
         self.counters.policy_version += 1;
 
         // One host transfer for all diagnostics.
-        let s: Vec<f64> = Vec::try_from(Tensor::stack(
-            &stats
-                .iter()
-                .map(|t| t.to_kind(Kind::Double).to_device(tch::Device::Cpu))
-                .collect::<Vec<_>>(),
-            0,
-        ))?;
-        info.critic_loss = s[0];
-        info.q_mean = s[1];
-        info.target_mean = s[2];
+        let host: Vec<Tensor> = stats.iter().map(|t| t.to_kind(Kind::Double).to_device(tch::Device::Cpu)).collect();
+        let s: Vec<f64> = Vec::try_from(Tensor::stack(&host, 0))?;
+        let mut info = UpdateInfo { lr, critic_loss: s[0], q_mean: s[1], target_mean: s[2], ..Default::default() };
         if actor_due {
-            (
-                info.actor_rl_loss,
-                info.actor_bc_loss,
-                info.filter_rate,
-                info.residual_rms,
-                info.actor_grad_norm,
-            ) = (s[3], s[4], s[5], s[6], s[7]);
+            info.actor_updated = true;
+            (info.actor_rl_loss, info.actor_bc_loss, info.filter_rate, info.residual_rms, info.actor_grad_norm) =
+                (s[3], s[4], s[5], s[6], s[7]);
         }
-        info.critic_grad_norm = *s
-            .last()
-            .expect("stats always end with the critic grad norm. This is a bug.");
+        info.critic_grad_norm = s[s.len() - 1];
         Ok(info)
+    }
+
+    /// The ensemble reduction of this step (a fresh random pair for `random_pair`).
+    fn draw_reduction(&mut self) -> HeadReduction {
+        let heads = self.nets.heads();
+        let pair = if heads >= 2 {
+            let i = self.rng.random_range(0..heads);
+            (i, (i + self.rng.random_range(1..heads)) % heads)
+        } else {
+            (0, 0)
+        };
+        HeadReduction::new(self.cfg.learner.reduction, pair)
+    }
+
+    /// Actor and target proposals of this step, from the cache or one fresh prior call.
+    fn step_proposals(&mut self, batch: &DeviceBatch) -> Result<StepProposals> {
+        let (k_a, k_t) = (self.cfg.learner.k_actor as i64, self.cfg.learner.k_target as i64);
+        let [(z, a_pre), (z_next, a_pre_next)] = match &batch.proposals {
+            Some((p, np)) => [self.proposals_for(&batch.obs, k_a, Some(p))?, self.proposals_for(&batch.next_obs, k_t, Some(np))?],
+            None => self.fresh_proposals(&batch.obs, &batch.next_obs, k_a, k_t)?,
+        };
+        Ok(StepProposals { z, a_pre, z_next, a_pre_next })
+    }
+
+    /// `y` `[B]` from the target critics (call under no_grad).
+    fn target_values(&self, batch: &DeviceBatch, p: &StepProposals, red: HeadReduction) -> Tensor {
+        let (b, k_t) = (batch.obs.size()[0], self.cfg.learner.k_target as i64);
+        let s_next = repeat_rows(&batch.next_obs, k_t);
+        let a_next = dice::residual_action(&p.a_pre_next, &self.nets.residual(&s_next, &p.z_next, &p.a_pre_next));
+        let q_next = self.nets.q_target(&s_next, &a_next).view([self.nets.heads(), b, k_t]);
+        dice::td_target(&batch.nstep_return, &batch.discount, &q_next, red)
+    }
+
+    /// Actor loss `RL + beta * filtered BC` and one Adam step on the actor only (gradients
+    /// are taken with respect to actor weights alone, so no critic weight gradient is ever
+    /// computed). Returns `[rl, bc, filter_rate, residual_rms, grad_norm]` as tensors.
+    fn actor_update(&mut self, batch: &DeviceBatch, p: &StepProposals, q_buffer: &Tensor, red: HeadReduction) -> Result<Vec<Tensor>> {
+        let cfg = &self.cfg.learner;
+        let (b, k_a, c) = (batch.obs.size()[0], cfg.k_actor as i64, self.cfg.chunk_dim() as i64);
+        let s_rep = repeat_rows(&batch.obs, k_a);
+        let residual = self.nets.residual(&s_rep, &p.z, &p.a_pre);
+        let a_cur = dice::residual_action(&p.a_pre, &residual);
+        let q_cur = red.reduce(&self.nets.q(&s_rep, &a_cur)).view([b, k_a]);
+        let q_pre = tch::no_grad(|| red.reduce(&self.nets.q(&s_rep, &p.a_pre)).view([b, k_a]));
+        let inputs = FilterInputs {
+            q_cur: &q_cur.detach(),
+            q_pre: &q_pre,
+            q_buffer,
+            mc_return: &batch.mc_return,
+            is_demo: &batch.is_demo,
+        };
+        let active = cfg.filter && self.counters.env_steps >= cfg.filter_warmup_env_steps;
+        let filter = dice::bc_filter(&inputs, cfg.filter_eps, cfg.filter_variant, active, cfg.demo_rows_keep_bc);
+        let rl_mask = if cfg.rl_on_online_rows_only { -&batch.is_demo + 1.0 } else { batch.is_demo.ones_like() };
+        let rl = dice::actor_rl_loss(&q_cur, &rl_mask, cfg.q_normalize);
+        let bc = dice::bc_loss(&a_cur.view([b, k_a, c]), &p.a_pre.view([b, k_a, c]), &filter, cfg.bc_weight);
+        let mut grads = self.actor_opt.grads(&(&rl + &bc));
+        let gn = clip_grad_norm(&mut grads, cfg.grad_clip_norm);
+        self.actor_opt.step(&grads);
+        self.counters.actor_updates += 1;
+        let rms = residual.detach().square().mean(Kind::Float).sqrt();
+        Ok(vec![rl.detach(), bc.detach(), filter.mean(Kind::Float), rms, gn])
+    }
+}
+
+/// Latents and base chunks of one step: `[B*K, C]` for the actor, `[B*K_t, C]` for the target.
+struct StepProposals {
+    z: Tensor,
+    a_pre: Tensor,
+    z_next: Tensor,
+    a_pre_next: Tensor,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::normalize::Normalizer;
+    use crate::config::Config;
+    use crate::replay::Episode;
+
+    fn small_agent(extra: &[&str]) -> Agent {
+        let mut ov: Vec<String> = ["actor.hidden=[32, 32]", "critic.hidden=[32, 32]", "prior.width=32", "prior.blocks=1", "learner.batch_size=16", "learner.k_actor=4", "learner.k_target=2", "critic.ensemble_size=3"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        ov.extend(extra.iter().map(|s| s.to_string()));
+        let cfg = Config::resolve("builtin", &ov).unwrap();
+        let mut agent = Agent::new(cfg, tch::Device::Cpu, Normalizer::identity(6, 2)).unwrap();
+        let t = 9;
+        let obs: Vec<f32> = (0..(t + 1) * 6).map(|i| ((i * 7) % 11) as f32 / 11.0).collect();
+        let actions: Vec<f32> = (0..t * 2).map(|i| ((i * 3) % 5) as f32 / 5.0 - 0.5).collect();
+        let mut rewards = vec![0.0; t];
+        rewards[t - 1] = 1.0;
+        let ep = Episode::new(obs, actions, rewards, true);
+        agent.add_demos(&[ep.clone(), ep]).unwrap();
+        agent
+    }
+
+    fn snapshot(vs: &tch::nn::VarStore) -> Vec<(String, Tensor)> {
+        let mut v: Vec<_> = vs.variables().into_iter().map(|(k, t)| (k, t.copy())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    fn max_change(before: &[(String, Tensor)], vs: &tch::nn::VarStore) -> f64 {
+        let now = vs.variables();
+        before.iter().map(|(k, t)| f64::try_from((&now[k] - t).abs().max()).unwrap()).fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn actor_step_changes_no_critic_weight() {
+        let mut agent = small_agent(&[]);
+        agent.replay.sample(&mut agent.rng, 16, 1.0, &mut agent.batch).unwrap();
+        let batch = agent.device_batch();
+        let p = agent.step_proposals(&batch).unwrap();
+        let red = HeadReduction::min();
+        let q_buffer = tch::no_grad(|| red.reduce(&agent.nets.q(&batch.obs, &batch.actions)));
+        let (critic, target, actor) = (snapshot(&agent.nets.critic_vs), snapshot(&agent.nets.target_vs), snapshot(&agent.nets.actor_vs));
+        agent.actor_update(&batch, &p, &q_buffer, red).unwrap();
+        assert_eq!(max_change(&critic, &agent.nets.critic_vs), 0.0);
+        assert_eq!(max_change(&target, &agent.nets.target_vs), 0.0);
+        assert!(max_change(&actor, &agent.nets.actor_vs) > 0.0, "the actor did not move");
+    }
+
+    #[test]
+    fn train_step_moves_critic_and_target_by_polyak() {
+        let mut agent = small_agent(&["learner.tau=0.5"]);
+        let target = snapshot(&agent.nets.target_vs);
+        let info = agent.train_step().unwrap();
+        assert!(info.critic_loss.is_finite() && info.actor_updated);
+        assert!(max_change(&target, &agent.nets.target_vs) > 0.0);
+        assert_eq!(agent.counters.grad_steps, 1);
+    }
+
+    #[test]
+    fn actor_update_period_skips_actor_steps() {
+        let mut agent = small_agent(&["learner.actor_update_period=2"]);
+        let updated: Vec<bool> = (0..4).map(|_| agent.train_step().unwrap().actor_updated).collect();
+        assert_eq!(updated, vec![true, false, true, false]);
+        assert_eq!(agent.counters.actor_updates, 2);
     }
 }

@@ -338,7 +338,7 @@ impl Agent {
             0,
         )
         .to_device(self.device);
-        let z = self.latents(2 * n * m as i64)?.view([2 * n, m as i64, c]);
+        let z = self.latents(2 * n * m as i64 * c)?.view([2 * n, m as i64, c]);
         let obs_rep = states
             .unsqueeze(1)
             .expand([2 * n, m as i64, o], false)
