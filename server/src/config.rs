@@ -513,7 +513,7 @@ impl Config {
         }
         if self.prior.net == PriorNet::Unet1d {
             let down = 1usize << self.prior.unet_mults.len().saturating_sub(1);
-            if self.task.horizon % down != 0 {
+            if !self.task.horizon.is_multiple_of(down) {
                 return Err(DiceError::invalid(
                     "task.horizon",
                     format!(

@@ -48,14 +48,20 @@ fn truncated_checkpoint_file_is_reported_by_name() {
     let critic = dir.join("critic.safetensors");
     let bytes = std::fs::read(&critic).unwrap();
     std::fs::write(&critic, &bytes[..bytes.len() / 2]).unwrap();
-    let err = Agent::load(&dir, Device::Cpu).err().expect("a truncated file must not load").to_string();
+    let err = Agent::load(&dir, Device::Cpu)
+        .err()
+        .expect("a truncated file must not load")
+        .to_string();
     assert!(err.contains("critic.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn missing_checkpoint_is_not_found() {
-    let err = Agent::load(std::path::Path::new("/nonexistent/dice-ckpt"), Device::Cpu).err().unwrap().to_string();
+    let err = Agent::load(std::path::Path::new("/nonexistent/dice-ckpt"), Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("manifest.json"), "{err}");
 }
 

@@ -3,19 +3,55 @@
 use std::process::Command;
 
 fn dice(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_dice")).args(args).output().expect("dice runs")
+    Command::new(env!("CARGO_BIN_EXE_dice"))
+        .args(args)
+        .output()
+        .expect("dice runs")
 }
 
 fn tiny_demo(seed: &str) -> serde_json::Value {
     let out = dice(&[
-        "--threads", "1", "demo", "--quiet", "--json", "--seed", seed,
-        "-s", "pretrain.steps=100", "-s", "prior.width=32", "-s", "prior.blocks=1",
-        "-s", "actor.hidden=[32, 32]", "-s", "critic.hidden=[32, 32]", "-s", "critic.ensemble_size=2",
-        "-s", "learner.batch_size=32", "-s", "learner.k_actor=4", "-s", "learner.k_target=2",
-        "-s", "finetune.env_steps=400", "-s", "finetune.learning_starts=100", "-s", "finetune.num_envs=2",
-        "-s", "finetune.eval_episodes=10", "-s", "finetune.demos=4",
+        "--threads",
+        "1",
+        "demo",
+        "--quiet",
+        "--json",
+        "--seed",
+        seed,
+        "-s",
+        "pretrain.steps=100",
+        "-s",
+        "prior.width=32",
+        "-s",
+        "prior.blocks=1",
+        "-s",
+        "actor.hidden=[32, 32]",
+        "-s",
+        "critic.hidden=[32, 32]",
+        "-s",
+        "critic.ensemble_size=2",
+        "-s",
+        "learner.batch_size=32",
+        "-s",
+        "learner.k_actor=4",
+        "-s",
+        "learner.k_target=2",
+        "-s",
+        "finetune.env_steps=400",
+        "-s",
+        "finetune.learning_starts=100",
+        "-s",
+        "finetune.num_envs=2",
+        "-s",
+        "finetune.eval_episodes=10",
+        "-s",
+        "finetune.demos=4",
     ]);
-    assert!(out.status.success(), "dice demo failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "dice demo failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let stdout = String::from_utf8(out.stdout).unwrap();
     let last = stdout.lines().last().expect("a JSON line");
     serde_json::from_str(last).expect("the last line is JSON")
@@ -32,14 +68,28 @@ fn demo_prints_a_json_report_and_is_reproducible() {
     assert!(a["grad_steps"].as_u64().unwrap() > 0);
     assert!(a["wall_s"].as_f64().unwrap() > 0.0);
     let b = tiny_demo("7");
-    for key in ["prior_success", "finetuned_success", "env_steps", "grad_steps"] {
-        assert_eq!(a[key], b[key], "{key} differs between two runs with one seed");
+    for key in [
+        "prior_success",
+        "finetuned_success",
+        "env_steps",
+        "grad_steps",
+    ] {
+        assert_eq!(
+            a[key], b[key],
+            "{key} differs between two runs with one seed"
+        );
     }
 }
 
 #[test]
 fn config_prints_presets_with_overrides() {
-    let out = dice(&["config", "--preset", "tool_hang", "-s", "learner.bc_weight=70"]);
+    let out = dice(&[
+        "config",
+        "--preset",
+        "tool_hang",
+        "-s",
+        "learner.bc_weight=70",
+    ]);
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("n_step = 5"), "{text}");
@@ -51,7 +101,10 @@ fn unknown_preset_fails_naming_the_choices() {
     let out = dice(&["config", "--preset", "nope"]);
     assert!(!out.status.success());
     let err = String::from_utf8(out.stderr).unwrap();
-    assert!(err.contains("preset") && err.contains("nope") && err.contains("square"), "{err}");
+    assert!(
+        err.contains("preset") && err.contains("nope") && err.contains("square"),
+        "{err}"
+    );
 }
 
 #[test]

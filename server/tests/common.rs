@@ -1,7 +1,7 @@
 //! Shared helpers of the engine's integration tests.
 #![allow(dead_code)]
 
-use dice_server::agent::act::{ActMode, ActRequest, ActOutput};
+use dice_server::agent::act::{ActMode, ActOutput, ActRequest};
 use dice_server::envs::collect_demos;
 use dice_server::replay::Episode;
 use dice_server::train::demos_to_episodes;
@@ -36,7 +36,14 @@ pub fn demos(n: usize, seed: u64) -> Vec<Episode> {
 
 /// Seeded best-of-N act on a few fixed observations.
 pub fn act_seeded(agent: &mut Agent, obs: &[f32], mode: ActMode, seed: u64) -> ActOutput {
-    let req = ActRequest { obs, mode, k: None, seed: Some(seed), return_candidates: true, external: None };
+    let req = ActRequest {
+        obs,
+        mode,
+        k: None,
+        seed: Some(seed),
+        return_candidates: true,
+        external: None,
+    };
     agent.act(&req).expect("act")
 }
 

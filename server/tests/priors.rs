@@ -33,7 +33,10 @@ fn sample_twice(kind: &str) -> (Tensor, Tensor, Tensor) {
 fn flow_sampling_is_deterministic_given_z() {
     let (a, b, c) = sample_twice("flow");
     assert!(a.equal(&b));
-    assert!(f64::try_from((a - c).abs().max()).unwrap() > 1e-4, "different z must give different chunks");
+    assert!(
+        f64::try_from((a - c).abs().max()).unwrap() > 1e-4,
+        "different z must give different chunks"
+    );
 }
 
 #[test]
@@ -45,7 +48,13 @@ fn ddim_sampling_is_deterministic_given_z() {
 
 fn pretrained_bc_loss_drops(kind: &str, net: &str) {
     tch::set_num_threads(1);
-    let cfg = tiny_config(&[&format!("prior.kind=\"{kind}\""), &format!("prior.net=\"{net}\""), "pretrain.steps=300", "pretrain.lr=1e-3", "prior.unet_base=16"]);
+    let cfg = tiny_config(&[
+        &format!("prior.kind=\"{kind}\""),
+        &format!("prior.net=\"{net}\""),
+        "pretrain.steps=300",
+        "pretrain.lr=1e-3",
+        "prior.unet_base=16",
+    ]);
     let demos = demos(8, 5);
     let mut agent = pretrained_agent(&cfg, &demos, Device::Cpu, false).unwrap();
     let report = agent.pretrain(&demos, None, false).unwrap();
@@ -73,10 +82,17 @@ fn unet_flow_prior_pretrains() {
 #[test]
 fn pretraining_writes_periodic_checkpoints() {
     tch::set_num_threads(1);
-    let cfg = tiny_config(&["pretrain.steps=200", "pretrain.checkpoint_every=100", "pretrain.select=\"best_val\""]);
+    let cfg = tiny_config(&[
+        "pretrain.steps=200",
+        "pretrain.checkpoint_every=100",
+        "pretrain.select=\"best_val\"",
+    ]);
     let demos = demos(6, 6);
     let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
-    let act: Vec<f32> = demos.iter().flat_map(|d| d.actions.iter().copied()).collect();
+    let act: Vec<f32> = demos
+        .iter()
+        .flat_map(|d| d.actions.iter().copied())
+        .collect();
     let norm = dice_server::agent::normalize::Normalizer::fit(&obs, 6, &act, 2).unwrap();
     let mut agent = dice_server::Agent::new(cfg, Device::Cpu, norm).unwrap();
     let dir = std::env::temp_dir().join(format!("dice-pretrain-ckpt-{}", std::process::id()));

@@ -69,7 +69,7 @@ impl Agent {
     /// Chooses one chunk per state.
     pub fn act(&mut self, req: &ActRequest<'_>) -> Result<ActOutput> {
         let (o, c) = (self.cfg.task.obs_dim, self.cfg.chunk_dim());
-        if req.obs.is_empty() || req.obs.len() % o != 0 {
+        if req.obs.is_empty() || !req.obs.len().is_multiple_of(o) {
             return Err(DiceError::invalid(
                 "obs",
                 format!("a non-empty multiple of obs_dim = {o} values"),

@@ -118,7 +118,7 @@ pub fn bc_filter(
     };
     let mut f = improves.logical_and(&consistent).to_kind(Kind::Float);
     if demo_keep_bc {
-        f = f * (-x.is_demo + 1.0).unsqueeze(-1);
+        f *= (-x.is_demo + 1.0).unsqueeze(-1);
     }
     f
 }

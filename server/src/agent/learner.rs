@@ -3,7 +3,7 @@
 
 use super::dice::{self, FilterInputs, HeadReduction};
 use super::schedule::learning_rate;
-use super::{repeat_rows, to_tensor, to_tensor1, Agent};
+use super::{noise, repeat_rows, to_tensor, to_tensor1, Agent};
 use crate::error::Result;
 use crate::optim::clip_grad_norm;
 use crate::replay::RatioSchedule;
@@ -131,12 +131,16 @@ impl Agent {
         let b = states.size()[0];
         if let Some(bank) = cached {
             let m = bank.size()[1];
-            let idx = Tensor::randint(m, [b, k, 1], (Kind::Int64, self.device))
+            let idx = noise::indices(&mut self.rng, (b * k) as usize, m)
+                .to_device(self.device)
+                .view([b, k, 1])
                 .expand([b, k, 2 * c], false);
             let picked = bank.gather(1, &idx, false).reshape([b * k, 2 * c]);
             return Ok((picked.narrow(1, 0, c), picked.narrow(1, c, c)));
         }
-        let z = Tensor::randn([b * k, c], (Kind::Float, self.device));
+        let z = noise::gaussian(&mut self.rng, (b * k * c) as usize)
+            .view([b * k, c])
+            .to_device(self.device);
         let a_pre = self.nets.prior.sample(&repeat_rows(states, k), &z)?;
         Ok((z, a_pre))
     }
@@ -153,7 +157,10 @@ impl Agent {
         let c = self.cfg.chunk_dim() as i64;
         let b = obs.size()[0];
         let states = Tensor::cat(&[repeat_rows(obs, k_a), repeat_rows(next_obs, k_t)], 0);
-        let z = Tensor::randn([states.size()[0], c], (Kind::Float, self.device));
+        let rows = states.size()[0];
+        let z = noise::gaussian(&mut self.rng, (rows * c) as usize)
+            .view([rows, c])
+            .to_device(self.device);
         let a_pre = self.nets.prior.sample(&states, &z)?;
         let (na, nt) = (b * k_a, b * k_t);
         Ok([
@@ -179,11 +186,18 @@ impl Agent {
         let q_buffer_heads = self.nets.q(&batch.obs, &batch.actions);
         let critic_loss = dice::critic_loss(&q_buffer_heads, &y);
         let q_buffer = red.reduce(&q_buffer_heads.detach());
-        let mut stats = vec![critic_loss.detach(), q_buffer.mean(Kind::Float), y.mean(Kind::Float)];
+        let mut stats = vec![
+            critic_loss.detach(),
+            q_buffer.mean(Kind::Float),
+            y.mean(Kind::Float),
+        ];
 
         // 2. Actor step against the PRE-update critic: the filter and the RL term must score
         // the same critic that produced the TD error this step.
-        let actor_due = self.counters.grad_steps % cfg.actor_update_period.max(1) == 0;
+        let actor_due = self
+            .counters
+            .grad_steps
+            .is_multiple_of(cfg.actor_update_period.max(1));
         if actor_due {
             stats.extend(self.actor_update(batch, &p, &q_buffer, red)?);
         }
@@ -199,13 +213,27 @@ impl Agent {
         self.counters.policy_version += 1;
 
         // One host transfer for all diagnostics.
-        let host: Vec<Tensor> = stats.iter().map(|t| t.to_kind(Kind::Double).to_device(tch::Device::Cpu)).collect();
+        let host: Vec<Tensor> = stats
+            .iter()
+            .map(|t| t.to_kind(Kind::Double).to_device(tch::Device::Cpu))
+            .collect();
         let s: Vec<f64> = Vec::try_from(Tensor::stack(&host, 0))?;
-        let mut info = UpdateInfo { lr, critic_loss: s[0], q_mean: s[1], target_mean: s[2], ..Default::default() };
+        let mut info = UpdateInfo {
+            lr,
+            critic_loss: s[0],
+            q_mean: s[1],
+            target_mean: s[2],
+            ..Default::default()
+        };
         if actor_due {
             info.actor_updated = true;
-            (info.actor_rl_loss, info.actor_bc_loss, info.filter_rate, info.residual_rms, info.actor_grad_norm) =
-                (s[3], s[4], s[5], s[6], s[7]);
+            (
+                info.actor_rl_loss,
+                info.actor_bc_loss,
+                info.filter_rate,
+                info.residual_rms,
+                info.actor_grad_norm,
+            ) = (s[3], s[4], s[5], s[6], s[7]);
         }
         info.critic_grad_norm = s[s.len() - 1];
         Ok(info)
@@ -225,29 +253,56 @@ impl Agent {
 
     /// Actor and target proposals of this step, from the cache or one fresh prior call.
     fn step_proposals(&mut self, batch: &DeviceBatch) -> Result<StepProposals> {
-        let (k_a, k_t) = (self.cfg.learner.k_actor as i64, self.cfg.learner.k_target as i64);
+        let (k_a, k_t) = (
+            self.cfg.learner.k_actor as i64,
+            self.cfg.learner.k_target as i64,
+        );
         let [(z, a_pre), (z_next, a_pre_next)] = match &batch.proposals {
-            Some((p, np)) => [self.proposals_for(&batch.obs, k_a, Some(p))?, self.proposals_for(&batch.next_obs, k_t, Some(np))?],
+            Some((p, np)) => [
+                self.proposals_for(&batch.obs, k_a, Some(p))?,
+                self.proposals_for(&batch.next_obs, k_t, Some(np))?,
+            ],
             None => self.fresh_proposals(&batch.obs, &batch.next_obs, k_a, k_t)?,
         };
-        Ok(StepProposals { z, a_pre, z_next, a_pre_next })
+        Ok(StepProposals {
+            z,
+            a_pre,
+            z_next,
+            a_pre_next,
+        })
     }
 
     /// `y` `[B]` from the target critics (call under no_grad).
     fn target_values(&self, batch: &DeviceBatch, p: &StepProposals, red: HeadReduction) -> Tensor {
         let (b, k_t) = (batch.obs.size()[0], self.cfg.learner.k_target as i64);
         let s_next = repeat_rows(&batch.next_obs, k_t);
-        let a_next = dice::residual_action(&p.a_pre_next, &self.nets.residual(&s_next, &p.z_next, &p.a_pre_next));
-        let q_next = self.nets.q_target(&s_next, &a_next).view([self.nets.heads(), b, k_t]);
+        let a_next = dice::residual_action(
+            &p.a_pre_next,
+            &self.nets.residual(&s_next, &p.z_next, &p.a_pre_next),
+        );
+        let q_next = self
+            .nets
+            .q_target(&s_next, &a_next)
+            .view([self.nets.heads(), b, k_t]);
         dice::td_target(&batch.nstep_return, &batch.discount, &q_next, red)
     }
 
     /// Actor loss `RL + beta * filtered BC` and one Adam step on the actor only (gradients
     /// are taken with respect to actor weights alone, so no critic weight gradient is ever
     /// computed). Returns `[rl, bc, filter_rate, residual_rms, grad_norm]` as tensors.
-    fn actor_update(&mut self, batch: &DeviceBatch, p: &StepProposals, q_buffer: &Tensor, red: HeadReduction) -> Result<Vec<Tensor>> {
+    fn actor_update(
+        &mut self,
+        batch: &DeviceBatch,
+        p: &StepProposals,
+        q_buffer: &Tensor,
+        red: HeadReduction,
+    ) -> Result<Vec<Tensor>> {
         let cfg = &self.cfg.learner;
-        let (b, k_a, c) = (batch.obs.size()[0], cfg.k_actor as i64, self.cfg.chunk_dim() as i64);
+        let (b, k_a, c) = (
+            batch.obs.size()[0],
+            cfg.k_actor as i64,
+            self.cfg.chunk_dim() as i64,
+        );
         let s_rep = repeat_rows(&batch.obs, k_a);
         let residual = self.nets.residual(&s_rep, &p.z, &p.a_pre);
         let a_cur = dice::residual_action(&p.a_pre, &residual);
@@ -261,16 +316,37 @@ impl Agent {
             is_demo: &batch.is_demo,
         };
         let active = cfg.filter && self.counters.env_steps >= cfg.filter_warmup_env_steps;
-        let filter = dice::bc_filter(&inputs, cfg.filter_eps, cfg.filter_variant, active, cfg.demo_rows_keep_bc);
-        let rl_mask = if cfg.rl_on_online_rows_only { -&batch.is_demo + 1.0 } else { batch.is_demo.ones_like() };
+        let filter = dice::bc_filter(
+            &inputs,
+            cfg.filter_eps,
+            cfg.filter_variant,
+            active,
+            cfg.demo_rows_keep_bc,
+        );
+        let rl_mask = if cfg.rl_on_online_rows_only {
+            -&batch.is_demo + 1.0
+        } else {
+            batch.is_demo.ones_like()
+        };
         let rl = dice::actor_rl_loss(&q_cur, &rl_mask, cfg.q_normalize);
-        let bc = dice::bc_loss(&a_cur.view([b, k_a, c]), &p.a_pre.view([b, k_a, c]), &filter, cfg.bc_weight);
+        let bc = dice::bc_loss(
+            &a_cur.view([b, k_a, c]),
+            &p.a_pre.view([b, k_a, c]),
+            &filter,
+            cfg.bc_weight,
+        );
         let mut grads = self.actor_opt.grads(&(&rl + &bc));
         let gn = clip_grad_norm(&mut grads, cfg.grad_clip_norm);
         self.actor_opt.step(&grads);
         self.counters.actor_updates += 1;
         let rms = residual.detach().square().mean(Kind::Float).sqrt();
-        Ok(vec![rl.detach(), bc.detach(), filter.mean(Kind::Float), rms, gn])
+        Ok(vec![
+            rl.detach(),
+            bc.detach(),
+            filter.mean(Kind::Float),
+            rms,
+            gn,
+        ])
     }
 }
 
@@ -290,16 +366,29 @@ mod tests {
     use crate::replay::Episode;
 
     fn small_agent(extra: &[&str]) -> Agent {
-        let mut ov: Vec<String> = ["actor.hidden=[32, 32]", "critic.hidden=[32, 32]", "prior.width=32", "prior.blocks=1", "learner.batch_size=16", "learner.k_actor=4", "learner.k_target=2", "critic.ensemble_size=3"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let mut ov: Vec<String> = [
+            "actor.hidden=[32, 32]",
+            "critic.hidden=[32, 32]",
+            "prior.width=32",
+            "prior.blocks=1",
+            "learner.batch_size=16",
+            "learner.k_actor=4",
+            "learner.k_target=2",
+            "critic.ensemble_size=3",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
         ov.extend(extra.iter().map(|s| s.to_string()));
         let cfg = Config::resolve("builtin", &ov).unwrap();
         let mut agent = Agent::new(cfg, tch::Device::Cpu, Normalizer::identity(6, 2)).unwrap();
         let t = 9;
-        let obs: Vec<f32> = (0..(t + 1) * 6).map(|i| ((i * 7) % 11) as f32 / 11.0).collect();
-        let actions: Vec<f32> = (0..t * 2).map(|i| ((i * 3) % 5) as f32 / 5.0 - 0.5).collect();
+        let obs: Vec<f32> = (0..(t + 1) * 6)
+            .map(|i| ((i * 7) % 11) as f32 / 11.0)
+            .collect();
+        let actions: Vec<f32> = (0..t * 2)
+            .map(|i| ((i * 3) % 5) as f32 / 5.0 - 0.5)
+            .collect();
         let mut rewards = vec![0.0; t];
         rewards[t - 1] = 1.0;
         let ep = Episode::new(obs, actions, rewards, true);
@@ -308,29 +397,46 @@ mod tests {
     }
 
     fn snapshot(vs: &tch::nn::VarStore) -> Vec<(String, Tensor)> {
-        let mut v: Vec<_> = vs.variables().into_iter().map(|(k, t)| (k, t.copy())).collect();
+        let mut v: Vec<_> = vs
+            .variables()
+            .into_iter()
+            .map(|(k, t)| (k, t.copy()))
+            .collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     }
 
     fn max_change(before: &[(String, Tensor)], vs: &tch::nn::VarStore) -> f64 {
         let now = vs.variables();
-        before.iter().map(|(k, t)| f64::try_from((&now[k] - t).abs().max()).unwrap()).fold(0.0, f64::max)
+        before
+            .iter()
+            .map(|(k, t)| f64::try_from((&now[k] - t).abs().max()).unwrap())
+            .fold(0.0, f64::max)
     }
 
     #[test]
     fn actor_step_changes_no_critic_weight() {
         let mut agent = small_agent(&[]);
-        agent.replay.sample(&mut agent.rng, 16, 1.0, &mut agent.batch).unwrap();
+        agent
+            .replay
+            .sample(&mut agent.rng, 16, 1.0, &mut agent.batch)
+            .unwrap();
         let batch = agent.device_batch();
         let p = agent.step_proposals(&batch).unwrap();
         let red = HeadReduction::min();
         let q_buffer = tch::no_grad(|| red.reduce(&agent.nets.q(&batch.obs, &batch.actions)));
-        let (critic, target, actor) = (snapshot(&agent.nets.critic_vs), snapshot(&agent.nets.target_vs), snapshot(&agent.nets.actor_vs));
+        let (critic, target, actor) = (
+            snapshot(&agent.nets.critic_vs),
+            snapshot(&agent.nets.target_vs),
+            snapshot(&agent.nets.actor_vs),
+        );
         agent.actor_update(&batch, &p, &q_buffer, red).unwrap();
         assert_eq!(max_change(&critic, &agent.nets.critic_vs), 0.0);
         assert_eq!(max_change(&target, &agent.nets.target_vs), 0.0);
-        assert!(max_change(&actor, &agent.nets.actor_vs) > 0.0, "the actor did not move");
+        assert!(
+            max_change(&actor, &agent.nets.actor_vs) > 0.0,
+            "the actor did not move"
+        );
     }
 
     #[test]
@@ -346,7 +452,9 @@ mod tests {
     #[test]
     fn actor_update_period_skips_actor_steps() {
         let mut agent = small_agent(&["learner.actor_update_period=2"]);
-        let updated: Vec<bool> = (0..4).map(|_| agent.train_step().unwrap().actor_updated).collect();
+        let updated: Vec<bool> = (0..4)
+            .map(|_| agent.train_step().unwrap().actor_updated)
+            .collect();
         assert_eq!(updated, vec![true, false, true, false]);
         assert_eq!(agent.counters.actor_updates, 2);
     }

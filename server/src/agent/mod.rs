@@ -68,6 +68,8 @@ pub struct Nets {
 impl Nets {
     /// Builds fresh networks for `cfg` on `device` (seeded by `cfg.seed`).
     pub fn new(cfg: &Config, device: Device) -> Self {
+        // A poisoned lock only means another thread panicked while initialising.
+        let _guard = noise::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(cfg.seed as i64);
         let (o, c) = (cfg.task.obs_dim, cfg.chunk_dim());
         let prior_vs = VarStore::new(device);
@@ -230,7 +232,11 @@ impl Agent {
         let train = self.bc_data(train)?;
         let val = self.bc_data(val)?;
         let train_vs = VarStore::new(self.device);
-        let train_prior = build_prior(&(train_vs.root() / "prior"), &self.cfg);
+        let train_prior = {
+            let _guard = noise::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+            tch::manual_seed(self.cfg.seed as i64 + 1);
+            build_prior(&(train_vs.root() / "prior"), &self.cfg)
+        };
         self.nets.prior_vs.unfreeze();
         let models = PretrainModels {
             train_vs: &train_vs,
@@ -338,7 +344,9 @@ impl Agent {
             0,
         )
         .to_device(self.device);
-        let z = self.latents(2 * n * m as i64 * c)?.view([2 * n, m as i64, c]);
+        let z = self
+            .latents(2 * n * m as i64 * c)?
+            .view([2 * n, m as i64, c]);
         let obs_rep = states
             .unsqueeze(1)
             .expand([2 * n, m as i64, o], false)

@@ -16,3 +16,19 @@ pub fn gaussian(rng: &mut impl Rng, n: usize) -> Tensor {
 pub fn gaussian_seeded(seed: u64, n: usize) -> Tensor {
     gaussian(&mut StdRng::seed_from_u64(seed), n)
 }
+
+/// `n` values uniform in [0, 1) as a 1-D CPU tensor.
+pub fn uniform(rng: &mut impl Rng, n: usize) -> Tensor {
+    let v: Vec<f32> = (0..n).map(|_| rng.random::<f32>()).collect();
+    Tensor::from_slice(&v)
+}
+
+/// `n` integers uniform in `0..high` as a 1-D CPU `Int64` tensor.
+pub fn indices(rng: &mut impl Rng, n: usize, high: i64) -> Tensor {
+    let v: Vec<i64> = (0..n).map(|_| rng.random_range(0..high.max(1))).collect();
+    Tensor::from_slice(&v)
+}
+
+/// Serialises network initialisation: libtorch's initialisers draw from one global
+/// generator, so two agents built at once on different threads would interleave draws.
+pub static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());

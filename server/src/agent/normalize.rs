@@ -19,7 +19,7 @@ pub struct MinMax {
 impl MinMax {
     /// Bounds of the rows of `data` (`dim` columns).
     pub fn fit(data: &[f32], dim: usize) -> Result<Self> {
-        if dim == 0 || data.is_empty() || data.len() % dim != 0 {
+        if dim == 0 || data.is_empty() || !data.len().is_multiple_of(dim) {
             return Err(DiceError::invalid(
                 "normalisation data",
                 format!("a non-empty multiple of {dim} values"),

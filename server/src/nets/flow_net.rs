@@ -100,7 +100,8 @@ impl ChunkNet for ResMlpNet {
         let mut h = x.apply(&self.in_x) + cond;
         for b in &self.blocks {
             let u = (&h + temb.apply(&b.time)).apply(&b.ln);
-            h = h + u.apply(&b.up).gelu("none").apply(&b.down);
+            // Not `+=`: `h` is saved by autograd, an in-place add would corrupt the graph.
+            h = &h + u.apply(&b.up).gelu("none").apply(&b.down);
         }
         self.out.forward(&h.apply(&self.out_ln))
     }

@@ -2,9 +2,11 @@
 //! Diffusion Policy, deterministic DDIM sampling with eta = 0.
 
 use super::Prior;
+use crate::agent::noise;
 use crate::config::PriorKind;
 use crate::error::Result;
 use crate::nets::ChunkNet;
+use rand::rngs::StdRng;
 use tch::{Kind, Tensor};
 
 /// DDPM-trained, DDIM-sampled prior.
@@ -79,16 +81,18 @@ impl Prior for DiffusionPrior {
         }))
     }
 
-    fn bc_loss(&self, obs: &Tensor, chunk: &Tensor) -> Result<Tensor> {
+    fn bc_loss(&self, obs: &Tensor, chunk: &Tensor, rng: &mut StdRng) -> Result<Tensor> {
         let n = chunk.size()[0];
         let dev = chunk.device();
-        let idx = Tensor::randint(self.train_steps() as i64, [n], (Kind::Int64, dev));
+        let idx = noise::indices(rng, n as usize, self.train_steps() as i64).to_device(dev);
         let ab = Tensor::from_slice(&self.alpha_bar)
             .to_kind(Kind::Float)
             .to_device(dev)
             .index_select(0, &idx)
             .unsqueeze(-1);
-        let eps = chunk.randn_like();
+        let eps = noise::gaussian(rng, chunk.numel())
+            .view_as(chunk)
+            .to_device(dev);
         let x_t = ab.sqrt() * chunk + (-&ab + 1.0).sqrt() * &eps;
         let t = idx.to_kind(Kind::Float) / self.train_steps() as f64;
         let pred = self.net.forward(&x_t, &self.net.condition(obs), &t);

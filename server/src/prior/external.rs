@@ -4,6 +4,7 @@
 use super::Prior;
 use crate::config::PriorKind;
 use crate::error::{DiceError, Result};
+use rand::rngs::StdRng;
 use tch::Tensor;
 
 /// A prior whose proposals always come from the caller.
@@ -20,7 +21,7 @@ impl Prior for ExternalPrior {
         ))
     }
 
-    fn bc_loss(&self, _obs: &Tensor, _chunk: &Tensor) -> Result<Tensor> {
+    fn bc_loss(&self, _obs: &Tensor, _chunk: &Tensor, _rng: &mut StdRng) -> Result<Tensor> {
         Err(DiceError::FailedPrecondition(
             "an external prior is pretrained by its owner, not here".into(),
         ))

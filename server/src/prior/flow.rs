@@ -3,9 +3,11 @@
 //! integrator in training-time sampling and inference, ALGORITHM.md).
 
 use super::Prior;
+use crate::agent::noise;
 use crate::config::PriorKind;
 use crate::error::Result;
 use crate::nets::ChunkNet;
+use rand::rngs::StdRng;
 use tch::{Kind, Tensor};
 
 /// Flow-matching prior integrated with `steps` Euler steps.
@@ -39,10 +41,12 @@ impl Prior for FlowPrior {
         }))
     }
 
-    fn bc_loss(&self, obs: &Tensor, chunk: &Tensor) -> Result<Tensor> {
+    fn bc_loss(&self, obs: &Tensor, chunk: &Tensor, rng: &mut StdRng) -> Result<Tensor> {
         let n = chunk.size()[0];
-        let eps = chunk.randn_like();
-        let t = Tensor::rand([n], (Kind::Float, chunk.device()));
+        let eps = noise::gaussian(rng, chunk.numel())
+            .view_as(chunk)
+            .to_device(chunk.device());
+        let t = noise::uniform(rng, n as usize).to_device(chunk.device());
         let tc = t.unsqueeze(-1);
         let x_t = &tc * chunk + (-&tc + 1.0) * &eps;
         let v = self.net.forward(&x_t, &self.net.condition(obs), &t);

@@ -16,6 +16,7 @@ pub use flow::FlowPrior;
 use crate::config::{Config, PriorKind, PriorNet};
 use crate::error::Result;
 use crate::nets::{ChunkNet, ResMlpNet, Unet1d};
+use rand::rngs::StdRng;
 use tch::{nn, Tensor};
 
 /// A generative policy over action chunks.
@@ -26,7 +27,8 @@ pub trait Prior: Send {
     /// Runs without building a graph.
     fn sample(&self, obs: &Tensor, z: &Tensor) -> Result<Tensor>;
     /// The behaviour-cloning loss on normalised `(obs, chunk)` pairs, with fresh noise.
-    fn bc_loss(&self, obs: &Tensor, chunk: &Tensor) -> Result<Tensor>;
+    /// All noise comes from `rng`, so training is reproducible whatever other threads do.
+    fn bc_loss(&self, obs: &Tensor, chunk: &Tensor, rng: &mut StdRng) -> Result<Tensor>;
 }
 
 /// Builds the chunk network the config names under `p`.

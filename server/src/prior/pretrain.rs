@@ -3,13 +3,16 @@
 //! paper finds early-stopped priors finetune best).
 
 use super::Prior;
+use crate::agent::noise;
 use crate::config::{PretrainConfig, PretrainSelect};
 use crate::error::{DiceError, Result};
 use crate::optim::Adam;
 use indicatif::{ProgressBar, ProgressStyle};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
 use std::path::Path;
 use tch::nn::VarStore;
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
 /// Normalised `(obs, chunk)` pairs for BC.
 pub struct BcData {
@@ -55,11 +58,11 @@ pub struct PretrainModels<'a> {
 }
 
 /// Mean BC loss of `prior` on `data` with fixed noise (seeded), in batches.
-pub fn validation_loss(prior: &dyn Prior, data: &BcData, seed: i64) -> Result<f64> {
+pub fn validation_loss(prior: &dyn Prior, data: &BcData, seed: u64) -> Result<f64> {
     if data.is_empty() {
         return Ok(f64::NAN);
     }
-    tch::manual_seed(seed);
+    let mut rng = StdRng::seed_from_u64(seed);
     tch::no_grad(|| {
         let mut total = 0.0;
         let mut start = 0;
@@ -68,6 +71,7 @@ pub fn validation_loss(prior: &dyn Prior, data: &BcData, seed: i64) -> Result<f6
             let loss = prior.bc_loss(
                 &data.obs.narrow(0, start, n),
                 &data.chunks.narrow(0, start, n),
+                &mut rng,
             )?;
             total += f64::try_from(loss)? * n as f64;
             start += n;
@@ -93,7 +97,7 @@ pub fn pretrain(
             "pretraining needs at least one demonstration chunk".into(),
         ));
     }
-    tch::manual_seed(seed as i64);
+    let mut rng = StdRng::seed_from_u64(seed);
     tch::no_grad(|| models.ema_vs.copy(models.train_vs))?;
     let mut opt = Adam::new(models.train_vs, cfg.lr, 0.0);
     let pb = if show_progress {
@@ -115,10 +119,11 @@ pub fn pretrain(
     let n = train.len();
     let device = train.obs.device();
     for step in 1..=cfg.steps {
-        let idx = Tensor::randint(n, [cfg.batch_size as i64], (Kind::Int64, device));
+        let idx = noise::indices(&mut rng, cfg.batch_size, n).to_device(device);
         let loss = models.train.bc_loss(
             &train.obs.index_select(0, &idx),
             &train.chunks.index_select(0, &idx),
+            &mut rng,
         )?;
         let grads = opt.grads(&loss);
         opt.step(&grads);
@@ -128,8 +133,7 @@ pub fn pretrain(
             let every = (step - 1) % cfg.checkpoint_every.max(1) + 1;
             let train_loss = running / every as f64;
             running = 0.0;
-            let v = validation_loss(models.ema, val, seed as i64 + 1)?;
-            tch::manual_seed(seed as i64 + step as i64);
+            let v = validation_loss(models.ema, val, seed + 1)?;
             report.train_loss.push((step, train_loss));
             report.val_loss.push((step, v));
             pb.set_message(format!("loss {train_loss:.4} val {v:.4}"));
