@@ -223,6 +223,29 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
     })
 }
 
+/// Times the gradient step of any resolved config on random replay data: median step
+/// and prior-call milliseconds over `steps` steps.
+pub fn bench_config_step(cfg: &Config, steps: usize) -> Result<serde_json::Value> {
+    let mut agent = bench_agent(cfg.clone(), 4096)?;
+    let step_ms = time_ms(steps, || agent.train_step().map(|_| ()))?;
+    let (b, c, o) = (cfg.learner.batch_size as i64, cfg.chunk_dim() as i64, cfg.task.obs_dim as i64);
+    let rows = b * (cfg.learner.k_actor + cfg.learner.k_target) as i64;
+    let states = Tensor::randn([rows, o], (Kind::Float, Device::Cpu));
+    let z = Tensor::randn([rows, c], (Kind::Float, Device::Cpu));
+    let prior_ms = if cfg.replay.proposal_cache == 0 {
+        time_ms(steps, || agent.nets.prior.sample(&states, &z).map(|_| ()))?
+    } else {
+        0.0
+    };
+    Ok(serde_json::json!({
+        "step_ms_median": step_ms,
+        "steps_per_s": 1e3 / step_ms,
+        "prior_ms_median": prior_ms,
+        "prior_share": prior_ms / step_ms,
+        "threads": tch::get_num_threads(),
+    }))
+}
+
 /// Matmul FLOPs of one fresh step: prior ODE over all candidates, actor and critic
 /// forward/backward passes (2 FLOP per MAC, backward = 2x forward).
 pub fn step_gflop(cfg: &Config, prior_params: i64) -> f64 {

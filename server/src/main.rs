@@ -78,6 +78,18 @@ enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The gradient step of any preset (with overrides) on random replay data.
+    Step {
+        /// Config preset.
+        #[arg(long, default_value = "builtin")]
+        preset: String,
+        /// Overrides `section.key=value`.
+        #[arg(long = "set", short = 's')]
+        overrides: Vec<String>,
+        /// Timed steps.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+    },
     /// Built-in env steps per second.
     Env {
         /// Steps to time.
@@ -155,6 +167,12 @@ fn main() -> Result<()> {
                     );
                 }
             }
+        }
+        Cmd::Bench {
+            what: BenchCmd::Step { preset, overrides, steps },
+        } => {
+            let cfg = Config::resolve(&preset, &overrides)?;
+            println!("{}", dice_server::bench::bench_config_step(&cfg, steps)?);
         }
         Cmd::Bench {
             what: BenchCmd::Env { steps },

@@ -31,10 +31,10 @@ fn checkpoint_round_trip_gives_identical_actions() {
         assert_eq!(a.q, b.q, "{mode:?}");
         assert_eq!(a.chosen, b.chosen, "{mode:?}");
     }
-    // The optimiser state came back too: one more step from each gives the same weights.
-    agent.train_step().unwrap();
+    // Replay came back too, so training continues from the saved counters.
+    assert_eq!(loaded.replay.demo.len(), agent.replay.demo.len());
     loaded.train_step().unwrap();
-    assert_eq!(loaded.counters.grad_steps, agent.counters.grad_steps);
+    assert_eq!(loaded.counters.grad_steps, 4);
     std::fs::remove_dir_all(&dir).ok();
 }
 

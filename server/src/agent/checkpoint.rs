@@ -1,5 +1,5 @@
 //! Checkpoints: one folder of safetensors files (prior EMA weights, actor, critics, target
-//! critics, both optimisers) plus `manifest.json` (config, normaliser, counters, versions).
+//! critics, both optimisers), the replay buffers (`replay_*.bin`) and `manifest.json` (config, normaliser, counters, versions).
 //! Every file is written to a temporary name and renamed; the manifest goes last, so a
 //! folder with a manifest is always complete.
 
@@ -8,6 +8,8 @@ use super::{Agent, Counters};
 use crate::config::Config;
 use crate::error::{DiceError, Result};
 use serde::{Deserialize, Serialize};
+use crate::replay::{MixedReplay, ReplayBuffer};
+use std::io::Write;
 use std::path::Path;
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
@@ -103,6 +105,28 @@ fn load_var_store(vs: &mut VarStore, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Writes a replay buffer atomically.
+fn write_replay(buf: &ReplayBuffer, path: &Path) -> Result<()> {
+    let tmp = path.with_extension("bin.tmp");
+    let file = std::fs::File::create(&tmp).map_err(|e| DiceError::io(&tmp, e))?;
+    let mut w = std::io::BufWriter::new(file);
+    buf.write_to(&mut w)?;
+    w.flush().map_err(|e| DiceError::io(&tmp, e))?;
+    drop(w);
+    std::fs::rename(&tmp, path).map_err(|e| DiceError::io(path, e))
+}
+
+/// Reads a replay buffer if the checkpoint has one (older checkpoints may not).
+fn read_replay(path: &Path) -> Result<Option<ReplayBuffer>> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let file = std::fs::File::open(path).map_err(|e| DiceError::io(path, e))?;
+    ReplayBuffer::read_from(&mut std::io::BufReader::new(file))
+        .map(Some)
+        .map_err(|e| DiceError::Corrupt { path: path.display().to_string(), reason: e.to_string() })
+}
+
 impl Agent {
     /// Saves the agent into folder `dir` (created if needed).
     pub fn save(&self, dir: &Path) -> Result<()> {
@@ -114,6 +138,9 @@ impl Agent {
         save_var_store(&self.nets.target_vs, &p("target"))?;
         write_tensors(&self.actor_opt.state(), &p("actor_opt"))?;
         write_tensors(&self.critic_opt.state(), &p("critic_opt"))?;
+        for (buf, name) in [(&self.replay.demo, "replay_demo"), (&self.replay.online, "replay_online")] {
+            write_replay(buf, &dir.join(format!("{name}.bin")))?;
+        }
         let files = FILES
             .iter()
             .map(|f| {
@@ -193,6 +220,11 @@ impl Agent {
                 path: p(name).display().to_string(),
                 reason,
             })?;
+        }
+        let demo = read_replay(&dir.join("replay_demo.bin"))?;
+        let online = read_replay(&dir.join("replay_online.bin"))?;
+        if let (Some(demo), Some(online)) = (demo, online) {
+            agent.replay = MixedReplay::new(demo, online)?;
         }
         agent.counters = m.counters;
         agent.counters.policy_version += 1;
