@@ -150,6 +150,7 @@ fn bench_agent(cfg: Config, n: usize) -> Result<Agent> {
             }
         }
     });
+    agent.finalize_prior();
     let mut rng = StdRng::seed_from_u64(0);
     let mut u = |len: usize| {
         (0..len)
@@ -228,7 +229,11 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
 pub fn bench_config_step(cfg: &Config, steps: usize) -> Result<serde_json::Value> {
     let mut agent = bench_agent(cfg.clone(), 4096)?;
     let step_ms = time_ms(steps, || agent.train_step().map(|_| ()))?;
-    let (b, c, o) = (cfg.learner.batch_size as i64, cfg.chunk_dim() as i64, cfg.task.obs_dim as i64);
+    let (b, c, o) = (
+        cfg.learner.batch_size as i64,
+        cfg.chunk_dim() as i64,
+        cfg.task.obs_dim as i64,
+    );
     let rows = b * (cfg.learner.k_actor + cfg.learner.k_target) as i64;
     let states = Tensor::randn([rows, o], (Kind::Float, Device::Cpu));
     let z = Tensor::randn([rows, c], (Kind::Float, Device::Cpu));

@@ -70,6 +70,16 @@ pub enum PriorKind {
     External,
 }
 
+/// Floating-point format of a frozen network.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// 32-bit floats.
+    F32,
+    /// bfloat16 weights and activations.
+    Bf16,
+}
+
 /// The velocity / noise-prediction network of the prior.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
@@ -86,6 +96,9 @@ pub enum PriorNet {
 pub struct PriorConfig {
     /// Generative family. Default flow.
     pub kind: PriorKind,
+    /// Compute dtype of the frozen prior at sampling time: `f32` (default) or `bf16`
+    /// (matmuls on AMX/tensor cores; the integrator still accumulates in f32).
+    pub precision: Precision,
     /// Network. Default res_mlp.
     pub net: PriorNet,
     /// Residual-MLP width. Paper (Can): 512.
@@ -119,6 +132,7 @@ impl Default for PriorConfig {
             diffusion_train_steps: 100,
             unet_base: 128,
             unet_mults: vec![1, 2, 2],
+            precision: Precision::F32,
         }
     }
 }

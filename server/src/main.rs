@@ -169,7 +169,12 @@ fn main() -> Result<()> {
             }
         }
         Cmd::Bench {
-            what: BenchCmd::Step { preset, overrides, steps },
+            what:
+                BenchCmd::Step {
+                    preset,
+                    overrides,
+                    steps,
+                },
         } => {
             let cfg = Config::resolve(&preset, &overrides)?;
             println!("{}", dice_server::bench::bench_config_step(&cfg, steps)?);

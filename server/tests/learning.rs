@@ -1,50 +1,52 @@
-//! Learning on fixed seeds: DICE-RL lifts the built-in task's success well above the
-//! pretrained prior within a few CPU minutes, with fresh prior samples and with the
-//! proposal cache. Prior and finetuned policy are evaluated on the same 200 seeds.
+//! Learning on fixed seeds: DICE-RL lifts the built-in task's success at least 25 points
+//! above the pretrained prior within a few CPU minutes, with fresh prior samples and with
+//! the proposal cache, and both reach the same success. Prior and finetuned policy are
+//! evaluated on the same 200 fixed seeds.
 
 use dice_server::train::{run_demo, DemoOptions, DemoReport};
 use dice_server::Config;
 use tch::Device;
 
-/// The budget of both learning tests (the `builtin` preset, shorter).
-const ENV_STEPS: &str = "finetune.env_steps=15000";
-
 fn finetune(extra: &[&str]) -> DemoReport {
-    tch::set_num_threads(1);
-    let mut ov = vec![
-        ENV_STEPS.to_string(),
-        "finetune.eval_episodes=200".to_string(),
-    ];
-    ov.extend(extra.iter().map(|s| s.to_string()));
+    let ov: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
     let cfg = Config::resolve("builtin", &ov).unwrap();
     let report = run_demo(&cfg, Device::Cpu, &DemoOptions::default()).unwrap();
-    eprintln!("{}", serde_json::to_string(&report).unwrap());
+    eprintln!("{extra:?}: {}", serde_json::to_string(&report).unwrap());
     report
 }
 
 #[test]
-fn finetuning_lifts_builtin_success_by_25_points() {
-    let r = finetune(&[]);
-    assert!(
-        (0.2..=0.7).contains(&r.prior_success),
-        "prior should succeed sometimes, not always: {}",
-        r.prior_success
+fn finetuning_lifts_success_by_25_points_with_and_without_the_proposal_cache() {
+    // One libtorch thread per learner, the two learners side by side on two cores. All
+    // their randomness comes from per-agent seeded streams, so threads do not interfere.
+    tch::set_num_threads(1);
+    let (fresh, cached) = std::thread::scope(|s| {
+        let fresh = s.spawn(|| finetune(&[]));
+        let cached = s.spawn(|| finetune(&["replay.proposal_cache=32"]));
+        (fresh.join().unwrap(), cached.join().unwrap())
+    });
+    assert_eq!(
+        fresh.prior_success, cached.prior_success,
+        "both start from the same prior"
     );
     assert!(
-        r.finetuned_success >= r.prior_success + 0.25,
-        "prior {:.3} -> finetuned {:.3}",
-        r.prior_success,
-        r.finetuned_success
+        (0.2..=0.7).contains(&fresh.prior_success),
+        "the prior should succeed sometimes, not always: {}",
+        fresh.prior_success
     );
-}
-
-#[test]
-fn proposal_cache_learner_reaches_the_same_success() {
-    let cached = finetune(&["replay.proposal_cache=16"]);
+    for (name, r) in [("fresh samples", &fresh), ("proposal cache", &cached)] {
+        assert!(
+            r.finetuned_success >= r.prior_success + 0.25,
+            "{name}: prior {:.3} -> finetuned {:.3}",
+            r.prior_success,
+            r.finetuned_success
+        );
+    }
+    let gap = (fresh.finetuned_success - cached.finetuned_success).abs();
     assert!(
-        cached.finetuned_success >= cached.prior_success + 0.25,
-        "cached: prior {:.3} -> finetuned {:.3}",
-        cached.prior_success,
-        cached.finetuned_success
+        gap <= 0.1,
+        "cached {:.3} vs fresh {:.3}",
+        cached.finetuned_success,
+        fresh.finetuned_success
     );
 }

@@ -7,8 +7,8 @@ use super::normalize::Normalizer;
 use super::{Agent, Counters};
 use crate::config::Config;
 use crate::error::{DiceError, Result};
-use serde::{Deserialize, Serialize};
 use crate::replay::{MixedReplay, ReplayBuffer};
+use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
 use tch::nn::VarStore;
@@ -124,7 +124,10 @@ fn read_replay(path: &Path) -> Result<Option<ReplayBuffer>> {
     let file = std::fs::File::open(path).map_err(|e| DiceError::io(path, e))?;
     ReplayBuffer::read_from(&mut std::io::BufReader::new(file))
         .map(Some)
-        .map_err(|e| DiceError::Corrupt { path: path.display().to_string(), reason: e.to_string() })
+        .map_err(|e| DiceError::Corrupt {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })
 }
 
 impl Agent {
@@ -138,7 +141,10 @@ impl Agent {
         save_var_store(&self.nets.target_vs, &p("target"))?;
         write_tensors(&self.actor_opt.state(), &p("actor_opt"))?;
         write_tensors(&self.critic_opt.state(), &p("critic_opt"))?;
-        for (buf, name) in [(&self.replay.demo, "replay_demo"), (&self.replay.online, "replay_online")] {
+        for (buf, name) in [
+            (&self.replay.demo, "replay_demo"),
+            (&self.replay.online, "replay_online"),
+        ] {
             write_replay(buf, &dir.join(format!("{name}.bin")))?;
         }
         let files = FILES
@@ -221,6 +227,7 @@ impl Agent {
                 reason,
             })?;
         }
+        agent.finalize_prior();
         let demo = read_replay(&dir.join("replay_demo.bin"))?;
         let online = read_replay(&dir.join("replay_online.bin"))?;
         if let (Some(demo), Some(online)) = (demo, online) {

@@ -12,7 +12,7 @@ pub mod noise;
 pub mod normalize;
 pub mod schedule;
 
-use crate::config::{Config, PriorKind, ResidualBound};
+use crate::config::{Config, Precision, PriorKind, ResidualBound};
 use crate::error::{DiceError, Result};
 use crate::nets::{EnsembleMlp, Mlp};
 use crate::optim::Adam;
@@ -254,8 +254,17 @@ impl Agent {
             progress,
         );
         self.nets.prior_vs.freeze();
+        self.finalize_prior();
         self.counters.policy_version += 1;
         report
+    }
+
+    /// Switches the frozen prior to its configured sampling precision. Call once its
+    /// weights are final (after pretraining or loading).
+    pub fn finalize_prior(&mut self) {
+        if self.cfg.prior.precision == Precision::Bf16 {
+            self.nets.prior_vs.set_kind(Kind::BFloat16);
+        }
     }
 
     /// Normalised BC pairs (every start step, padded chunks) from raw episodes.

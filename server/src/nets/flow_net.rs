@@ -90,20 +90,26 @@ impl ResMlpNet {
 
 impl ChunkNet for ResMlpNet {
     fn condition(&self, obs: &Tensor) -> Tensor {
-        obs.apply(&self.in_obs)
+        obs.to_kind(self.in_obs.ws.kind()).apply(&self.in_obs)
     }
 
     fn forward(&self, x: &Tensor, cond: &Tensor, t: &Tensor) -> Tensor {
+        // Inputs are cast to the weights' dtype (a no-op in f32; bf16 for a bf16 prior) and
+        // the output comes back in f32, so integrators always accumulate in f32.
+        let kind = self.in_x.ws.kind();
         let temb = sinusoidal_embedding(t, self.time_dim)
+            .to_kind(kind)
             .apply(&self.time_mlp)
             .gelu("none");
-        let mut h = x.apply(&self.in_x) + cond;
+        let mut h = x.to_kind(kind).apply(&self.in_x) + cond;
         for b in &self.blocks {
             let u = (&h + temb.apply(&b.time)).apply(&b.ln);
             // Not `+=`: `h` is saved by autograd, an in-place add would corrupt the graph.
             h = &h + u.apply(&b.up).gelu("none").apply(&b.down);
         }
-        self.out.forward(&h.apply(&self.out_ln))
+        self.out
+            .forward(&h.apply(&self.out_ln))
+            .to_kind(Kind::Float)
     }
 }
 

@@ -4,7 +4,7 @@
 
 use super::{sinusoidal_embedding, ChunkNet};
 use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 const GROUPS: i64 = 8;
 
@@ -137,17 +137,22 @@ impl Unet1d {
 
 impl ChunkNet for Unet1d {
     fn condition(&self, obs: &Tensor) -> Tensor {
-        obs.shallow_clone()
+        obs.to_kind(self.time_mlp.ws.kind())
     }
 
     fn forward(&self, x: &Tensor, cond: &Tensor, t: &Tensor) -> Tensor {
         let n = x.size()[0];
+        let kind = self.time_mlp.ws.kind();
         let temb = sinusoidal_embedding(t, self.time_dim)
+            .to_kind(kind)
             .apply(&self.time_mlp)
             .gelu("none");
         let temb = temb.expand([n, self.time_dim as i64], false);
         let film = Tensor::cat(&[temb, cond.shallow_clone()], -1);
-        let mut h = x.view([n, self.horizon, self.act_dim]).permute([0, 2, 1]);
+        let mut h = x
+            .to_kind(kind)
+            .view([n, self.horizon, self.act_dim])
+            .permute([0, 2, 1]);
         let mut skips = Vec::with_capacity(self.down.len());
         for (block, ds) in &self.down {
             h = block.forward(&h, &film);
@@ -167,13 +172,14 @@ impl ChunkNet for Unet1d {
             .forward(&h)
             .permute([0, 2, 1])
             .reshape([n, self.horizon * self.act_dim])
+            .to_kind(Kind::Float)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::{Device, Kind};
+    use tch::Device;
 
     #[test]
     fn unet_maps_chunks_to_chunks_and_sees_the_condition() {
