@@ -67,6 +67,10 @@ pub struct LearnerBench {
     pub cached_step_ms_median: f64,
     /// `1000 / cached_step_ms_median`.
     pub cached_steps_per_s: f64,
+    /// Median step time with fresh samples from a bf16 prior (ms).
+    pub bf16_step_ms_median: f64,
+    /// `1000 / bf16_step_ms_median`.
+    pub bf16_steps_per_s: f64,
     /// Best-of-16 for one state (ms, median).
     pub act_ms_1: f64,
     /// Best-of-16 for 64 states (ms, median).
@@ -114,7 +118,7 @@ pub fn sgemm_gflops() -> Result<f64> {
 }
 
 /// The bench agent config for a case (Can shapes), optionally with the proposal cache.
-pub fn case_config(case: LearnerCase, cache: usize) -> Result<Config> {
+pub fn case_config(case: LearnerCase, cache: usize, precision: &str) -> Result<Config> {
     let ov = vec![
         "task.obs_dim=23".to_string(),
         "task.act_dim=7".into(),
@@ -128,6 +132,7 @@ pub fn case_config(case: LearnerCase, cache: usize) -> Result<Config> {
         "learner.filter_warmup_env_steps=0".into(),
         "replay.capacity=20000".into(),
         format!("replay.proposal_cache={cache}"),
+        format!("prior.precision=\"{precision}\""),
     ];
     Config::resolve("default", &ov)
 }
@@ -177,7 +182,7 @@ fn bench_agent(cfg: Config, n: usize) -> Result<Agent> {
 
 /// Runs one learner case: `steps` timed gradient steps each way, acting latencies.
 pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBench> {
-    let cfg = case_config(case, 0)?;
+    let cfg = case_config(case, 0, "f32")?;
     let mut agent = bench_agent(cfg.clone(), 2048)?;
     let prior_params = crate::nets::num_params(&agent.nets.prior_vs);
     let step_ms = time_ms(steps, || agent.train_step().map(|_| ()))?;
@@ -201,8 +206,11 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
     };
     let act_ms_1 = time_ms(20, || act(&obs1))?;
     let act_ms_64 = time_ms(10, || act(&obs64))?;
-    let mut cached = bench_agent(case_config(case, 32)?, 2048)?;
+    let mut cached = bench_agent(case_config(case, 32, "f32")?, 2048)?;
     let cached_ms = time_ms(steps, || cached.train_step().map(|_| ()))?;
+    drop(cached);
+    let mut bf16 = bench_agent(case_config(case, 0, "bf16")?, 2048)?;
+    let bf16_ms = time_ms(steps, || bf16.train_step().map(|_| ()))?;
     let gflop = step_gflop(&cfg, prior_params);
     Ok(LearnerBench {
         config: case.name.into(),
@@ -215,6 +223,8 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
         prior_share: prior_ms / step_ms,
         cached_step_ms_median: cached_ms,
         cached_steps_per_s: 1e3 / cached_ms,
+        bf16_step_ms_median: bf16_ms,
+        bf16_steps_per_s: 1e3 / bf16_ms,
         act_ms_1,
         act_ms_64,
         step_gflop: gflop,

@@ -7,7 +7,7 @@ mod flow_net;
 mod mlp;
 mod unet1d;
 
-pub use ensemble::EnsembleMlp;
+pub use ensemble::{tile_rows, EnsembleMlp};
 pub use flow_net::{sinusoidal_embedding, ResMlpNet};
 pub use mlp::Mlp;
 pub use unet1d::Unet1d;

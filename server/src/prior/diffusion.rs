@@ -15,6 +15,7 @@ pub struct DiffusionPrior {
     /// `alpha_bar[t]` for t in 0..T.
     alpha_bar: Vec<f64>,
     sample_steps: usize,
+    tile: i64,
 }
 
 /// Squared-cosine `alpha_bar` (Nichol & Dhariwal 2021), betas capped at 0.999.
@@ -40,12 +41,35 @@ pub fn cosine_alpha_bar(train_steps: usize) -> Vec<f64> {
 
 impl DiffusionPrior {
     /// Wraps a noise-prediction network; `train_steps` DDPM steps, `sample_steps` DDIM steps.
-    pub fn new(net: Box<dyn ChunkNet>, train_steps: usize, sample_steps: usize) -> Self {
+    pub fn new(net: Box<dyn ChunkNet>, train_steps: usize, sample_steps: usize, tile: i64) -> Self {
         Self {
             net,
             alpha_bar: cosine_alpha_bar(train_steps),
             sample_steps: sample_steps.min(train_steps),
+            tile,
         }
+    }
+
+    /// Deterministic DDIM (eta = 0) from `z` down to t = 0.
+    fn denoise(&self, obs: &Tensor, z: &Tensor) -> Tensor {
+        let cond = self.net.condition(obs);
+        let t_max = self.train_steps();
+        // Evenly spaced DDIM timesteps, descending: (S-1)*T/S, ..., 0.
+        let taus: Vec<usize> = (0..self.sample_steps)
+            .rev()
+            .map(|i| i * t_max / self.sample_steps)
+            .collect();
+        let mut x = z.shallow_clone();
+        for (j, &tau) in taus.iter().enumerate() {
+            let ab = self.alpha_bar[tau];
+            let ab_prev = taus.get(j + 1).map_or(1.0, |&p| self.alpha_bar[p]);
+            let t = Tensor::full([1], tau as f64 / t_max as f64, (Kind::Float, z.device()));
+            let eps = self.net.forward(&x, &cond, &t);
+            // Diffusion Policy clips the predicted clean sample to the data range.
+            let x0 = ((&x - &eps * (1.0 - ab).sqrt()) / ab.sqrt()).clamp(-1.0, 1.0);
+            x = x0 * ab_prev.sqrt() + eps * (1.0 - ab_prev).sqrt();
+        }
+        x
     }
 
     fn train_steps(&self) -> usize {
@@ -60,24 +84,7 @@ impl Prior for DiffusionPrior {
 
     fn sample(&self, obs: &Tensor, z: &Tensor) -> Result<Tensor> {
         Ok(tch::no_grad(|| {
-            let cond = self.net.condition(obs);
-            let t_max = self.train_steps();
-            // Evenly spaced DDIM timesteps, descending: (S-1)*T/S, ..., 0.
-            let taus: Vec<usize> = (0..self.sample_steps)
-                .rev()
-                .map(|i| i * t_max / self.sample_steps)
-                .collect();
-            let mut x = z.shallow_clone();
-            for (j, &tau) in taus.iter().enumerate() {
-                let ab = self.alpha_bar[tau];
-                let ab_prev = taus.get(j + 1).map_or(1.0, |&p| self.alpha_bar[p]);
-                let t = Tensor::full([1], tau as f64 / t_max as f64, (Kind::Float, z.device()));
-                let eps = self.net.forward(&x, &cond, &t);
-                // Diffusion Policy clips the predicted clean sample to the data range.
-                let x0 = ((&x - &eps * (1.0 - ab).sqrt()) / ab.sqrt()).clamp(-1.0, 1.0);
-                x = x0 * ab_prev.sqrt() + eps * (1.0 - ab_prev).sqrt();
-            }
-            x
+            super::in_tiles(obs, z, self.tile, |o, z| self.denoise(o, z))
         }))
     }
 

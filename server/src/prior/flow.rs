@@ -14,12 +14,25 @@ use tch::{Kind, Tensor};
 pub struct FlowPrior {
     net: Box<dyn ChunkNet>,
     steps: usize,
+    tile: i64,
 }
 
 impl FlowPrior {
-    /// Wraps a velocity network.
-    pub fn new(net: Box<dyn ChunkNet>, steps: usize) -> Self {
-        Self { net, steps }
+    /// Wraps a velocity network; sampling runs `tile` rows at a time.
+    pub fn new(net: Box<dyn ChunkNet>, steps: usize, tile: i64) -> Self {
+        Self { net, steps, tile }
+    }
+
+    /// Forward Euler from `z` at t = 0 to t = 1.
+    fn integrate(&self, obs: &Tensor, z: &Tensor) -> Tensor {
+        let cond = self.net.condition(obs);
+        let dt = 1.0 / self.steps as f64;
+        let mut x = z.shallow_clone();
+        for i in 0..self.steps {
+            let t = Tensor::full([1], i as f64 * dt, (Kind::Float, z.device()));
+            x = &x + self.net.forward(&x, &cond, &t) * dt;
+        }
+        x
     }
 }
 
@@ -30,14 +43,7 @@ impl Prior for FlowPrior {
 
     fn sample(&self, obs: &Tensor, z: &Tensor) -> Result<Tensor> {
         Ok(tch::no_grad(|| {
-            let cond = self.net.condition(obs);
-            let dt = 1.0 / self.steps as f64;
-            let mut x = z.shallow_clone();
-            for i in 0..self.steps {
-                let t = Tensor::full([1], i as f64 * dt, (Kind::Float, z.device()));
-                x = &x + self.net.forward(&x, &cond, &t) * dt;
-            }
-            x
+            super::in_tiles(obs, z, self.tile, |o, z| self.integrate(o, z))
         }))
     }
 

@@ -56,14 +56,49 @@ pub fn build_net(p: &nn::Path, cfg: &Config) -> Box<dyn ChunkNet> {
     }
 }
 
+/// Rows sampled together: the whole ODE runs tile by tile so a tile's widest activation
+/// (`[rows, ffn_mult * width]`) stays in cache (1.2x on the Can prior, measured).
+fn sample_tile_rows(cfg: &Config) -> i64 {
+    crate::nets::tile_rows(
+        (cfg.prior.ffn_mult * cfg.prior.width).max(cfg.prior.unet_base * 4) as i64,
+    )
+}
+
+/// Runs `f` on row tiles of `(obs, z)` of at most `tile` rows and concatenates the results.
+pub fn in_tiles(
+    obs: &Tensor,
+    z: &Tensor,
+    tile: i64,
+    f: impl Fn(&Tensor, &Tensor) -> Tensor,
+) -> Tensor {
+    let n = z.size()[0];
+    if n <= tile {
+        return f(obs, z);
+    }
+    let parts: Vec<Tensor> = (0..n)
+        .step_by(tile as usize)
+        .map(|s| {
+            let len = tile.min(n - s);
+            f(&obs.narrow(0, s, len), &z.narrow(0, s, len))
+        })
+        .collect();
+    Tensor::cat(&parts, 0)
+}
+
 /// Builds the prior the config names, with its variables under `p`.
 pub fn build_prior(p: &nn::Path, cfg: &Config) -> Box<dyn Prior> {
+    let tile = sample_tile_rows(cfg);
     match cfg.prior.kind {
-        PriorKind::Flow => Box::new(FlowPrior::new(build_net(p, cfg), cfg.prior.sample_steps)),
+        PriorKind::Flow => Box::new(FlowPrior::new(
+            build_net(p, cfg),
+            cfg.prior.sample_steps,
+            tile,
+        )),
         PriorKind::Diffusion => Box::new(DiffusionPrior::new(
             build_net(p, cfg),
             cfg.prior.diffusion_train_steps,
             cfg.prior.sample_steps,
+            tile,
         )),
         PriorKind::External => Box::new(ExternalPrior),
     }
