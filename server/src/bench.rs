@@ -75,6 +75,10 @@ pub struct LearnerBench {
     pub act_ms_1: f64,
     /// Best-of-16 for 64 states (ms, median).
     pub act_ms_64: f64,
+    /// Best-of-16 for one state with the bf16 prior (ms, median).
+    pub bf16_act_ms_1: f64,
+    /// Best-of-16 for 64 states with the bf16 prior (ms, median).
+    pub bf16_act_ms_64: f64,
     /// Estimated GFLOP per fresh step (matmuls only).
     pub step_gflop: f64,
     /// Achieved GFLOP/s of the fresh step.
@@ -193,7 +197,7 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
     let prior_ms = time_ms(steps, || agent.nets.prior.sample(&states, &z).map(|_| ()))?;
     let obs1: Vec<f32> = vec![0.1; 23];
     let obs64: Vec<f32> = vec![0.1; 23 * 64];
-    let mut act = |obs: &[f32]| {
+    let act = |agent: &mut Agent, obs: &[f32]| {
         let req = ActRequest {
             obs,
             mode: ActMode::BestOfN,
@@ -204,13 +208,15 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
         };
         agent.act(&req).map(|_| ())
     };
-    let act_ms_1 = time_ms(20, || act(&obs1))?;
-    let act_ms_64 = time_ms(10, || act(&obs64))?;
+    let act_ms_1 = time_ms(20, || act(&mut agent, &obs1))?;
+    let act_ms_64 = time_ms(10, || act(&mut agent, &obs64))?;
     let mut cached = bench_agent(case_config(case, 32, "f32")?, 2048)?;
     let cached_ms = time_ms(steps, || cached.train_step().map(|_| ()))?;
     drop(cached);
     let mut bf16 = bench_agent(case_config(case, 0, "bf16")?, 2048)?;
     let bf16_ms = time_ms(steps, || bf16.train_step().map(|_| ()))?;
+    let bf16_act_ms_1 = time_ms(20, || act(&mut bf16, &obs1))?;
+    let bf16_act_ms_64 = time_ms(10, || act(&mut bf16, &obs64))?;
     let gflop = step_gflop(&cfg, prior_params);
     Ok(LearnerBench {
         config: case.name.into(),
@@ -227,6 +233,8 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
         bf16_steps_per_s: 1e3 / bf16_ms,
         act_ms_1,
         act_ms_64,
+        bf16_act_ms_1,
+        bf16_act_ms_64,
         step_gflop: gflop,
         step_gflops: gflop / (step_ms * 1e-3),
         sgemm_gflops: sgemm_gflops()?,
