@@ -469,8 +469,13 @@ impl Config {
         for ov in overrides {
             apply_override(&mut value, ov)?;
         }
-        let cfg: Config = value.try_into().map_err(|e: toml::de::Error| {
-            DiceError::invalid("config", "known keys with valid types", e.message())
+        // Deserialise with the path of the offending key in the error (`learner.n_step`).
+        let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+            DiceError::invalid(
+                e.path().to_string(),
+                "a known key with a valid value",
+                e.inner().message(),
+            )
         })?;
         cfg.validate()?;
         Ok(cfg)
