@@ -100,6 +100,7 @@ fn pretraining_writes_periodic_checkpoints() {
     let report = agent.pretrain(&demos, Some(&dir), false).unwrap();
     assert!(dir.join("prior_step100.safetensors").exists());
     assert!(dir.join("prior_step200.safetensors").exists());
+    assert!(dir.join("prior_raw_step200.safetensors").exists());
     assert!([100, 200].contains(&report.chosen_step));
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -81,7 +81,8 @@ pub fn validation_loss(prior: &dyn Prior, data: &BcData, seed: u64) -> Result<f6
 }
 
 /// Trains `models.train` on `train`, tracks EMA weights in `models.ema_vs`, evaluates on
-/// `val` every `cfg.checkpoint_every` steps, writes `prior_step{N}.safetensors` files into
+/// `val` every `cfg.checkpoint_every` steps, writes `prior_step{N}.safetensors` (EMA) and
+/// `prior_raw_step{N}.safetensors` (trained weights) files into
 /// `ckpt_dir` when given, and leaves the selected EMA weights in `models.ema_vs`.
 pub fn pretrain(
     cfg: &PretrainConfig,
@@ -138,9 +139,14 @@ pub fn pretrain(
             report.val_loss.push((step, v));
             pb.set_message(format!("loss {train_loss:.4} val {v:.4}"));
             if let Some(dir) = ckpt_dir {
-                crate::agent::checkpoint::save_var_store(
+                use crate::agent::checkpoint::save_var_store;
+                save_var_store(
                     models.ema_vs,
                     &dir.join(format!("prior_step{step}.safetensors")),
+                )?;
+                save_var_store(
+                    models.train_vs,
+                    &dir.join(format!("prior_raw_step{step}.safetensors")),
                 )?;
             }
             if cfg.select == PretrainSelect::BestVal && best.as_ref().is_none_or(|(b, _)| v < *b) {
