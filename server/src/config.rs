@@ -155,6 +155,9 @@ pub struct PretrainConfig {
     pub checkpoint_every: usize,
     /// Which periodic checkpoint to keep as the prior: `last` or `best_val`. Default last.
     pub select: PretrainSelect,
+    /// Keep the EMA weights of this checkpoint step instead (early stopping chosen by hand;
+    /// a multiple of `checkpoint_every`, at most `steps`). 0 = use `select`.
+    pub select_step: usize,
 }
 
 /// Which pretraining checkpoint becomes the prior.
@@ -177,6 +180,7 @@ impl Default for PretrainConfig {
             val_fraction: 0.1,
             checkpoint_every: 1000,
             select: PretrainSelect::Last,
+            select_step: 0,
         }
     }
 }
@@ -542,6 +546,19 @@ impl Config {
                     self.task.horizon,
                 ));
             }
+        }
+        let p = &self.pretrain;
+        if p.select_step > 0
+            && (p.select_step > p.steps || !p.select_step.is_multiple_of(p.checkpoint_every.max(1)))
+        {
+            return Err(DiceError::invalid(
+                "pretrain.select_step",
+                format!(
+                    "a multiple of checkpoint_every = {} up to steps = {}",
+                    p.checkpoint_every, p.steps
+                ),
+                p.select_step,
+            ));
         }
         if self.act.k > self.act.max_k {
             return Err(DiceError::invalid(

@@ -129,7 +129,8 @@ pub struct DemoReport {
 pub struct DemoOptions {
     /// Show progress bars.
     pub progress: bool,
-    /// Save the final checkpoint here.
+    /// Save the final checkpoint here, and the periodic pretraining checkpoints under
+    /// `pretrain/` inside it.
     pub checkpoint: Option<std::path::PathBuf>,
 }
 
@@ -148,12 +149,14 @@ pub fn demos_to_episodes(demos: &[envs::DemoEpisode]) -> Vec<Episode> {
         .collect()
 }
 
-/// Builds an agent for `cfg` with its normaliser fitted on `demos`, pretrained by BC.
+/// Builds an agent for `cfg` with its normaliser fitted on `demos`, pretrained by BC
+/// (periodic prior checkpoints go to `ckpt_dir` when given).
 pub fn pretrained_agent(
     cfg: &Config,
     demos: &[Episode],
     device: Device,
     progress: bool,
+    ckpt_dir: Option<&std::path::Path>,
 ) -> Result<Agent> {
     let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
     let act: Vec<f32> = demos
@@ -162,7 +165,7 @@ pub fn pretrained_agent(
         .collect();
     let norm = Normalizer::fit(&obs, cfg.task.obs_dim, &act, cfg.task.act_dim)?;
     let mut agent = Agent::new(cfg.clone(), device, norm)?;
-    agent.pretrain(demos, None, progress)?;
+    agent.pretrain(demos, ckpt_dir, progress)?;
     agent.add_demos(demos)?;
     Ok(agent)
 }
@@ -200,11 +203,11 @@ pub fn finetune(agent: &mut Agent, progress: bool) -> Result<f64> {
     let late_from = start_steps + ft.env_steps * 4 / 5;
     let (mut late_eps, mut late_succ) = (0usize, 0usize);
     let mut recent: std::collections::VecDeque<bool> = Default::default();
-    let mut vec_step = 0u64;
     while agent.counters.env_steps - start_steps < ft.env_steps {
         let flat: Vec<f32> = obs.iter().flatten().copied().collect();
         let mode = agent.rollout_mode();
-        let seed = seed_for(agent.cfg.seed, 0xAC7 ^ vec_step);
+        // Seeded by the env-step counter, so a resumed run never reuses a latent stream.
+        let seed = seed_for(agent.cfg.seed ^ 0xAC7, agent.counters.env_steps);
         let out = agent.act(&ActRequest {
             obs: &flat,
             mode,
@@ -213,7 +216,6 @@ pub fn finetune(agent: &mut Agent, progress: bool) -> Result<f64> {
             return_candidates: false,
             external: None,
         })?;
-        vec_step += 1;
         for i in 0..ft.num_envs {
             for j in 0..h {
                 let act = &out.chunks[(i * h + j) * a..(i * h + j + 1) * a];
@@ -273,7 +275,11 @@ pub fn run_demo(cfg: &Config, device: Device, opts: &DemoOptions) -> Result<Demo
         true,
     )?;
     let demos = demos_to_episodes(&demos);
-    let mut agent = pretrained_agent(cfg, &demos, device, opts.progress)?;
+    let pretrain_dir = opts.checkpoint.as_ref().map(|d| d.join("pretrain"));
+    if let Some(d) = &pretrain_dir {
+        std::fs::create_dir_all(d).map_err(|e| crate::error::DiceError::io(d, e))?;
+    }
+    let mut agent = pretrained_agent(cfg, &demos, device, opts.progress, pretrain_dir.as_deref())?;
     let pretrain_s = t0.elapsed().as_secs_f64();
     let prior = evaluate(
         &mut agent,

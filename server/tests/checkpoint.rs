@@ -13,7 +13,7 @@ fn checkpoint_round_trip_gives_identical_actions() {
     tch::set_num_threads(1);
     let cfg = tiny_config(&[]);
     let demos = demos(6, 1);
-    let mut agent = pretrained_agent(&cfg, &demos, Device::Cpu, false).unwrap();
+    let mut agent = pretrained_agent(&cfg, &demos, Device::Cpu, false, None).unwrap();
     for _ in 0..3 {
         agent.train_step().unwrap();
     }
@@ -42,7 +42,7 @@ fn checkpoint_round_trip_gives_identical_actions() {
 fn truncated_checkpoint_file_is_reported_by_name() {
     tch::set_num_threads(1);
     let cfg = tiny_config(&["pretrain.steps=10"]);
-    let agent = pretrained_agent(&cfg, &demos(3, 2), Device::Cpu, false).unwrap();
+    let agent = pretrained_agent(&cfg, &demos(3, 2), Device::Cpu, false, None).unwrap();
     let dir = tempdir("truncated");
     agent.save(&dir).unwrap();
     let critic = dir.join("critic.safetensors");

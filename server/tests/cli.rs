@@ -9,8 +9,8 @@ fn dice(args: &[&str]) -> std::process::Output {
         .expect("dice runs")
 }
 
-fn tiny_demo(seed: &str) -> serde_json::Value {
-    let out = dice(&[
+fn tiny_demo(seed: &str, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
         "--threads",
         "1",
         "demo",
@@ -46,7 +46,9 @@ fn tiny_demo(seed: &str) -> serde_json::Value {
         "finetune.eval_episodes=10",
         "-s",
         "finetune.demos=4",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let out = dice(&args);
     assert!(
         out.status.success(),
         "dice demo failed: {}",
@@ -59,7 +61,7 @@ fn tiny_demo(seed: &str) -> serde_json::Value {
 
 #[test]
 fn demo_prints_a_json_report_and_is_reproducible() {
-    let a = tiny_demo("7");
+    let a = tiny_demo("7", &[]);
     for key in ["prior_success", "finetuned_success"] {
         let v = a[key].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&v), "{key} = {v}");
@@ -67,7 +69,7 @@ fn demo_prints_a_json_report_and_is_reproducible() {
     assert!(a["env_steps"].as_u64().unwrap() >= 400);
     assert!(a["grad_steps"].as_u64().unwrap() > 0);
     assert!(a["wall_s"].as_f64().unwrap() > 0.0);
-    let b = tiny_demo("7");
+    let b = tiny_demo("7", &[]);
     for key in [
         "prior_success",
         "finetuned_success",
@@ -113,4 +115,21 @@ fn bad_override_type_is_rejected_with_the_key() {
     assert!(!out.status.success());
     let err = String::from_utf8(out.stderr).unwrap();
     assert!(err.contains("n_step"), "{err}");
+}
+
+#[test]
+fn demo_checkpoint_holds_the_agent_and_the_pretraining_checkpoints() {
+    let dir = std::env::temp_dir().join(format!("dice-cli-ckpt-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let path = dir.to_str().unwrap();
+    tiny_demo("3", &["--checkpoint", path]);
+    for f in [
+        "manifest.json",
+        "actor.safetensors",
+        "replay_online.bin",
+        "pretrain/prior_step100.safetensors",
+    ] {
+        assert!(dir.join(f).exists(), "missing {f}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }

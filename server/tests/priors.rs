@@ -56,7 +56,7 @@ fn pretrained_bc_loss_drops(kind: &str, net: &str) {
         "prior.unet_base=16",
     ]);
     let demos = demos(8, 5);
-    let mut agent = pretrained_agent(&cfg, &demos, Device::Cpu, false).unwrap();
+    let mut agent = pretrained_agent(&cfg, &demos, Device::Cpu, false, None).unwrap();
     let report = agent.pretrain(&demos, None, false).unwrap();
     let first = report.train_loss.first().unwrap().1;
     let last = report.train_loss.last().unwrap().1;
@@ -103,4 +103,28 @@ fn pretraining_writes_periodic_checkpoints() {
     assert!(dir.join("prior_raw_step200.safetensors").exists());
     assert!([100, 200].contains(&report.chosen_step));
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn select_step_keeps_that_intermediate_checkpoint() {
+    tch::set_num_threads(1);
+    let demos = demos(6, 7);
+    let early = tiny_config(&[
+        "pretrain.steps=300",
+        "pretrain.checkpoint_every=100",
+        "pretrain.select_step=100",
+    ]);
+    let short = tiny_config(&["pretrain.steps=100", "pretrain.checkpoint_every=100"]);
+    let mut a = pretrained_agent(&early, &demos, Device::Cpu, false, None).unwrap();
+    let mut b = pretrained_agent(&short, &demos, Device::Cpu, false, None).unwrap();
+    // Stopping at step 100 of a 300-step run keeps exactly the weights of a 100-step run.
+    let obs = common::start_obs(3);
+    let pa = common::act_seeded(&mut a, &obs, dice_server::agent::act::ActMode::PriorOnly, 1);
+    let pb = common::act_seeded(&mut b, &obs, dice_server::agent::act::ActMode::PriorOnly, 1);
+    assert_eq!(pa.chunks, pb.chunks);
+    let bad = dice_server::Config::resolve("builtin", &["pretrain.select_step=123".into()]);
+    assert!(bad
+        .unwrap_err()
+        .to_string()
+        .contains("pretrain.select_step"));
 }

@@ -149,7 +149,12 @@ pub fn pretrain(
                     &dir.join(format!("prior_raw_step{step}.safetensors")),
                 )?;
             }
-            if cfg.select == PretrainSelect::BestVal && best.as_ref().is_none_or(|(b, _)| v < *b) {
+            let keep = if cfg.select_step > 0 {
+                step == cfg.select_step
+            } else {
+                cfg.select == PretrainSelect::BestVal && best.as_ref().is_none_or(|(b, _)| v < *b)
+            };
+            if keep {
                 let snapshot = models
                     .ema_vs
                     .variables()
