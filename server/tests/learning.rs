@@ -1,6 +1,6 @@
 //! Learning on fixed seeds: DICE-RL lifts the built-in task's success at least 25 points
 //! above the pretrained prior within a few CPU minutes, with fresh prior samples and with
-//! the proposal cache, and both reach the same success. Prior and finetuned policy are
+//! the proposal cache, and both reach the same success (within 15 points). Prior and finetuned policy are
 //! evaluated on the same 200 fixed seeds.
 
 use dice_server::train::{run_demo, DemoOptions, DemoReport};
@@ -42,9 +42,11 @@ fn finetuning_lifts_success_by_25_points_with_and_without_the_proposal_cache() {
             r.finetuned_success
         );
     }
+    // 200 episodes give each rate a standard error of about 3.5 points, so two learners that
+    // reach the same success differ by less than 15 points (3 sigma of the difference).
     let gap = (fresh.finetuned_success - cached.finetuned_success).abs();
     assert!(
-        gap <= 0.1,
+        gap <= 0.15,
         "cached {:.3} vs fresh {:.3}",
         cached.finetuned_success,
         fresh.finetuned_success
