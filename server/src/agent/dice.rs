@@ -215,96 +215,68 @@ mod tests {
         assert_eq!(none, 0.0);
     }
 
-    #[test]
-    fn bc_filter_truth_table() {
-        // Rows: (improves, consistent) = (T,T), (T,F), (F,T), (F,F); eps = -0.5.
-        let q_cur = t(&[1.0, 1.0, 0.0, 0.0]).view([4, 1]);
-        let q_pre = t(&[0.0, 0.0, 1.0, 1.0]).view([4, 1]);
-        let q_buf = t(&[0.0, 1.0, 0.0, 1.0]);
-        let mc = t(&[1.0, 1.0, 1.0, 1.0]);
-        let demo = t(&[0.0, 0.0, 0.0, 0.0]);
+    /// The filter on one latent per row; each row is `[q_cur, q_pre, q_buffer, G_hat, is_demo]`.
+    fn filter(
+        rows: &[[f32; 5]],
+        variant: FilterVariant,
+        active: bool,
+        demo_keep_bc: bool,
+    ) -> Vec<f32> {
+        let col = |j: usize| t(&rows.iter().map(|r| r[j]).collect::<Vec<_>>());
+        let (q_cur, q_pre) = (col(0).view([-1, 1]), col(1).view([-1, 1]));
+        let (q_buffer, mc_return, is_demo) = (col(2), col(3), col(4));
         let x = FilterInputs {
             q_cur: &q_cur,
             q_pre: &q_pre,
-            q_buffer: &q_buf,
-            mc_return: &mc,
-            is_demo: &demo,
+            q_buffer: &q_buffer,
+            mc_return: &mc_return,
+            is_demo: &is_demo,
         };
-        let f = bc_filter(&x, -0.5, FilterVariant::BufferAction, true, true);
-        assert_eq!(vals(&f), vec![1.0, 0.0, 0.0, 0.0]);
-        let off = bc_filter(&x, -0.5, FilterVariant::BufferAction, false, true);
-        assert_eq!(vals(&off), vec![0.0; 4]);
+        vals(&bc_filter(&x, -0.5, variant, active, demo_keep_bc))
+    }
+
+    #[test]
+    fn bc_filter_truth_table() {
+        // (improves, consistent) = (T,T), (T,F), (F,T), (F,F) with eps = -0.5.
+        let rows = [
+            [1.0, 0.0, 0.0, 1.0, 0.0],
+            [1.0, 0.0, 1.0, 1.0, 0.0],
+            [0.0, 1.0, 0.0, 1.0, 0.0],
+            [0.0, 1.0, 1.0, 1.0, 0.0],
+        ];
+        assert_eq!(
+            filter(&rows, FilterVariant::BufferAction, true, true),
+            vec![1.0, 0.0, 0.0, 0.0]
+        );
+        assert_eq!(
+            filter(&rows, FilterVariant::BufferAction, false, true),
+            vec![0.0; 4]
+        );
     }
 
     #[test]
     fn bc_filter_keeps_bc_on_demo_rows() {
-        let q_cur = t(&[1.0, 1.0]).view([2, 1]);
-        let q_pre = t(&[0.0, 0.0]).view([2, 1]);
-        let q_buf = t(&[0.0, 0.0]);
-        let mc = t(&[1.0, 1.0]);
-        let demo = t(&[1.0, 0.0]);
-        let x = FilterInputs {
-            q_cur: &q_cur,
-            q_pre: &q_pre,
-            q_buffer: &q_buf,
-            mc_return: &mc,
-            is_demo: &demo,
-        };
+        let rows = [[1.0, 0.0, 0.0, 1.0, 1.0], [1.0, 0.0, 0.0, 1.0, 0.0]];
         assert_eq!(
-            vals(&bc_filter(
-                &x,
-                -0.5,
-                FilterVariant::BufferAction,
-                true,
-                true
-            )),
+            filter(&rows, FilterVariant::BufferAction, true, true),
             vec![0.0, 1.0]
         );
         assert_eq!(
-            vals(&bc_filter(
-                &x,
-                -0.5,
-                FilterVariant::BufferAction,
-                true,
-                false
-            )),
+            filter(&rows, FilterVariant::BufferAction, true, false),
             vec![1.0, 1.0]
         );
     }
 
     #[test]
     fn bc_filter_current_action_variant_scores_a_cur() {
-        // q_cur - G = 1.0 - 2.0 = -1.0 <= -0.5 passes; q_buffer is ignored.
-        let q_cur = t(&[1.0]).view([1, 1]);
-        let q_pre = t(&[0.0]).view([1, 1]);
-        let q_buf = t(&[10.0]);
-        let mc = t(&[2.0]);
-        let demo = t(&[0.0]);
-        let x = FilterInputs {
-            q_cur: &q_cur,
-            q_pre: &q_pre,
-            q_buffer: &q_buf,
-            mc_return: &mc,
-            is_demo: &demo,
-        };
+        // q_cur - G = 1.0 - 2.0 = -1.0 <= -0.5 passes; q_buffer - G = 8 does not.
+        let rows = [[1.0, 0.0, 10.0, 2.0, 0.0]];
         assert_eq!(
-            vals(&bc_filter(
-                &x,
-                -0.5,
-                FilterVariant::CurrentAction,
-                true,
-                true
-            )),
+            filter(&rows, FilterVariant::CurrentAction, true, true),
             vec![1.0]
         );
         assert_eq!(
-            vals(&bc_filter(
-                &x,
-                -0.5,
-                FilterVariant::BufferAction,
-                true,
-                true
-            )),
+            filter(&rows, FilterVariant::BufferAction, true, true),
             vec![0.0]
         );
     }
