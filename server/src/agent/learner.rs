@@ -118,31 +118,17 @@ impl Agent {
         }
     }
 
-    /// Latents and base chunks for `k` candidates per state: from the cache when on
-    /// (`k` of the `M` stored proposals, drawn with replacement), else fresh prior samples.
-    /// Returns `(z, a_pre)` as `[B*k, C]`.
-    fn proposals_for(
-        &mut self,
-        states: &Tensor,
-        k: i64,
-        cached: Option<&Tensor>,
-    ) -> Result<(Tensor, Tensor)> {
+    /// `k` of the `M` cached proposals per state, drawn with replacement, from `bank`
+    /// `[B, M, 2C]` (z ‖ a_pre). Returns `(z, a_pre)` as `[B*k, C]`.
+    fn cached_proposals(&mut self, bank: &Tensor, k: i64) -> (Tensor, Tensor) {
         let c = self.cfg.chunk_dim() as i64;
-        let b = states.size()[0];
-        if let Some(bank) = cached {
-            let m = bank.size()[1];
-            let idx = noise::indices(&mut self.rng, (b * k) as usize, m)
-                .to_device(self.device)
-                .view([b, k, 1])
-                .expand([b, k, 2 * c], false);
-            let picked = bank.gather(1, &idx, false).reshape([b * k, 2 * c]);
-            return Ok((picked.narrow(1, 0, c), picked.narrow(1, c, c)));
-        }
-        let z = noise::gaussian(&mut self.rng, (b * k * c) as usize)
-            .view([b * k, c])
-            .to_device(self.device);
-        let a_pre = self.nets.prior.sample(&repeat_rows(states, k), &z)?;
-        Ok((z, a_pre))
+        let (b, m) = (bank.size()[0], bank.size()[1]);
+        let idx = noise::indices(&mut self.rng, (b * k) as usize, m)
+            .to_device(self.device)
+            .view([b, k, 1])
+            .expand([b, k, 2 * c], false);
+        let picked = bank.gather(1, &idx, false).reshape([b * k, 2 * c]);
+        (picked.narrow(1, 0, c), picked.narrow(1, c, c))
     }
 
     /// Fresh-sample proposals for the actor (`k_a` per state) and target (`k_t` per next
@@ -158,9 +144,7 @@ impl Agent {
         let b = obs.size()[0];
         let states = Tensor::cat(&[repeat_rows(obs, k_a), repeat_rows(next_obs, k_t)], 0);
         let rows = states.size()[0];
-        let z = noise::gaussian(&mut self.rng, (rows * c) as usize)
-            .view([rows, c])
-            .to_device(self.device);
+        let z = noise::gaussian_shaped(&mut self.rng, &[rows, c], self.device);
         let a_pre = self.nets.prior.sample(&states, &z)?;
         let (na, nt) = (b * k_a, b * k_t);
         Ok([
@@ -259,8 +243,8 @@ impl Agent {
         );
         let [(z, a_pre), (z_next, a_pre_next)] = match &batch.proposals {
             Some((p, np)) => [
-                self.proposals_for(&batch.obs, k_a, Some(p))?,
-                self.proposals_for(&batch.next_obs, k_t, Some(np))?,
+                self.cached_proposals(p, k_a),
+                self.cached_proposals(np, k_t),
             ],
             None => self.fresh_proposals(&batch.obs, &batch.next_obs, k_a, k_t)?,
         };

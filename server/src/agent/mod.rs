@@ -353,13 +353,8 @@ impl Agent {
             0,
         )
         .to_device(self.device);
-        let z = self
-            .latents(2 * n * m as i64 * c)?
-            .view([2 * n, m as i64, c]);
-        let obs_rep = states
-            .unsqueeze(1)
-            .expand([2 * n, m as i64, o], false)
-            .reshape([-1, o]);
+        let z = noise::gaussian_shaped(&mut self.rng, &[2 * n, m as i64, c], self.device);
+        let obs_rep = repeat_rows(&states, m as i64);
         let a_pre = self
             .nets
             .prior
@@ -373,11 +368,6 @@ impl Agent {
         tr.next_proposals = Some(flat[half..].to_vec());
         tr.proposals = Some(flat[..half].to_vec());
         Ok(())
-    }
-
-    /// `n` standard-normal latents from the agent's own seeded stream, on the device.
-    fn latents(&mut self, n: i64) -> Result<Tensor> {
-        Ok(noise::gaussian(&mut self.rng, n as usize).to_device(self.device))
     }
 
     /// Env steps staged but not yet committed (open episodes).

@@ -12,6 +12,12 @@ pub fn gaussian(rng: &mut impl Rng, n: usize) -> Tensor {
     Tensor::from_slice(&v)
 }
 
+/// Standard-normal values from `rng` shaped `shape`, on `device`.
+pub fn gaussian_shaped(rng: &mut impl Rng, shape: &[i64], device: tch::Device) -> Tensor {
+    let n = shape.iter().product::<i64>().max(0) as usize;
+    gaussian(rng, n).view(shape).to_device(device)
+}
+
 /// `n` standard-normal values that are a pure function of `seed`.
 pub fn gaussian_seeded(seed: u64, n: usize) -> Tensor {
     gaussian(&mut StdRng::seed_from_u64(seed), n)

@@ -97,9 +97,7 @@ impl Prior for DiffusionPrior {
             .to_device(dev)
             .index_select(0, &idx)
             .unsqueeze(-1);
-        let eps = noise::gaussian(rng, chunk.numel())
-            .view_as(chunk)
-            .to_device(dev);
+        let eps = noise::gaussian_shaped(rng, &chunk.size(), dev);
         let x_t = ab.sqrt() * chunk + (-&ab + 1.0).sqrt() * &eps;
         let t = idx.to_kind(Kind::Float) / self.train_steps() as f64;
         let pred = self.net.forward(&x_t, &self.net.condition(obs), &t);

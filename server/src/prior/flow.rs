@@ -49,9 +49,7 @@ impl Prior for FlowPrior {
 
     fn bc_loss(&self, obs: &Tensor, chunk: &Tensor, rng: &mut StdRng) -> Result<Tensor> {
         let n = chunk.size()[0];
-        let eps = noise::gaussian(rng, chunk.numel())
-            .view_as(chunk)
-            .to_device(chunk.device());
+        let eps = noise::gaussian_shaped(rng, &chunk.size(), chunk.device());
         let t = noise::uniform(rng, n as usize).to_device(chunk.device());
         let tc = t.unsqueeze(-1);
         let x_t = &tc * chunk + (-&tc + 1.0) * &eps;
