@@ -22,6 +22,12 @@ pub enum DiceError {
     /// Something that should exist does not (an agent, a checkpoint).
     #[error("not found: {0}")]
     NotFound(String),
+    /// A limit was hit (queue full, too many agents, message too large).
+    #[error("resource exhausted: {0}")]
+    ResourceExhausted(String),
+    /// The request's deadline passed before it was served.
+    #[error("deadline exceeded: {0}")]
+    DeadlineExceeded(String),
     /// A file could not be read or written.
     #[error("io error on {path}: {source}")]
     Io {

@@ -16,6 +16,7 @@ pub mod nets;
 pub mod optim;
 pub mod prior;
 pub mod replay;
+pub mod service;
 pub mod train;
 
 pub use agent::Agent;

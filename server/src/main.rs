@@ -1,10 +1,16 @@
-//! The `dice` command line: `dice demo`, `dice bench`, `dice config`.
+//! The `dice` command line: `dice serve`, `dice serve-env`, `dice finetune`, `dice demos`,
+//! `dice demo`, `dice bench`, `dice config`.
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use dice_client::{run_finetune, FinetuneOptions};
 use dice_server::bench::{bench_learner_case, CASES};
 use dice_server::config::Config;
 use dice_server::device::{describe, DeviceChoice};
+use dice_server::service::batcher::BatchLimits;
+use dice_server::service::{
+    serve_agents, serve_env, shutdown_signal, ServeOptions, DEFAULT_MAX_MESSAGE_BYTES,
+};
 use dice_server::train::{run_demo, DemoOptions};
 use std::path::PathBuf;
 
@@ -48,6 +54,84 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Serve the Agent service (plus grpc.health.v1 and reflection) until SIGINT/SIGTERM.
+    Serve {
+        /// Address to listen on (port 0 picks a free one; the bound address is printed).
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        addr: String,
+        /// Data folder: checkpoints go to DATA_DIR/checkpoints.
+        #[arg(long, default_value = "dice-data")]
+        data_dir: PathBuf,
+        #[command(flatten)]
+        limits: ServeLimits,
+    },
+    /// Serve a built-in task as the Env service.
+    ServeEnv {
+        /// Task id.
+        #[arg(long, default_value = "builtin")]
+        task: String,
+        /// Address to listen on (port 0 picks a free one; the bound address is printed).
+        #[arg(long, default_value = "127.0.0.1:50061")]
+        addr: String,
+    },
+    /// Write expert demonstrations of a built-in task to a demo file.
+    Demos {
+        /// Task id.
+        #[arg(long, default_value = "builtin")]
+        task: String,
+        /// Successful episodes to keep.
+        #[arg(long, default_value_t = 30)]
+        episodes: usize,
+        /// Expert action noise (std).
+        #[arg(long, default_value_t = 0.5)]
+        noise: f32,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output file (length-delimited dice.v1.Episode messages).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Finetune against remote Env services: pretrain on demos, step every env
+    /// concurrently with server-side background training, evaluate on fixed seeds.
+    Finetune {
+        /// Env service address (repeatable: one per simulator).
+        #[arg(long = "env-endpoint", required = true)]
+        env_endpoints: Vec<String>,
+        /// Demo file (see `dice demos`).
+        #[arg(long)]
+        demos: PathBuf,
+        /// Config preset.
+        #[arg(long, default_value = "builtin")]
+        preset: String,
+        /// Overrides `section.key=value` (repeatable).
+        #[arg(long = "set", short = 's')]
+        overrides: Vec<String>,
+        /// Online env steps over all endpoints.
+        #[arg(long, default_value_t = 20_000)]
+        env_steps: u64,
+        /// Evaluation episodes for the prior and the finetuned policy (same seeds); 0 skips.
+        #[arg(long, default_value_t = 0)]
+        eval_episodes: usize,
+        /// Master seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Agent service to use; without it one runs in this process.
+        #[arg(long)]
+        server: Option<String>,
+        /// Data folder of the in-process server.
+        #[arg(long, default_value = "dice-data")]
+        data_dir: PathBuf,
+        /// Save the finetuned agent under this checkpoint name.
+        #[arg(long)]
+        checkpoint: Option<String>,
+        /// Print the report as one JSON line.
+        #[arg(long)]
+        json: bool,
+        /// Hide progress bars.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -62,6 +146,50 @@ enum Cmd {
         #[arg(long = "set", short = 's')]
         overrides: Vec<String>,
     },
+}
+
+/// Message and batching limits of `dice serve`.
+#[derive(clap::Args, Clone, Copy)]
+struct ServeLimits {
+    /// Largest message accepted and sent, bytes.
+    #[arg(long, default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]
+    max_message_bytes: usize,
+    /// Most observation rows per batched forward pass (1 turns batching off).
+    #[arg(long, default_value_t = 64)]
+    max_batch_rows: usize,
+    /// Longest wait for more act requests after the first, microseconds.
+    #[arg(long, default_value_t = 2000)]
+    max_wait_us: u64,
+}
+
+impl ServeLimits {
+    fn options(self, data_dir: PathBuf, device: tch::Device) -> ServeOptions {
+        ServeOptions {
+            data_dir,
+            max_message_bytes: self.max_message_bytes,
+            limits: BatchLimits {
+                max_rows: self.max_batch_rows.max(1),
+                max_wait_us: self.max_wait_us,
+            },
+            device,
+        }
+    }
+}
+
+/// Binds `addr` and prints the bound address (the line scripts wait for).
+async fn bind(addr: &str) -> Result<tokio::net::TcpListener> {
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("binding {addr}"))?;
+    println!("listening on {}", listener.local_addr()?);
+    std::io::Write::flush(&mut std::io::stdout())?;
+    Ok(listener)
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
 }
 
 #[derive(Subcommand)]
@@ -187,6 +315,103 @@ fn main() -> Result<()> {
                 "{}",
                 serde_json::json!({ "task": "builtin", "steps_per_s": sps })
             );
+        }
+        Cmd::Serve {
+            addr,
+            data_dir,
+            limits,
+        } => {
+            let opts = limits.options(data_dir, device);
+            tracing::info!(device = %describe(device), ?opts, "serving");
+            runtime()?.block_on(async {
+                let listener = bind(&addr).await?;
+                serve_agents(listener, opts, shutdown_signal()).await
+            })?;
+        }
+        Cmd::ServeEnv { task, addr } => {
+            runtime()?.block_on(async {
+                let listener = bind(&addr).await?;
+                serve_env(listener, &task, shutdown_signal()).await
+            })?;
+        }
+        Cmd::Demos {
+            task,
+            episodes,
+            noise,
+            seed,
+            out,
+        } => {
+            let demos = dice_server::envs::collect_demos(&task, episodes, noise, seed, true)?;
+            let eps: Vec<_> = demos
+                .iter()
+                .map(|d| {
+                    dice_client::demos::episode(
+                        &d.obs,
+                        &d.actions,
+                        &d.rewards,
+                        d.terminated,
+                        d.obs_dim,
+                        d.act_dim,
+                    )
+                })
+                .collect();
+            dice_client::demos::write_episodes(&out, &eps)?;
+            eprintln!("wrote {} episodes to {}", eps.len(), out.display());
+        }
+        Cmd::Finetune {
+            env_endpoints,
+            demos,
+            preset,
+            overrides,
+            env_steps,
+            eval_episodes,
+            seed,
+            server,
+            data_dir,
+            checkpoint,
+            json,
+            quiet,
+        } => {
+            let report = runtime()?.block_on(async {
+                let server = match server {
+                    Some(s) => s,
+                    None => {
+                        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+                        let addr = listener.local_addr()?.to_string();
+                        let opts = ServeLimits {
+                            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+                            max_batch_rows: 64,
+                            max_wait_us: 2000,
+                        }
+                        .options(data_dir, device);
+                        tokio::spawn(serve_agents(listener, opts, std::future::pending()));
+                        addr
+                    }
+                };
+                run_finetune(&FinetuneOptions {
+                    server,
+                    env_endpoints,
+                    preset,
+                    overrides,
+                    demos,
+                    env_steps,
+                    eval_episodes,
+                    seed,
+                    checkpoint,
+                    progress: !quiet,
+                })
+                .await
+            })?;
+            if !json {
+                eprintln!(
+                    "{} env steps over {} endpoints, {} grad steps, {:.0} s",
+                    report.env_steps,
+                    report.endpoints.len(),
+                    report.grad_steps,
+                    report.wall_s
+                );
+            }
+            println!("{}", serde_json::to_string(&report)?);
         }
         Cmd::Config { preset, overrides } => {
             print!("{}", Config::resolve(&preset, &overrides)?.to_toml());

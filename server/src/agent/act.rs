@@ -3,8 +3,11 @@
 
 use super::dice::{self, HeadReduction};
 use super::noise;
-use super::{repeat_rows, to_tensor, to_vec, Agent};
+use super::normalize::Normalizer;
+use super::{repeat_rows, to_tensor, to_vec, Agent, Nets};
+use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
+use rand::Rng;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
@@ -65,9 +68,57 @@ pub struct ActOutput {
     pub policy_version: u64,
 }
 
+/// What acting needs, borrowed: an [`Agent`]'s own networks, or the service's snapshot of
+/// published weights.
+pub struct Policy<'a> {
+    /// Resolved configuration.
+    pub cfg: &'a Config,
+    /// Observation/action normaliser.
+    pub norm: &'a Normalizer,
+    /// Networks.
+    pub nets: &'a Nets,
+    /// Version of these weights, echoed in every output.
+    pub version: u64,
+}
+
 impl Agent {
-    /// Chooses one chunk per state.
+    /// The acting view of this agent's current weights.
+    pub fn policy(&self) -> Policy<'_> {
+        Policy {
+            cfg: &self.cfg,
+            norm: &self.norm,
+            nets: &self.nets,
+            version: self.counters.policy_version,
+        }
+    }
+
+    /// Chooses one chunk per state; unseeded requests draw their seed from the agent's
+    /// stream.
     pub fn act(&mut self, req: &ActRequest<'_>) -> Result<ActOutput> {
+        let seed = req.seed.unwrap_or_else(|| self.rng.random());
+        let mut out = self.policy().act_batch(&[req], &[seed])?;
+        Ok(out.pop().expect("one output per request. This is a bug."))
+    }
+
+    /// The acting mode for online rollouts: one latent during the warm-up, then best-of-N.
+    pub fn rollout_mode(&self) -> ActMode {
+        rollout_mode(&self.cfg, self.counters.env_steps)
+    }
+}
+
+/// The acting mode for online rollouts after `env_steps` steps: one latent during the
+/// warm-up, then best-of-N.
+pub fn rollout_mode(cfg: &Config, env_steps: u64) -> ActMode {
+    if env_steps < cfg.act.warmup_env_steps {
+        ActMode::Residual
+    } else {
+        ActMode::BestOfN
+    }
+}
+
+impl Policy<'_> {
+    /// Checks one request against the config: returns `(states S, candidates K)`.
+    pub fn shape_of(&self, req: &ActRequest<'_>) -> Result<(usize, usize)> {
         let (o, c) = (self.cfg.task.obs_dim, self.cfg.chunk_dim());
         if req.obs.is_empty() || !req.obs.len().is_multiple_of(o) {
             return Err(DiceError::invalid(
@@ -88,58 +139,116 @@ impl Agent {
                 k,
             ));
         }
-        let n = s * k * c;
-        let mut obs = req.obs.to_vec();
-        self.norm.obs.normalize(&mut obs);
-        let obs = to_tensor(&obs, o, self.device);
-        let (z, a_pre) = match &req.external {
-            Some(ext) => {
-                if ext.z.len() != n || ext.base.len() != n {
-                    return Err(DiceError::invalid(
-                        "base_chunks/noise",
-                        format!("{n} values each (S={s} x K={k} x {c})"),
-                        format!("{} and {}", ext.base.len(), ext.z.len()),
-                    ));
+        let external = self.nets.prior.kind() == PriorKind::External;
+        match (&req.external, external) {
+            (None, true) => {
+                return Err(DiceError::invalid(
+                    "base_chunks",
+                    format!("S={s} x K={k} base chunks from the client (the prior is external)"),
+                    "none",
+                ))
+            }
+            (Some(ext), _) if ext.z.len() != s * k * c || ext.base.len() != s * k * c => {
+                return Err(DiceError::invalid(
+                    "base_chunks/noise",
+                    format!("{} values each (S={s} x K={k} x {c})", s * k * c),
+                    format!("{} and {}", ext.base.len(), ext.z.len()),
+                ))
+            }
+            _ => {}
+        }
+        Ok((s, k))
+    }
+
+    /// Acts on several requests in one forward pass. They must share the mode, `K` and
+    /// whether proposals are external; request `i` draws its latents from `seeds[i]`, so
+    /// its output does not depend on what it was batched with.
+    pub fn act_batch(&self, reqs: &[&ActRequest<'_>], seeds: &[u64]) -> Result<Vec<ActOutput>> {
+        let (o, c) = (self.cfg.task.obs_dim, self.cfg.chunk_dim());
+        let first = reqs
+            .first()
+            .ok_or_else(|| DiceError::invalid("requests", "at least one act request", 0))?;
+        let (_, k) = self.shape_of(first)?;
+        let mut sizes = Vec::with_capacity(reqs.len());
+        let (mut obs, mut z, mut base) = (Vec::new(), Vec::new(), Vec::new());
+        for (req, seed) in reqs.iter().zip(seeds) {
+            let (s, k_req) = self.shape_of(req)?;
+            if k_req != k
+                || req.mode != first.mode
+                || req.external.is_some() != first.external.is_some()
+            {
+                return Err(DiceError::invalid(
+                    "requests",
+                    format!("one mode, K = {k} and one proposal source per batch"),
+                    format!("K = {k_req}"),
+                ));
+            }
+            sizes.push(s);
+            obs.extend_from_slice(req.obs);
+            match &req.external {
+                Some(ext) => {
+                    z.extend_from_slice(ext.z);
+                    base.extend_from_slice(ext.base);
                 }
-                let mut base = ext.base.to_vec();
-                self.norm.act.normalize(&mut base);
-                (
-                    to_tensor(ext.z, c, self.device),
-                    Some(to_tensor(&base, c, self.device)),
-                )
+                None => z.extend(noise::gaussian_values(*seed, s * k * c)),
             }
-            None => {
-                let z = match req.seed {
-                    Some(seed) => noise::gaussian_seeded(seed, n),
-                    None => noise::gaussian(&mut self.rng, n),
-                };
-                (
-                    z.view([(s * k) as i64, c as i64]).to_device(self.device),
-                    None,
-                )
-            }
-        };
+        }
+        let s_total: usize = sizes.iter().sum();
+        self.norm.obs.normalize(&mut obs);
+        let obs = to_tensor(&obs, o, self.cfg_device());
+        let z = to_tensor(&z, c, self.cfg_device());
+        let a_pre = first.external.as_ref().map(|_| {
+            self.norm.act.normalize(&mut base);
+            to_tensor(&base, c, self.cfg_device())
+        });
         let (chunk, q, idx, cands, q_heads) =
-            tch::no_grad(|| self.select(&obs, &z, a_pre, req.mode, k as i64))?;
+            tch::no_grad(|| self.select(&obs, &z, a_pre, first.mode, k as i64))?;
         let mut chunks = to_vec(&chunk)?;
         self.norm.act.denormalize(&mut chunks);
-        let (candidates, q_heads) = if req.return_candidates {
+        let q = to_vec(&q)?;
+        let chosen: Vec<i64> = Vec::try_from(idx.to_device(tch::Device::Cpu))?;
+        let want = reqs.iter().any(|r| r.return_candidates);
+        let (cands, q_heads) = if want {
             let mut cv = to_vec(&cands)?;
             self.norm.act.denormalize(&mut cv);
-            (Some(cv), Some(to_vec(&q_heads)?))
+            (cv, to_vec(&q_heads)?)
         } else {
-            (None, None)
+            (Vec::new(), Vec::new())
         };
-        Ok(ActOutput {
-            states: s,
-            k,
-            chunks,
-            q: to_vec(&q)?,
-            chosen: Vec::try_from(idx.to_device(tch::Device::Cpu))?,
-            candidates,
-            q_heads,
-            policy_version: self.counters.policy_version,
-        })
+        let e = self.nets.heads() as usize;
+        let mut outs = Vec::with_capacity(reqs.len());
+        let mut off = 0;
+        for (req, &s) in reqs.iter().zip(&sizes) {
+            let rows = off..off + s;
+            let (candidates, heads) = if req.return_candidates {
+                let heads = (0..e)
+                    .flat_map(|h| &q_heads[(h * s_total + off) * k..(h * s_total + off + s) * k])
+                    .copied()
+                    .collect();
+                (
+                    Some(cands[off * k * c..(off + s) * k * c].to_vec()),
+                    Some(heads),
+                )
+            } else {
+                (None, None)
+            };
+            outs.push(ActOutput {
+                states: s,
+                k,
+                chunks: chunks[rows.start * c..rows.end * c].to_vec(),
+                q: q[rows.clone()].to_vec(),
+                chosen: chosen[rows].to_vec(),
+                candidates,
+                q_heads: heads,
+                policy_version: self.version,
+            });
+            off += s;
+        }
+        Ok(outs)
+    }
+
+    fn cfg_device(&self) -> tch::Device {
+        self.nets.prior_vs.device()
     }
 
     /// Candidates and selection on normalised tensors: `obs` `[S, o]`, `z` `[S*K, C]`.
@@ -179,14 +288,5 @@ impl Agent {
             .squeeze_dim(1);
         let q_chosen = q.gather(1, &idx.view([s, 1]), false).squeeze_dim(1);
         Ok((chosen, q_chosen, idx, cand, q_heads))
-    }
-
-    /// The acting mode for online rollouts: one latent during the warm-up, then best-of-N.
-    pub fn rollout_mode(&self) -> ActMode {
-        if self.counters.env_steps < self.cfg.act.warmup_env_steps {
-            ActMode::Residual
-        } else {
-            ActMode::BestOfN
-        }
     }
 }

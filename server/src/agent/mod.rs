@@ -16,7 +16,7 @@ use crate::config::{Config, Precision, PriorKind, ResidualBound};
 use crate::error::{DiceError, Result};
 use crate::nets::{EnsembleMlp, Mlp};
 use crate::optim::Adam;
-use crate::prior::pretrain::{pretrain, BcData, PretrainModels, PretrainReport};
+use crate::prior::pretrain::{pretrain, BcData, PretrainModels, PretrainReport, PretrainTick};
 use crate::prior::{build_prior, Prior};
 use crate::replay::{
     self, build_chunk_transitions, Batch, ChunkTransitions, Episode, EpisodeStager, MixedReplay,
@@ -146,6 +146,60 @@ impl Nets {
     pub fn heads(&self) -> i64 {
         self.critic.heads()
     }
+
+    /// Deep copies of the weights acting reads (actor, critic and, with `with_prior`, the
+    /// prior), keyed by store and variable name, for publishing to an acting snapshot.
+    pub fn acting_weights(&self, with_prior: bool) -> Vec<(String, Tensor)> {
+        let mut stores = vec![("actor", &self.actor_vs), ("critic", &self.critic_vs)];
+        if with_prior {
+            stores.push(("prior", &self.prior_vs));
+        }
+        tch::no_grad(|| {
+            stores
+                .into_iter()
+                .flat_map(|(store, vs)| {
+                    vs.variables()
+                        .into_iter()
+                        .map(move |(k, t)| (format!("{store}:{k}"), t.copy()))
+                })
+                .collect()
+        })
+    }
+
+    /// Copies weights from [`Nets::acting_weights`] into these networks in place.
+    pub fn load_acting_weights(&mut self, weights: &[(String, Tensor)]) -> Result<()> {
+        let stores = [
+            ("actor", self.actor_vs.variables()),
+            ("critic", self.critic_vs.variables()),
+            ("prior", self.prior_vs.variables()),
+        ];
+        tch::no_grad(|| {
+            for (key, src) in weights {
+                let dst = key.split_once(':').and_then(|(store, name)| {
+                    stores
+                        .iter()
+                        .find(|(s, _)| *s == store)
+                        .and_then(|(_, vars)| vars.get(name))
+                });
+                let Some(dst) = dst else {
+                    return Err(DiceError::invalid(
+                        "weights",
+                        "a variable of these networks",
+                        key,
+                    ));
+                };
+                if dst.size() != src.size() {
+                    return Err(DiceError::invalid(
+                        key.as_str(),
+                        format!("shape {:?}", dst.size()),
+                        format!("{:?}", src.size()),
+                    ));
+                }
+                dst.shallow_clone().copy_(src);
+            }
+            Ok(())
+        })
+    }
 }
 
 /// The agent: networks, optimisers, normaliser, replay and counters.
@@ -221,6 +275,17 @@ impl Agent {
         ckpt_dir: Option<&Path>,
         progress: bool,
     ) -> Result<PretrainReport> {
+        self.pretrain_with(demos, ckpt_dir, progress, &mut |_| {})
+    }
+
+    /// [`Agent::pretrain`] that also reports progress to `on_tick` (the service streams it).
+    pub fn pretrain_with(
+        &mut self,
+        demos: &[Episode],
+        ckpt_dir: Option<&Path>,
+        progress: bool,
+        on_tick: &mut dyn FnMut(&PretrainTick),
+    ) -> Result<PretrainReport> {
         if self.cfg.prior.kind == PriorKind::External {
             return Err(DiceError::FailedPrecondition(
                 "an external prior is not pretrained here".into(),
@@ -252,6 +317,7 @@ impl Agent {
             ckpt_dir,
             self.cfg.seed,
             progress,
+            on_tick,
         );
         self.nets.prior_vs.freeze();
         self.finalize_prior();
@@ -262,9 +328,7 @@ impl Agent {
     /// Switches the frozen prior to its configured sampling precision. Call once its
     /// weights are final (after pretraining or loading).
     pub fn finalize_prior(&mut self) {
-        if self.cfg.prior.precision == Precision::Bf16 {
-            self.nets.prior_vs.set_kind(Kind::BFloat16);
-        }
+        finalize_prior(&mut self.nets, &self.cfg);
     }
 
     /// Normalised BC pairs (every start step, padded chunks) from raw episodes.
@@ -373,6 +437,13 @@ impl Agent {
     /// Env steps staged but not yet committed (open episodes).
     pub fn staged_steps(&self) -> usize {
         self.stager.staged_steps()
+    }
+}
+
+/// Switches a frozen prior to its configured sampling precision once its weights are final.
+pub fn finalize_prior(nets: &mut Nets, cfg: &Config) {
+    if cfg.prior.precision == Precision::Bf16 {
+        nets.prior_vs.set_kind(Kind::BFloat16);
     }
 }
 

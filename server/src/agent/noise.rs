@@ -19,8 +19,14 @@ pub fn gaussian_shaped(rng: &mut impl Rng, shape: &[i64], device: tch::Device) -
 }
 
 /// `n` standard-normal values that are a pure function of `seed`.
+pub fn gaussian_values(seed: u64, n: usize) -> Vec<f32> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    (0..n).map(|_| rng.sample(StandardNormal)).collect()
+}
+
+/// [`gaussian_values`] as a 1-D CPU tensor.
 pub fn gaussian_seeded(seed: u64, n: usize) -> Tensor {
-    gaussian(&mut StdRng::seed_from_u64(seed), n)
+    Tensor::from_slice(&gaussian_values(seed, n))
 }
 
 /// `n` values uniform in [0, 1) as a 1-D CPU tensor.

@@ -45,6 +45,19 @@ pub struct PretrainReport {
     pub chosen_step: usize,
 }
 
+/// Progress of pretraining, reported every 1% of the steps and at every checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PretrainTick {
+    /// Steps done.
+    pub step: usize,
+    /// Steps in total.
+    pub total: usize,
+    /// Mean training loss since the previous tick.
+    pub train_loss: f64,
+    /// Validation loss of the EMA weights at this step (at checkpoints only).
+    pub val_loss: Option<f64>,
+}
+
 /// A model under training and its EMA copy (same architecture, separate stores).
 pub struct PretrainModels<'a> {
     /// Trained weights.
@@ -84,6 +97,7 @@ pub fn validation_loss(prior: &dyn Prior, data: &BcData, seed: u64) -> Result<f6
 /// `val` every `cfg.checkpoint_every` steps, writes `prior_step{N}.safetensors` (EMA) and
 /// `prior_raw_step{N}.safetensors` (trained weights) files into
 /// `ckpt_dir` when given, and leaves the selected EMA weights in `models.ema_vs`.
+#[allow(clippy::too_many_arguments)]
 pub fn pretrain(
     cfg: &PretrainConfig,
     models: PretrainModels<'_>,
@@ -92,6 +106,7 @@ pub fn pretrain(
     ckpt_dir: Option<&Path>,
     seed: u64,
     show_progress: bool,
+    on_tick: &mut dyn FnMut(&PretrainTick),
 ) -> Result<PretrainReport> {
     if train.is_empty() {
         return Err(DiceError::FailedPrecondition(
@@ -117,6 +132,8 @@ pub fn pretrain(
     };
     let mut best: Option<(f64, Vec<(String, Tensor)>)> = None;
     let mut running = 0.0;
+    let (mut tick_loss, mut tick_n) = (0.0, 0usize);
+    let tick_every = (cfg.steps / 100).max(1);
     let n = train.len();
     let device = train.obs.device();
     for step in 1..=cfg.steps {
@@ -129,7 +146,11 @@ pub fn pretrain(
         let grads = opt.grads(&loss);
         opt.step(&grads);
         crate::agent::dice::polyak_update(models.ema_vs, models.train_vs, 1.0 - cfg.ema_decay);
-        running += f64::try_from(&loss)?;
+        let loss = f64::try_from(&loss)?;
+        running += loss;
+        tick_loss += loss;
+        tick_n += 1;
+        let mut val_loss = None;
         if step % cfg.checkpoint_every.max(1) == 0 || step == cfg.steps {
             let every = (step - 1) % cfg.checkpoint_every.max(1) + 1;
             let train_loss = running / every as f64;
@@ -137,6 +158,7 @@ pub fn pretrain(
             let v = validation_loss(models.ema, val, seed + 1)?;
             report.train_loss.push((step, train_loss));
             report.val_loss.push((step, v));
+            val_loss = Some(v);
             pb.set_message(format!("loss {train_loss:.4} val {v:.4}"));
             if let Some(dir) = ckpt_dir {
                 use crate::agent::checkpoint::save_var_store;
@@ -166,6 +188,15 @@ pub fn pretrain(
             }
         }
         pb.inc(1);
+        if step % tick_every == 0 || val_loss.is_some() {
+            on_tick(&PretrainTick {
+                step,
+                total: cfg.steps,
+                train_loss: tick_loss / tick_n.max(1) as f64,
+                val_loss,
+            });
+            (tick_loss, tick_n) = (0.0, 0);
+        }
     }
     pb.finish_and_clear();
     if let Some((_, snapshot)) = best {

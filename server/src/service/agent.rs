@@ -1,0 +1,491 @@
+//! The `dice.v1.Agent` gRPC service. Each handler validates, converts, calls the engine
+//! (on a blocking thread when it computes) and maps errors through `status_of`.
+
+use super::batcher::ActJob;
+use super::convert::{self, f32_rows, f32_tensor, i64_tensor, spec};
+use super::registry::{check_name, dir_bytes, AgentHandle, AgentSource, Registry};
+use super::{deadline_of, status_of, ServeOptions};
+use crate::agent::act::{rollout_mode, ActMode};
+use crate::agent::Counters;
+use crate::config::{Config, PriorKind, PRESETS};
+use crate::error::DiceError;
+use dice_client::pb::{self, agent_server};
+use futures::StreamExt;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
+
+/// Most act messages of one `ActStream` in flight at once.
+const STREAM_IN_FLIGHT: usize = 64;
+/// Most gradient steps per `Train` call.
+const MAX_TRAIN_STEPS: u32 = 10_000;
+
+type Res<T> = Result<Response<T>, Status>;
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+/// The agent service over a registry.
+#[derive(Clone)]
+pub struct AgentService {
+    registry: Arc<Registry>,
+    opts: Arc<ServeOptions>,
+}
+
+impl AgentService {
+    /// A service over `registry`.
+    pub fn new(registry: Arc<Registry>, opts: Arc<ServeOptions>) -> Self {
+        Self { registry, opts }
+    }
+
+    fn agent(&self, id: &str) -> Result<Arc<AgentHandle>, Status> {
+        self.registry.get(id).map_err(status_of)
+    }
+
+    /// Validates one act message, queues it and waits for the batched reply.
+    async fn act_inner(
+        &self,
+        req: pb::ActRequest,
+        deadline: Option<Instant>,
+    ) -> Result<pb::ActResponse, Status> {
+        let received = Instant::now();
+        let handle = self.agent(&req.agent_id)?;
+        handle.require_ready().map_err(status_of)?;
+        let job = act_job(&handle.config(), &handle, &req, deadline).map_err(status_of)?;
+        let reply = handle.batcher.submit(job).await.map_err(|_| {
+            Status::unavailable("the act queue of this agent is gone (agent deleted)")
+        })?;
+        let (out, t) = reply.map_err(status_of)?;
+        let cfg = handle.config();
+        let (h, a, s, k) = (cfg.task.horizon, cfg.task.act_dim, out.states, out.k);
+        let e = out.q_heads.as_ref().map_or(0, |q| q.len() / (s * k).max(1));
+        Ok(pb::ActResponse {
+            request_id: req.request_id,
+            chunks: Some(f32_tensor(&out.chunks, &[s, h, a])),
+            q: Some(f32_tensor(&out.q, &[s])),
+            chosen: Some(i64_tensor(&out.chosen, &[s])),
+            candidates: out
+                .candidates
+                .as_ref()
+                .map(|c| f32_tensor(c, &[s, k, h, a])),
+            q_heads: out.q_heads.as_ref().map(|q| f32_tensor(q, &[e, s, k])),
+            policy_version: out.policy_version,
+            timings: Some(pb::ActTimings {
+                queue_us: t.queue_us,
+                compute_us: t.compute_us,
+                total_us: received.elapsed().as_micros() as u64,
+                batch_rows: t.batch_rows,
+                batch_requests: t.batch_requests,
+            }),
+        })
+    }
+}
+
+/// An act message checked against the agent's specs and limits, as a batcher job.
+fn act_job(
+    cfg: &Config,
+    handle: &AgentHandle,
+    req: &pb::ActRequest,
+    deadline: Option<Instant>,
+) -> crate::error::Result<ActJob> {
+    let (o, h, a) = (cfg.task.obs_dim, cfg.task.horizon, cfg.task.act_dim);
+    let (states, obs) = f32_rows("obs", req.obs.as_ref(), &[o], true)?;
+    if states == 0 {
+        return Err(DiceError::invalid("obs.shape[0]", "at least one state", 0));
+    }
+    let mode = match pb::ActMode::try_from(req.mode) {
+        Ok(pb::ActMode::Unspecified) => rollout_mode(
+            cfg,
+            handle
+                .flags
+                .env_steps
+                .load(std::sync::atomic::Ordering::Relaxed),
+        ),
+        Ok(pb::ActMode::PriorOnly) => ActMode::PriorOnly,
+        Ok(pb::ActMode::Residual) => ActMode::Residual,
+        Ok(pb::ActMode::BestOfN) => ActMode::BestOfN,
+        Err(_) => {
+            return Err(DiceError::invalid(
+                "mode",
+                "an ActMode value 0..=3",
+                req.mode,
+            ))
+        }
+    };
+    let k = match mode {
+        ActMode::BestOfN if req.k > 0 => req.k as usize,
+        ActMode::BestOfN => cfg.act.k,
+        _ => 1,
+    };
+    if k > cfg.act.max_k {
+        return Err(DiceError::invalid(
+            "k",
+            format!("1..={} (act.max_k)", cfg.act.max_k),
+            k,
+        ));
+    }
+    let external = cfg.prior.kind == PriorKind::External;
+    let external = match (&req.base_chunks, &req.noise, external) {
+        (None, None, false) => None,
+        (Some(_), _, false) | (_, Some(_), false) => {
+            return Err(DiceError::invalid(
+                "base_chunks",
+                "none (this agent's prior is server-side)",
+                "a tensor",
+            ))
+        }
+        (base, z, true) => {
+            let (nb, base) = f32_rows("base_chunks", base.as_ref(), &[k, h, a], states == 1)?;
+            convert::expect_rows("base_chunks", nb, states)?;
+            let (nz, z) = f32_rows("noise", z.as_ref(), &[k, h, a], states == 1)?;
+            convert::expect_rows("noise", nz, states)?;
+            Some((z, base))
+        }
+    };
+    Ok(ActJob {
+        obs,
+        states,
+        mode,
+        k,
+        seed: req.seed,
+        return_candidates: req.return_candidates,
+        external,
+        deadline,
+    })
+}
+
+fn counters(c: &Counters) -> pb::Counters {
+    pb::Counters {
+        grad_steps: c.grad_steps,
+        actor_updates: c.actor_updates,
+        env_steps: c.env_steps,
+        episodes: c.episodes,
+        policy_version: c.policy_version,
+    }
+}
+
+fn info(handle: &AgentHandle) -> pb::AgentInfo {
+    let eng = handle.engine();
+    let cfg = &eng.cfg;
+    let (o, h, a) = (cfg.task.obs_dim, cfg.task.horizon, cfg.task.act_dim);
+    let bounds = eng
+        .bounds
+        .as_ref()
+        .map(|(lo, hi)| (lo.repeat(h), hi.repeat(h)));
+    pb::AgentInfo {
+        agent_id: handle.id.clone(),
+        config_toml: cfg.to_toml(),
+        obs_spec: Some(spec("obs", &[o], None)),
+        chunk_spec: Some(spec(
+            "chunks",
+            &[h, a],
+            bounds.as_ref().map(|(l, u)| (l.as_slice(), u.as_slice())),
+        )),
+        prior_kind: format!("{:?}", cfg.prior.kind).to_lowercase(),
+        counters: Some(counters(&eng.counters)),
+        policy_version: eng.counters.policy_version,
+        ready: handle.ready(),
+        max_k: cfg.act.max_k as u32,
+        default_k: cfg.act.k as u32,
+        background_training: handle
+            .flags
+            .background
+            .load(std::sync::atomic::Ordering::Acquire),
+        pending_demos: eng.pending_demos.len() as u64,
+        critic_heads: cfg.critic.ensemble_size as u32,
+    }
+}
+
+/// Runs engine work off the async threads.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> crate::error::Result<T> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| Status::internal(format!("engine task failed: {e}")))?
+        .map_err(status_of)
+}
+
+#[tonic::async_trait]
+impl agent_server::Agent for AgentService {
+    async fn get_server_info(&self, _: Request<pb::GetServerInfoRequest>) -> Res<pb::ServerInfo> {
+        Ok(Response::new(pb::ServerInfo {
+            version: env!("CARGO_PKG_VERSION").into(),
+            max_message_bytes: self.opts.max_message_bytes as u64,
+            presets: PRESETS.iter().map(|(n, _)| n.to_string()).collect(),
+            device: crate::device::describe(self.registry.opts.device),
+            max_batch_rows: self.opts.limits.max_rows as u32,
+            max_wait_us: self.opts.limits.max_wait_us,
+        }))
+    }
+
+    async fn create_agent(&self, req: Request<pb::CreateAgentRequest>) -> Res<pb::AgentInfo> {
+        let req = req.into_inner();
+        let source = if req.checkpoint.is_empty() {
+            let preset = if req.preset.is_empty() {
+                "default"
+            } else {
+                &req.preset
+            };
+            AgentSource::Config(Box::new(
+                Config::resolve(preset, &req.overrides).map_err(status_of)?,
+            ))
+        } else {
+            AgentSource::Checkpoint(
+                check_name("checkpoint", &req.checkpoint)
+                    .map_err(status_of)?
+                    .to_string(),
+            )
+        };
+        let registry = self.registry.clone();
+        let handle =
+            blocking(move || registry.create(&req.agent_id, source, req.background_training))
+                .await?;
+        tracing::info!(agent = %handle.id, "created agent");
+        Ok(Response::new(info(&handle)))
+    }
+
+    async fn list_agents(&self, _: Request<pb::ListAgentsRequest>) -> Res<pb::ListAgentsResponse> {
+        let agents = self.registry.list().iter().map(|h| info(h)).collect();
+        Ok(Response::new(pb::ListAgentsResponse { agents }))
+    }
+
+    async fn describe_agent(&self, req: Request<pb::AgentRef>) -> Res<pb::AgentInfo> {
+        Ok(Response::new(info(&*self.agent(&req.get_ref().agent_id)?)))
+    }
+
+    async fn delete_agent(&self, req: Request<pb::AgentRef>) -> Res<pb::DeleteAgentResponse> {
+        self.registry
+            .delete(&req.get_ref().agent_id)
+            .map_err(status_of)?;
+        Ok(Response::new(pb::DeleteAgentResponse {}))
+    }
+
+    async fn upload_demos(
+        &self,
+        req: Request<Streaming<pb::UploadDemosRequest>>,
+    ) -> Res<pb::UploadDemosResponse> {
+        let mut stream = req.into_inner();
+        let (mut handle, mut episodes): (Option<Arc<AgentHandle>>, Vec<_>) = (None, Vec::new());
+        while let Some(msg) = stream.next().await {
+            let msg = msg?;
+            let field = format!("episodes[{}]", episodes.len());
+            let h = match &handle {
+                Some(h) if msg.agent_id.is_empty() || msg.agent_id == h.id => h.clone(),
+                Some(h) => {
+                    return Err(status_of(DiceError::invalid(
+                        format!("{field}.agent_id"),
+                        format!("{:?} or empty", h.id),
+                        &msg.agent_id,
+                    )))
+                }
+                None => self.agent(&msg.agent_id)?,
+            };
+            let cfg = h.config();
+            episodes.push(
+                convert::episode(
+                    &field,
+                    msg.episode.as_ref(),
+                    cfg.task.obs_dim,
+                    cfg.task.act_dim,
+                )
+                .map_err(status_of)?,
+            );
+            handle = Some(h);
+        }
+        let handle = handle
+            .ok_or_else(|| status_of(DiceError::invalid("episodes", "at least one episode", 0)))?;
+        let (n, steps) = (
+            episodes.len() as u64,
+            episodes.iter().map(|e| e.len() as u64).sum(),
+        );
+        let (pending, added) = blocking(move || handle.add_demos(episodes)).await?;
+        Ok(Response::new(pb::UploadDemosResponse {
+            episodes: n,
+            steps,
+            pending_demos: pending,
+            demo_transitions: added,
+        }))
+    }
+
+    type PretrainStream = BoxStream<pb::PretrainProgress>;
+
+    async fn pretrain(&self, req: Request<pb::PretrainRequest>) -> Res<Self::PretrainStream> {
+        let req = req.into_inner();
+        let handle = self.agent(&req.agent_id)?;
+        let (tx, rx) = tokio::sync::mpsc::channel(64);
+        tokio::task::spawn_blocking(move || {
+            let mut on_tick = |t: &crate::prior::pretrain::PretrainTick| {
+                // A full channel only delays a progress message; a closed one means the
+                // client left, and pretraining still finishes.
+                let _ = tx.try_send(Ok(pb::PretrainProgress {
+                    step: t.step as u64,
+                    total: t.total as u64,
+                    train_loss: t.train_loss,
+                    val_loss: t.val_loss.unwrap_or(f64::NAN),
+                    ..Default::default()
+                }));
+            };
+            let last = match handle.pretrain(req.steps, &mut on_tick) {
+                Ok((chosen, demo)) => {
+                    let steps = handle.config().pretrain.steps as u64;
+                    Ok(pb::PretrainProgress {
+                        step: steps,
+                        total: steps,
+                        done: true,
+                        chosen_step: chosen,
+                        demo_transitions: demo,
+                        ..Default::default()
+                    })
+                }
+                Err(e) => Err(status_of(e)),
+            };
+            let _ = tx.blocking_send(last);
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn act(&self, req: Request<pb::ActRequest>) -> Res<pb::ActResponse> {
+        let deadline = deadline_of(req.metadata());
+        Ok(Response::new(
+            self.act_inner(req.into_inner(), deadline).await?,
+        ))
+    }
+
+    type ActStreamStream = BoxStream<pb::ActStreamResponse>;
+
+    async fn act_stream(
+        &self,
+        req: Request<Streaming<pb::ActRequest>>,
+    ) -> Res<Self::ActStreamStream> {
+        let svc = self.clone();
+        let replies = req
+            .into_inner()
+            .map(move |msg| {
+                let svc = svc.clone();
+                async move {
+                    let msg = msg?;
+                    let request_id = msg.request_id.clone();
+                    let result = Some(match svc.act_inner(msg, None).await {
+                        Ok(r) => pb::act_stream_response::Result::Response(r),
+                        Err(s) => pb::act_stream_response::Result::Error(pb::ActError {
+                            code: s.code() as i32,
+                            message: s.message().into(),
+                        }),
+                    });
+                    Ok(pb::ActStreamResponse { request_id, result })
+                }
+            })
+            .buffered(STREAM_IN_FLIGHT);
+        Ok(Response::new(Box::pin(replies)))
+    }
+
+    async fn push_transitions(
+        &self,
+        req: Request<pb::PushTransitionsRequest>,
+    ) -> Res<pb::PushTransitionsResponse> {
+        let req = req.into_inner();
+        let handle = self.agent(&req.agent_id)?;
+        if req.session.is_empty() || req.session.len() > 128 {
+            return Err(status_of(DiceError::invalid(
+                "session",
+                "1-128 characters",
+                format!("{} characters", req.session.len()),
+            )));
+        }
+        let cfg = handle.config();
+        let steps =
+            convert::pushed_steps(&req, cfg.task.obs_dim, cfg.task.act_dim).map_err(status_of)?;
+        let ack = blocking(move || handle.push(&req.session, req.seq_no, &steps)).await?;
+        Ok(Response::new(pb::PushTransitionsResponse {
+            accepted: ack.accepted,
+            duplicate: ack.duplicate,
+            committed: ack.committed,
+            env_steps: ack.env_steps,
+        }))
+    }
+
+    async fn train(&self, req: Request<pb::TrainRequest>) -> Res<pb::TrainResponse> {
+        let req = req.into_inner();
+        let handle = self.agent(&req.agent_id)?;
+        if !(1..=MAX_TRAIN_STEPS).contains(&req.steps) {
+            return Err(status_of(DiceError::invalid(
+                "steps",
+                format!("1..={MAX_TRAIN_STEPS}"),
+                req.steps,
+            )));
+        }
+        let out = blocking(move || handle.train(req.steps)).await?;
+        Ok(Response::new(pb::TrainResponse {
+            steps: req.steps,
+            grad_steps: out.grad_steps,
+            losses: out.losses.into_iter().collect(),
+            policy_version: out.policy_version,
+        }))
+    }
+
+    async fn set_background_training(
+        &self,
+        req: Request<pb::SetBackgroundTrainingRequest>,
+    ) -> Res<pb::AgentInfo> {
+        let handle = self.agent(&req.get_ref().agent_id)?;
+        handle.set_background(req.get_ref().enabled);
+        Ok(Response::new(info(&handle)))
+    }
+
+    async fn save_checkpoint(
+        &self,
+        req: Request<pb::SaveCheckpointRequest>,
+    ) -> Res<pb::CheckpointInfo> {
+        let req = req.into_inner();
+        let handle = self.agent(&req.agent_id)?;
+        let registry = self.registry.clone();
+        let name = req.name.clone();
+        let dir = blocking(move || registry.save(&handle, &name)).await?;
+        checkpoint_info(&dir).map(Response::new)
+    }
+
+    async fn load_checkpoint(&self, req: Request<pb::LoadCheckpointRequest>) -> Res<pb::AgentInfo> {
+        let req = req.into_inner();
+        let handle = self.agent(&req.agent_id)?;
+        let (registry, h) = (self.registry.clone(), handle.clone());
+        blocking(move || registry.load(&h, &req.name)).await?;
+        Ok(Response::new(info(&handle)))
+    }
+
+    async fn list_checkpoints(
+        &self,
+        _: Request<pb::ListCheckpointsRequest>,
+    ) -> Res<pb::ListCheckpointsResponse> {
+        let root = self.registry.checkpoints_root();
+        let mut checkpoints = Vec::new();
+        for entry in std::fs::read_dir(&root).into_iter().flatten().flatten() {
+            let name = entry.file_name().to_string_lossy().to_string();
+            if !name.starts_with('.') && entry.path().join("manifest.json").exists() {
+                checkpoints.push(checkpoint_info(&entry.path())?);
+            }
+        }
+        checkpoints.sort_by(|a, b| a.name.cmp(&b.name));
+        Ok(Response::new(pb::ListCheckpointsResponse { checkpoints }))
+    }
+
+    async fn get_stats(&self, req: Request<pb::AgentRef>) -> Res<pb::AgentStats> {
+        let handle = self.agent(&req.get_ref().agent_id)?;
+        Ok(Response::new(super::stats_of(&handle)))
+    }
+}
+
+fn checkpoint_info(dir: &std::path::Path) -> Result<pb::CheckpointInfo, Status> {
+    let m = crate::agent::Agent::read_manifest(dir).map_err(status_of)?;
+    Ok(pb::CheckpointInfo {
+        name: dir
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default(),
+        path: dir.display().to_string(),
+        bytes: dir_bytes(dir),
+        counters: Some(counters(&m.counters)),
+        config_toml: m.config,
+    })
+}

@@ -1,0 +1,332 @@
+//! Tensors on the wire <-> host vectors, with validation against the expected shape.
+//! Every error names the field, what was expected and what arrived.
+
+use super::registry::PushedStep;
+use crate::error::{DiceError, Result};
+use crate::replay::Episode;
+use dice_client::pb::{self, DType};
+
+/// A tensor's element type, shape and element count, checked against its byte length.
+fn header<'a>(
+    field: &str,
+    t: Option<&'a pb::Tensor>,
+    dtype: DType,
+) -> Result<(&'a pb::Tensor, usize)> {
+    let t = t.ok_or_else(|| {
+        DiceError::invalid(field, format!("a {} tensor", dtype.as_str_name()), "none")
+    })?;
+    let got = DType::try_from(t.dtype).map_or_else(
+        |_| format!("dtype {}", t.dtype),
+        |d| d.as_str_name().to_string(),
+    );
+    if t.dtype != dtype as i32 {
+        return Err(DiceError::invalid(
+            format!("{field}.dtype"),
+            dtype.as_str_name(),
+            got,
+        ));
+    }
+    if t.shape.iter().any(|&d| d < 0) {
+        return Err(DiceError::invalid(
+            format!("{field}.shape"),
+            "non-negative dimensions",
+            format!("{:?}", t.shape),
+        ));
+    }
+    let numel = t
+        .shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d as usize));
+    let item = itemsize(dtype);
+    let bytes = numel.and_then(|n| n.checked_mul(item));
+    if bytes != Some(t.data.len()) {
+        return Err(DiceError::invalid(
+            format!("{field}.data"),
+            format!(
+                "{} bytes for shape {:?} of {}",
+                bytes.map_or("too many".to_string(), |b| b.to_string()),
+                t.shape,
+                dtype.as_str_name()
+            ),
+            format!("{} bytes", t.data.len()),
+        ));
+    }
+    Ok((t, numel.unwrap_or(0)))
+}
+
+fn itemsize(dtype: DType) -> usize {
+    match dtype {
+        DType::DtypeFloat64 | DType::DtypeInt64 => 8,
+        DType::DtypeFloat32 | DType::DtypeInt32 => 4,
+        DType::DtypeUint8 | DType::DtypeBool | DType::DtypeUnspecified => 1,
+    }
+}
+
+/// Checks that `shape` is `[rows, inner...]` (or `inner` alone when `single` allows one
+/// row without the batch dimension) and returns the row count.
+fn rows_of(field: &str, shape: &[i64], inner: &[usize], single: bool) -> Result<usize> {
+    let expected = || {
+        let dims: Vec<String> = std::iter::once("N".to_string())
+            .chain(inner.iter().map(|d| d.to_string()))
+            .collect();
+        format!("shape [{}]", dims.join(", "))
+    };
+    let matches = |dims: &[i64]| {
+        dims.len() == inner.len() && dims.iter().zip(inner).all(|(&a, &b)| a as usize == b)
+    };
+    if single && matches(shape) {
+        return Ok(1);
+    }
+    match shape.split_first() {
+        Some((&n, rest)) if matches(rest) => Ok(n as usize),
+        _ => Err(DiceError::invalid(
+            format!("{field}.shape"),
+            expected(),
+            format!("{shape:?}"),
+        )),
+    }
+}
+
+/// Decodes a float32 tensor of shape `[N, inner...]` into `(N, values)`, refusing NaN and
+/// infinities.
+pub fn f32_rows(
+    field: &str,
+    t: Option<&pb::Tensor>,
+    inner: &[usize],
+    single: bool,
+) -> Result<(usize, Vec<f32>)> {
+    let (t, _) = header(field, t, DType::DtypeFloat32)?;
+    let rows = rows_of(field, &t.shape, inner, single)?;
+    let values: Vec<f32> = t
+        .data
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        let per_row = inner.iter().product::<usize>().max(1);
+        return Err(DiceError::invalid(
+            format!("{field}[{}][{}]", i / per_row, i % per_row),
+            "a finite value",
+            values[i],
+        ));
+    }
+    Ok((rows, values))
+}
+
+/// Decodes a bool tensor of shape `[n]`.
+pub fn bools(field: &str, t: Option<&pb::Tensor>, n: usize) -> Result<Vec<bool>> {
+    let (t, _) = header(field, t, DType::DtypeBool)?;
+    let rows = rows_of(field, &t.shape, &[], false)?;
+    expect_rows(field, rows, n)?;
+    t.data
+        .iter()
+        .enumerate()
+        .map(|(i, &b)| match b {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => Err(DiceError::invalid(format!("{field}[{i}]"), "0 or 1", b)),
+        })
+        .collect()
+}
+
+/// Decodes an int64 tensor of shape `[n]` of non-negative values.
+pub fn ids(field: &str, t: Option<&pb::Tensor>, n: usize) -> Result<Vec<u64>> {
+    let (t, _) = header(field, t, DType::DtypeInt64)?;
+    let rows = rows_of(field, &t.shape, &[], false)?;
+    expect_rows(field, rows, n)?;
+    t.data
+        .chunks_exact(8)
+        .enumerate()
+        .map(|(i, b)| {
+            let v = i64::from_le_bytes(b.try_into().expect("chunks of 8 bytes. This is a bug."));
+            u64::try_from(v)
+                .map_err(|_| DiceError::invalid(format!("{field}[{i}]"), "a non-negative id", v))
+        })
+        .collect()
+}
+
+/// Refuses a row count that disagrees with the rest of the request.
+pub fn expect_rows(field: &str, rows: usize, n: usize) -> Result<()> {
+    if rows != n {
+        return Err(DiceError::invalid(
+            format!("{field}.shape[0]"),
+            format!("{n} rows (as in the other fields)"),
+            rows,
+        ));
+    }
+    Ok(())
+}
+
+/// A float32 tensor of `shape` from `values`.
+pub fn f32_tensor(values: &[f32], shape: &[usize]) -> pb::Tensor {
+    pb::Tensor {
+        dtype: DType::DtypeFloat32 as i32,
+        shape: shape.iter().map(|&d| d as i64).collect(),
+        data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
+}
+
+/// An int64 tensor of `shape` from `values`.
+pub fn i64_tensor(values: &[i64], shape: &[usize]) -> pb::Tensor {
+    pb::Tensor {
+        dtype: DType::DtypeInt64 as i32,
+        shape: shape.iter().map(|&d| d as i64).collect(),
+        data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
+}
+
+/// A spec `[-1, dims...]` of float32 with optional per-element bounds.
+pub fn spec(name: &str, dims: &[usize], bounds: Option<(&[f32], &[f32])>) -> pb::TensorSpec {
+    pb::TensorSpec {
+        name: name.into(),
+        dtype: DType::DtypeFloat32 as i32,
+        shape: std::iter::once(-1)
+            .chain(dims.iter().map(|&d| d as i64))
+            .collect(),
+        low: bounds.map_or_else(Vec::new, |(lo, _)| lo.iter().map(|&v| v as f64).collect()),
+        high: bounds.map_or_else(Vec::new, |(_, hi)| hi.iter().map(|&v| v as f64).collect()),
+    }
+}
+
+/// A demonstration episode `[T+1, obs_dim]` / `[T, act_dim]` / `[T]`, validated.
+pub fn episode(
+    field: &str,
+    ep: Option<&pb::Episode>,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<Episode> {
+    let ep = ep.ok_or_else(|| DiceError::invalid(field, "an episode", "none"))?;
+    let (t, actions) = f32_rows(
+        &format!("{field}.actions"),
+        ep.actions.as_ref(),
+        &[act_dim],
+        false,
+    )?;
+    if t == 0 {
+        return Err(DiceError::invalid(
+            format!("{field}.actions.shape[0]"),
+            "at least one step",
+            0,
+        ));
+    }
+    let (to, obs) = f32_rows(&format!("{field}.obs"), ep.obs.as_ref(), &[obs_dim], false)?;
+    if to != t + 1 {
+        return Err(DiceError::invalid(
+            format!("{field}.obs.shape[0]"),
+            format!("T+1 = {} rows (s_0 .. s_T, T = {t} actions)", t + 1),
+            to,
+        ));
+    }
+    let (tr, rewards) = f32_rows(&format!("{field}.rewards"), ep.rewards.as_ref(), &[], false)?;
+    expect_rows(&format!("{field}.rewards"), tr, t)?;
+    Ok(Episode::new(obs, actions, rewards, ep.terminated))
+}
+
+/// The steps of a push, validated: every field has the same number of rows `N >= 1`.
+pub fn pushed_steps(
+    req: &pb::PushTransitionsRequest,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<Vec<PushedStep>> {
+    let (n, obs) = f32_rows("obs", req.obs.as_ref(), &[obs_dim], false)?;
+    if n == 0 {
+        return Err(DiceError::invalid("obs.shape[0]", "at least one step", 0));
+    }
+    let (na, actions) = f32_rows("actions", req.actions.as_ref(), &[act_dim], false)?;
+    expect_rows("actions", na, n)?;
+    let (nn, next_obs) = f32_rows("next_obs", req.next_obs.as_ref(), &[obs_dim], false)?;
+    expect_rows("next_obs", nn, n)?;
+    let (nr, rewards) = f32_rows("rewards", req.rewards.as_ref(), &[], false)?;
+    expect_rows("rewards", nr, n)?;
+    let terminated = bools("terminated", req.terminated.as_ref(), n)?;
+    let truncated = bools("truncated", req.truncated.as_ref(), n)?;
+    let env_ids = ids("env_ids", req.env_ids.as_ref(), n)?;
+    Ok((0..n)
+        .map(|i| PushedStep {
+            env_id: env_ids[i],
+            obs: obs[i * obs_dim..(i + 1) * obs_dim].to_vec(),
+            action: actions[i * act_dim..(i + 1) * act_dim].to_vec(),
+            reward: rewards[i],
+            terminated: terminated[i],
+            truncated: truncated[i],
+            next_obs: next_obs[i * obs_dim..(i + 1) * obs_dim].to_vec(),
+        })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn message(r: Result<impl std::fmt::Debug>) -> String {
+        r.expect_err("should be refused").to_string()
+    }
+
+    #[test]
+    fn f32_rows_accepts_batch_and_single_rows() {
+        let t = f32_tensor(&[1.0, 2.0, 3.0, 4.0], &[2, 2]);
+        assert_eq!(
+            f32_rows("obs", Some(&t), &[2], true).unwrap(),
+            (2, vec![1.0, 2.0, 3.0, 4.0])
+        );
+        let t = f32_tensor(&[1.0, 2.0], &[2]);
+        assert_eq!(f32_rows("obs", Some(&t), &[2], true).unwrap().0, 1);
+        assert!(f32_rows("obs", Some(&t), &[2], false).is_err());
+    }
+
+    #[test]
+    fn f32_rows_names_field_expected_and_actual() {
+        let mut t = f32_tensor(&[1.0, 2.0, 3.0], &[1, 3]);
+        let m = message(f32_rows("obs", Some(&t), &[2], true));
+        assert!(
+            m.contains("obs.shape") && m.contains("[N, 2]") && m.contains("[1, 3]"),
+            "{m}"
+        );
+        t.dtype = DType::DtypeFloat64 as i32;
+        let m = message(f32_rows("obs", Some(&t), &[3], true));
+        assert!(
+            m.contains("obs.dtype") && m.contains("DTYPE_FLOAT32") && m.contains("DTYPE_FLOAT64"),
+            "{m}"
+        );
+        let mut t = f32_tensor(&[1.0, 2.0], &[1, 2]);
+        t.data.pop();
+        let m = message(f32_rows("obs", Some(&t), &[2], true));
+        assert!(
+            m.contains("obs.data") && m.contains("8 bytes") && m.contains("7 bytes"),
+            "{m}"
+        );
+        let t = f32_tensor(&[1.0, f32::NAN, 0.0, f32::INFINITY], &[2, 2]);
+        let m = message(f32_rows("obs", Some(&t), &[2], true));
+        assert!(
+            m.contains("obs[0][1]") && m.contains("finite") && m.contains("NaN"),
+            "{m}"
+        );
+        assert!(message(f32_rows("obs", None, &[2], true)).contains("none"));
+    }
+
+    #[test]
+    fn bools_and_ids_check_rows_and_values() {
+        let t = pb::Tensor {
+            dtype: DType::DtypeBool as i32,
+            shape: vec![3],
+            data: vec![0, 1, 0],
+        };
+        assert_eq!(
+            bools("done", Some(&t), 3).unwrap(),
+            vec![false, true, false]
+        );
+        assert!(message(bools("done", Some(&t), 2)).contains("done.shape[0]"));
+        let t = pb::Tensor {
+            dtype: DType::DtypeBool as i32,
+            shape: vec![1],
+            data: vec![2],
+        };
+        assert!(message(bools("done", Some(&t), 1)).contains("done[0]"));
+        let t = i64_tensor(&[4, -1], &[2]);
+        assert!(message(ids("env_ids", Some(&t), 2)).contains("env_ids[1]"));
+        assert_eq!(
+            ids("env_ids", Some(&i64_tensor(&[4, 7], &[2])), 2).unwrap(),
+            vec![4, 7]
+        );
+    }
+}

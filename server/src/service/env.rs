@@ -1,0 +1,116 @@
+//! The `dice.v1.Env` service over a built-in task (`dice serve-env --task builtin`), so
+//! the training driver and the Python `RemoteEnv` can be exercised without a simulator.
+
+use super::convert::{f32_rows, f32_tensor, spec};
+use super::status_of;
+use crate::envs::{make_env, Env};
+use dice_client::pb::{self, env_server};
+use std::sync::Mutex;
+use tonic::{Request, Response, Status};
+
+/// One built-in environment instance behind the Env service.
+pub struct EnvService {
+    task: String,
+    env: Mutex<Box<dyn Env + Send>>,
+    /// Seed for resets that give none: continues from the last seeded one.
+    next_seed: Mutex<u64>,
+}
+
+impl EnvService {
+    /// Serves a fresh instance of `task`.
+    pub fn new(task: &str) -> crate::error::Result<Self> {
+        Ok(Self {
+            task: task.into(),
+            env: Mutex::new(make_env(task)?),
+            next_seed: Mutex::new(0),
+        })
+    }
+
+    fn env(&self) -> std::sync::MutexGuard<'_, Box<dyn Env + Send>> {
+        self.env.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+#[tonic::async_trait]
+impl env_server::Env for EnvService {
+    async fn get_spec(
+        &self,
+        _: Request<pb::GetSpecRequest>,
+    ) -> Result<Response<pb::EnvSpec>, Status> {
+        let env = self.env();
+        let b = env.action_bounds();
+        let mut action = spec("action", &[env.act_dim()], Some((&b.lo, &b.hi)));
+        action.shape.remove(0);
+        let mut observation = spec("observation", &[env.obs_dim()], None);
+        observation.shape.remove(0);
+        Ok(Response::new(pb::EnvSpec {
+            env_id: self.task.clone(),
+            observation: Some(observation),
+            action: Some(action),
+            max_episode_steps: env.max_steps() as u32,
+        }))
+    }
+
+    async fn reset(
+        &self,
+        req: Request<pb::ResetRequest>,
+    ) -> Result<Response<pb::ResetResponse>, Status> {
+        let seed = {
+            let mut next = self.next_seed.lock().unwrap_or_else(|e| e.into_inner());
+            let seed = req.get_ref().seed.unwrap_or(*next);
+            *next = seed.wrapping_add(1);
+            seed
+        };
+        let obs = self.env().reset(seed);
+        Ok(Response::new(pb::ResetResponse {
+            obs: Some(f32_tensor(&obs, &[obs.len()])),
+            info: Default::default(),
+        }))
+    }
+
+    async fn step(
+        &self,
+        req: Request<pb::StepRequest>,
+    ) -> Result<Response<pb::StepResponse>, Status> {
+        let mut env = self.env();
+        let (n, actions) = f32_rows(
+            "actions",
+            req.get_ref().actions.as_ref(),
+            &[env.act_dim()],
+            true,
+        )
+        .map_err(status_of)?;
+        if n == 0 {
+            return Err(status_of(crate::error::DiceError::invalid(
+                "actions.shape[0]",
+                "at least one action",
+                0,
+            )));
+        }
+        let (mut obs, mut rewards) = (Vec::new(), Vec::new());
+        let mut reply = pb::StepResponse::default();
+        for a in actions.chunks_exact(env.act_dim()) {
+            let r = env.step(a);
+            obs.extend_from_slice(&r.obs);
+            rewards.push(r.reward);
+            reply.success |= r.success;
+            (reply.terminated, reply.truncated) = (r.terminated, r.truncated);
+            if r.terminated || r.truncated {
+                break;
+            }
+        }
+        reply
+            .info
+            .insert("success".into(), reply.success as u8 as f64);
+        reply.observations = Some(f32_tensor(&obs, &[rewards.len(), env.obs_dim()]));
+        reply.rewards = Some(f32_tensor(&rewards, &[rewards.len()]));
+        Ok(Response::new(reply))
+    }
+
+    async fn close(
+        &self,
+        _: Request<pb::CloseRequest>,
+    ) -> Result<Response<pb::CloseResponse>, Status> {
+        Ok(Response::new(pb::CloseResponse {}))
+    }
+}

@@ -1,0 +1,628 @@
+//! The agents a server hosts: for each, the engine (learner, replay, counters) behind a
+//! mutex, its batcher, push de-duplication and the background learner thread.
+
+use super::batcher::{BatchLimits, Batcher, PolicyUpdate};
+use super::stats::Window;
+use crate::agent::normalize::Normalizer;
+use crate::agent::{Agent, Counters};
+use crate::config::{Config, PriorKind};
+use crate::error::{DiceError, Result};
+use crate::prior::pretrain::PretrainTick;
+use crate::replay::Episode;
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, RwLock};
+use std::time::{Duration, Instant};
+use tch::Device;
+
+/// Recent gradient steps whose losses the Stats RPC averages.
+const LOSS_WINDOW: usize = 100;
+/// The background learner publishes weights at least this often while it catches up.
+const PUBLISH_EVERY_STEPS: u64 = 8;
+
+/// Server-wide settings shared by every agent.
+#[derive(Debug, Clone)]
+pub struct RegistryOptions {
+    /// Checkpoints live in `data_dir/checkpoints/<name>`.
+    pub data_dir: PathBuf,
+    /// Compute device.
+    pub device: Device,
+    /// Batching limits of every agent.
+    pub limits: BatchLimits,
+}
+
+/// One environment step, raw, as pushed by a client.
+#[derive(Debug, Clone)]
+pub struct PushedStep {
+    /// Environment id (episode boundaries are per id).
+    pub env_id: u64,
+    /// Observation before.
+    pub obs: Vec<f32>,
+    /// Action.
+    pub action: Vec<f32>,
+    /// Reward.
+    pub reward: f32,
+    /// Terminal state reached.
+    pub terminated: bool,
+    /// Time limit hit.
+    pub truncated: bool,
+    /// Observation after.
+    pub next_obs: Vec<f32>,
+}
+
+/// Result of a push.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PushAck {
+    /// Steps stored.
+    pub accepted: u64,
+    /// The (session, seq_no) was stored before.
+    pub duplicate: bool,
+    /// Chunk transitions committed.
+    pub committed: u64,
+    /// Env-step counter after the push.
+    pub env_steps: u64,
+}
+
+/// What a `Train` call did.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOutcome {
+    /// Mean named losses over the steps.
+    pub losses: Vec<(String, f64)>,
+    /// Gradient-step counter after.
+    pub grad_steps: u64,
+    /// Policy version published after.
+    pub policy_version: u64,
+}
+
+/// The learner side of an agent.
+pub struct Engine {
+    /// The agent; `None` while it is out for pretraining.
+    agent: Option<Agent>,
+    /// Config (kept while the agent is out).
+    pub cfg: Config,
+    /// Counters as of the last operation (kept while the agent is out).
+    pub counters: Counters,
+    /// Demonstrations uploaded before pretraining.
+    pub pending_demos: Vec<Episode>,
+    /// Last stored seq_no per session.
+    sessions: HashMap<String, u64>,
+    /// Steps accepted by pushes.
+    pub pushed_steps: u64,
+    /// Pushes acknowledged as duplicates.
+    pub duplicate_pushes: u64,
+    /// Named losses of recent gradient steps.
+    pub losses: VecDeque<Vec<(&'static str, f64)>>,
+    /// Gradient step time, microseconds.
+    pub train_us: Window,
+    /// Demo transitions, online transitions and staged steps as of the last operation.
+    pub replay_sizes: (u64, u64, u64),
+    /// Per-coordinate action bounds of the demos (once the normaliser is fitted).
+    pub bounds: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+/// What both the engine and the lock-free readers see.
+pub struct Flags {
+    /// The prior is trained (or loaded, or external and normalised): acting may start.
+    pub ready: AtomicBool,
+    /// The background learner is on.
+    pub background: AtomicBool,
+    /// The agent was deleted: its learner thread stops.
+    pub stopped: AtomicBool,
+    /// Env steps (for the rollout mode without locking the engine).
+    pub env_steps: AtomicU64,
+    wake: (Mutex<()>, Condvar),
+}
+
+/// One hosted agent.
+pub struct AgentHandle {
+    /// Id.
+    pub id: String,
+    engine: Mutex<Engine>,
+    /// The config acting validates against, readable without waiting for the learner.
+    cfg: RwLock<Arc<Config>>,
+    /// Its batcher (acting snapshot).
+    pub batcher: Batcher,
+    /// Flags.
+    pub flags: Flags,
+}
+
+impl AgentHandle {
+    fn new(
+        id: String,
+        agent: Agent,
+        ready: bool,
+        background: bool,
+        limits: BatchLimits,
+    ) -> Arc<Self> {
+        let batcher = Batcher::spawn(&id, agent.device, limits, agent.cfg.seed ^ 0xBA7C4);
+        let handle = Arc::new(Self {
+            id,
+            engine: Mutex::new(Engine {
+                cfg: agent.cfg.clone(),
+                counters: agent.counters.clone(),
+                agent: None,
+                pending_demos: Vec::new(),
+                sessions: HashMap::new(),
+                pushed_steps: 0,
+                duplicate_pushes: 0,
+                losses: VecDeque::new(),
+                train_us: Window::default(),
+                bounds: None,
+                replay_sizes: (0, 0, 0),
+            }),
+            cfg: RwLock::new(Arc::new(agent.cfg.clone())),
+            batcher,
+            flags: Flags {
+                ready: AtomicBool::new(false),
+                background: AtomicBool::new(background),
+                stopped: AtomicBool::new(false),
+                env_steps: AtomicU64::new(agent.counters.env_steps),
+                wake: (Mutex::new(()), Condvar::new()),
+            },
+        });
+        handle.install(agent, ready);
+        let learner = handle.clone();
+        std::thread::Builder::new()
+            .name(format!("learn-{}", handle.id))
+            .spawn(move || learner.background_loop())
+            .expect("spawning a thread only fails when the OS is out of resources");
+        handle
+    }
+
+    /// Locks the engine (a panic elsewhere does not make the state unusable: every engine
+    /// operation validates before it mutates).
+    pub fn engine(&self) -> MutexGuard<'_, Engine> {
+        self.engine.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Puts `agent` in place (new, pretrained or loaded) and rebuilds the acting snapshot.
+    fn install(&self, agent: Agent, ready: bool) {
+        let mut eng = self.engine();
+        eng.cfg = agent.cfg.clone();
+        *self.cfg.write().unwrap_or_else(|e| e.into_inner()) = Arc::new(agent.cfg.clone());
+        eng.counters = agent.counters.clone();
+        self.flags
+            .env_steps
+            .store(agent.counters.env_steps, Ordering::Relaxed);
+        if ready {
+            eng.bounds = Some((agent.norm.act.lo.clone(), agent.norm.act.hi.clone()));
+            self.batcher.publish(PolicyUpdate {
+                rebuild: Some(agent.cfg.clone()),
+                norm: agent.norm.clone(),
+                weights: agent.nets.acting_weights(true),
+                version: agent.counters.policy_version,
+            });
+        }
+        self.flags.ready.store(ready, Ordering::Release);
+        eng.agent = Some(agent);
+    }
+
+    /// Runs `f` on the agent under the engine lock, then refreshes the cached counters.
+    pub fn with_agent<T>(&self, f: impl FnOnce(&mut Agent, &mut Engine) -> Result<T>) -> Result<T> {
+        let mut guard = self.engine();
+        let eng = &mut *guard;
+        let mut agent = eng.agent.take().ok_or_else(|| {
+            DiceError::FailedPrecondition(format!(
+                "agent {:?} is pretraining; try again when it is done",
+                self.id
+            ))
+        })?;
+        let out = f(&mut agent, eng);
+        eng.counters = agent.counters.clone();
+        eng.replay_sizes = (
+            agent.replay.demo.len() as u64,
+            agent.replay.online.len() as u64,
+            agent.staged_steps() as u64,
+        );
+        self.flags
+            .env_steps
+            .store(agent.counters.env_steps, Ordering::Relaxed);
+        eng.agent = Some(agent);
+        out
+    }
+
+    /// The agent's config, without touching the engine lock.
+    pub fn config(&self) -> Arc<Config> {
+        self.cfg.read().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Whether acting may start.
+    pub fn ready(&self) -> bool {
+        self.flags.ready.load(Ordering::Acquire)
+    }
+
+    /// FAILED_PRECONDITION unless acting may start.
+    pub fn require_ready(&self) -> Result<()> {
+        if self.ready() {
+            Ok(())
+        } else {
+            Err(DiceError::FailedPrecondition(format!(
+                "agent {:?} has no trained prior yet: upload demos and call Pretrain first",
+                self.id
+            )))
+        }
+    }
+
+    /// Publishes the current actor and critic weights to the acting snapshot.
+    fn publish(&self, agent: &Agent) {
+        self.batcher.publish(PolicyUpdate {
+            rebuild: None,
+            norm: agent.norm.clone(),
+            weights: agent.nets.acting_weights(false),
+            version: agent.counters.policy_version,
+        });
+    }
+
+    /// Stores validated demos: pending until pretraining, else straight into the demo
+    /// buffer. Returns (pending demos, chunk transitions added).
+    pub fn add_demos(&self, demos: Vec<Episode>) -> Result<(u64, u64)> {
+        self.with_agent(|agent, eng| {
+            if self.ready() {
+                Ok((0, agent.add_demos(&demos)? as u64))
+            } else {
+                eng.pending_demos.extend(demos);
+                Ok((eng.pending_demos.len() as u64, 0))
+            }
+        })
+    }
+
+    /// Fits the normaliser on the pending demos, pretrains (unless the prior is external),
+    /// fills the demo buffer and publishes. Returns (chosen step, demo transitions).
+    pub fn pretrain(
+        &self,
+        steps: u64,
+        on_tick: &mut dyn FnMut(&PretrainTick),
+    ) -> Result<(u64, u64)> {
+        let (mut agent, demos) = {
+            let mut eng = self.engine();
+            if self.ready() {
+                return Err(DiceError::FailedPrecondition(format!(
+                    "agent {:?} is already pretrained; create a new agent to pretrain again",
+                    self.id
+                )));
+            }
+            if eng.pending_demos.is_empty() {
+                return Err(DiceError::FailedPrecondition(format!(
+                    "agent {:?} has no demonstrations: upload some with UploadDemos first",
+                    self.id
+                )));
+            }
+            let agent = eng.agent.take().ok_or_else(|| {
+                DiceError::FailedPrecondition(format!("agent {:?} is already pretraining", self.id))
+            })?;
+            (agent, std::mem::take(&mut eng.pending_demos))
+        };
+        let result = (|| {
+            let (o, a) = (agent.cfg.task.obs_dim, agent.cfg.task.act_dim);
+            let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
+            let act: Vec<f32> = demos
+                .iter()
+                .flat_map(|d| d.actions.iter().copied())
+                .collect();
+            agent.norm = Normalizer::fit(&obs, o, &act, a)?;
+            if steps > 0 {
+                agent.cfg.pretrain.steps = steps as usize;
+            }
+            let chosen = if agent.cfg.prior.kind == PriorKind::External {
+                0
+            } else {
+                agent
+                    .pretrain_with(&demos, None, false, on_tick)?
+                    .chosen_step as u64
+            };
+            Ok((chosen, agent.add_demos(&demos)? as u64))
+        })();
+        match result {
+            Ok(r) => {
+                self.install(agent, true);
+                Ok(r)
+            }
+            Err(e) => {
+                let mut eng = self.engine();
+                eng.pending_demos = demos;
+                eng.agent = Some(agent);
+                Err(e)
+            }
+        }
+    }
+
+    /// Stores a validated batch of steps unless `(session, seq_no)` was stored before.
+    pub fn push(&self, session: &str, seq_no: u64, steps: &[PushedStep]) -> Result<PushAck> {
+        self.require_ready()?;
+        let ack = self.with_agent(|agent, eng| {
+            match eng.sessions.get(session) {
+                Some(&last) if seq_no <= last => {
+                    eng.duplicate_pushes += 1;
+                    return Ok(PushAck { duplicate: true, env_steps: agent.counters.env_steps, ..Default::default() });
+                }
+                Some(&last) if seq_no != last + 1 => {
+                    return Err(DiceError::FailedPrecondition(format!(
+                        "seq_no of session {session:?}: expected {} (the last stored was {last}), got {seq_no}",
+                        last + 1
+                    )))
+                }
+                _ => {}
+            }
+            let mut committed = 0;
+            for s in steps {
+                committed += agent.observe(s.env_id, &s.obs, &s.action, s.reward, s.terminated, s.truncated, &s.next_obs)?;
+            }
+            eng.sessions.insert(session.to_string(), seq_no);
+            eng.pushed_steps += steps.len() as u64;
+            Ok(PushAck {
+                accepted: steps.len() as u64,
+                duplicate: false,
+                committed: committed as u64,
+                env_steps: agent.counters.env_steps,
+            })
+        })?;
+        self.wake();
+        Ok(ack)
+    }
+
+    /// Runs `steps` gradient steps, releasing the engine between steps so pushes
+    /// interleave; publishes the weights after. Returns mean named losses.
+    pub fn train(&self, steps: u32) -> Result<TrainOutcome> {
+        self.require_ready()?;
+        let mut sums: Vec<(String, f64)> = Vec::new();
+        for _ in 0..steps {
+            self.with_agent(|agent, eng| {
+                let named = train_once(agent, eng)?;
+                if sums.is_empty() {
+                    sums = named.iter().map(|(k, _)| (k.to_string(), 0.0)).collect();
+                }
+                for ((_, s), (_, v)) in sums.iter_mut().zip(&named) {
+                    *s += v;
+                }
+                Ok(())
+            })?;
+        }
+        self.with_agent(|agent, _| {
+            self.publish(agent);
+            Ok(TrainOutcome {
+                losses: sums
+                    .into_iter()
+                    .map(|(k, s)| (k, s / steps.max(1) as f64))
+                    .collect(),
+                grad_steps: agent.counters.grad_steps,
+                policy_version: agent.counters.policy_version,
+            })
+        })
+    }
+
+    /// Turns the background learner on or off.
+    pub fn set_background(&self, on: bool) {
+        self.flags.background.store(on, Ordering::Release);
+        self.wake();
+    }
+
+    fn wake(&self) {
+        self.flags.wake.1.notify_all();
+    }
+
+    /// Stops the background learner (the agent is being deleted).
+    pub fn stop(&self) {
+        self.flags.stopped.store(true, Ordering::Release);
+        self.wake();
+    }
+
+    /// Keeps `grad_steps` at the configured update-to-data ratio of pushed env steps:
+    /// `utd` steps per `num_envs` chunks once `learning_starts` steps are in (the same
+    /// ratio as `dice demo`'s loop).
+    fn background_loop(self: Arc<Self>) {
+        let mut since_publish = 0u64;
+        while !self.flags.stopped.load(Ordering::Acquire) {
+            let trained = if self.flags.background.load(Ordering::Acquire) && self.ready() {
+                self.with_agent(|agent, eng| {
+                    let ft = &agent.cfg.finetune;
+                    let chunk_steps = (ft.num_envs.max(1) * agent.cfg.task.horizon) as u64;
+                    let due = agent.counters.env_steps.saturating_sub(ft.learning_starts)
+                        * ft.utd as u64
+                        / chunk_steps;
+                    let behind = agent.counters.env_steps >= ft.learning_starts
+                        && agent.counters.grad_steps < due;
+                    if behind {
+                        train_once(agent, eng)?;
+                        since_publish += 1;
+                    }
+                    if since_publish > 0 && (!behind || since_publish >= PUBLISH_EVERY_STEPS) {
+                        self.publish(agent);
+                        since_publish = 0;
+                    }
+                    Ok(behind)
+                })
+                .unwrap_or_else(|e| {
+                    tracing::warn!(agent = %self.id, "background training step failed: {e}");
+                    false
+                })
+            } else {
+                false
+            };
+            if !trained {
+                let (lock, cv) = &self.flags.wake;
+                let guard = lock.lock().unwrap_or_else(|e| e.into_inner());
+                let _ = cv.wait_timeout(guard, Duration::from_millis(20));
+            }
+        }
+    }
+}
+
+/// One gradient step with its bookkeeping.
+fn train_once(agent: &mut Agent, eng: &mut Engine) -> Result<Vec<(&'static str, f64)>> {
+    let t0 = Instant::now();
+    let named = agent.train_step()?.named();
+    eng.train_us.push(t0.elapsed().as_micros() as f64);
+    if eng.losses.len() == LOSS_WINDOW {
+        eng.losses.pop_front();
+    }
+    eng.losses.push_back(named.clone());
+    Ok(named)
+}
+
+/// Every hosted agent, by id.
+pub struct Registry {
+    /// Settings.
+    pub opts: RegistryOptions,
+    agents: RwLock<BTreeMap<String, Arc<AgentHandle>>>,
+    next_id: AtomicU64,
+}
+
+impl Registry {
+    /// An empty registry.
+    pub fn new(opts: RegistryOptions) -> Self {
+        Self {
+            opts,
+            agents: RwLock::new(BTreeMap::new()),
+            next_id: AtomicU64::new(1),
+        }
+    }
+
+    /// The agent `id`, or NOT_FOUND.
+    pub fn get(&self, id: &str) -> Result<Arc<AgentHandle>> {
+        let agents = self.agents.read().unwrap_or_else(|e| e.into_inner());
+        agents.get(id).cloned().ok_or_else(|| {
+            DiceError::NotFound(format!(
+                "agent {id:?} (this server has {} agents)",
+                agents.len()
+            ))
+        })
+    }
+
+    /// Every agent, by id.
+    pub fn list(&self) -> Vec<Arc<AgentHandle>> {
+        self.agents
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .values()
+            .cloned()
+            .collect()
+    }
+
+    /// Creates an agent from a config (untrained) or from a checkpoint (ready).
+    pub fn create(
+        &self,
+        id: &str,
+        source: AgentSource,
+        background: bool,
+    ) -> Result<Arc<AgentHandle>> {
+        let id = if id.is_empty() {
+            format!("agent-{}", self.next_id.fetch_add(1, Ordering::Relaxed))
+        } else {
+            check_name("agent_id", id)?.to_string()
+        };
+        if self.get(&id).is_ok() {
+            return Err(DiceError::invalid("agent_id", "an id not in use", id));
+        }
+        let (agent, ready) = match source {
+            AgentSource::Config(cfg) => {
+                let norm = Normalizer::identity(cfg.task.obs_dim, cfg.task.act_dim);
+                (Agent::new(*cfg, self.opts.device, norm)?, false)
+            }
+            AgentSource::Checkpoint(name) => (
+                Agent::load(&self.checkpoint_dir(&name)?, self.opts.device)?,
+                true,
+            ),
+        };
+        let handle = AgentHandle::new(id.clone(), agent, ready, background, self.opts.limits);
+        let mut agents = self.agents.write().unwrap_or_else(|e| e.into_inner());
+        if agents.contains_key(&id) {
+            handle.stop();
+            return Err(DiceError::invalid("agent_id", "an id not in use", id));
+        }
+        agents.insert(id, handle.clone());
+        Ok(handle)
+    }
+
+    /// Removes an agent and stops its learner.
+    pub fn delete(&self, id: &str) -> Result<()> {
+        let handle = self
+            .agents
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(id);
+        let handle = handle.ok_or_else(|| DiceError::NotFound(format!("agent {id:?}")))?;
+        handle.stop();
+        Ok(())
+    }
+
+    /// `data_dir/checkpoints/<name>` after checking the name.
+    pub fn checkpoint_dir(&self, name: &str) -> Result<PathBuf> {
+        Ok(self.checkpoints_root().join(check_name("name", name)?))
+    }
+
+    /// `data_dir/checkpoints`.
+    pub fn checkpoints_root(&self) -> PathBuf {
+        self.opts.data_dir.join("checkpoints")
+    }
+
+    /// Saves `handle` as checkpoint `name`: written to a temporary folder, then renamed
+    /// over any old one, so a checkpoint is never half-written.
+    pub fn save(&self, handle: &AgentHandle, name: &str) -> Result<PathBuf> {
+        let dir = self.checkpoint_dir(name)?;
+        let tmp = self
+            .checkpoints_root()
+            .join(format!(".{name}.tmp-{}", std::process::id()));
+        handle.with_agent(|agent, _| {
+            let _ = std::fs::remove_dir_all(&tmp);
+            agent.save(&tmp)?;
+            let old = self
+                .checkpoints_root()
+                .join(format!(".{name}.old-{}", std::process::id()));
+            if dir.exists() {
+                std::fs::rename(&dir, &old).map_err(|e| DiceError::io(&dir, e))?;
+            }
+            std::fs::rename(&tmp, &dir).map_err(|e| DiceError::io(&dir, e))?;
+            let _ = std::fs::remove_dir_all(&old);
+            Ok(())
+        })?;
+        Ok(dir)
+    }
+
+    /// Replaces `handle`'s state with checkpoint `name`.
+    pub fn load(&self, handle: &AgentHandle, name: &str) -> Result<()> {
+        let agent = Agent::load(&self.checkpoint_dir(name)?, self.opts.device)?;
+        handle.with_agent(|_, _| Ok(()))?;
+        handle.install(agent, true);
+        Ok(())
+    }
+}
+
+/// Where a new agent comes from.
+pub enum AgentSource {
+    /// A resolved config: untrained prior, identity normaliser until pretraining.
+    Config(Box<Config>),
+    /// A saved checkpoint name.
+    Checkpoint(String),
+}
+
+/// Refuses names that are not `[A-Za-z0-9_.-]{1,64}` (no path separators, no leading dot).
+pub fn check_name<'a>(field: &str, name: &'a str) -> Result<&'a str> {
+    let ok = (1..=64).contains(&name.len())
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "_.-".contains(c));
+    if ok {
+        Ok(name)
+    } else {
+        Err(DiceError::invalid(
+            field,
+            "1-64 characters of [A-Za-z0-9_.-], not starting with '.'",
+            format!("{name:?}"),
+        ))
+    }
+}
+
+/// Size of every file under `dir`, in bytes.
+pub fn dir_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.flatten()
+                .filter_map(|e| e.metadata().ok())
+                .filter(|m| m.is_file())
+                .map(|m| m.len())
+                .sum()
+        })
+        .unwrap_or(0)
+}
