@@ -4,6 +4,7 @@
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use dice_client::{run_finetune, FinetuneOptions};
+use dice_server::bench::serve::{bench_serve, ServeBenchOptions};
 use dice_server::bench::{bench_learner_case, CASES};
 use dice_server::config::Config;
 use dice_server::device::{describe, DeviceChoice};
@@ -218,6 +219,26 @@ enum BenchCmd {
         #[arg(long, default_value_t = 20)]
         steps: usize,
     },
+    /// Act throughput and latency over loopback gRPC, batching on and off.
+    Serve {
+        /// Agent preset.
+        #[arg(long, default_value = "cpu-small")]
+        preset: String,
+        /// Comma-separated concurrent client counts.
+        #[arg(long, default_value = "1,8,64")]
+        clients: String,
+        /// Candidates per state.
+        #[arg(long, default_value_t = 16)]
+        k: u32,
+        /// Timed seconds per case.
+        #[arg(long, default_value_t = 4.0)]
+        seconds: f64,
+        /// Folder for the shared checkpoint.
+        #[arg(long, default_value = "runs/bench-serve")]
+        data_dir: PathBuf,
+        #[command(flatten)]
+        limits: ServeLimits,
+    },
     /// Built-in env steps per second.
     Env {
         /// Steps to time.
@@ -306,6 +327,38 @@ fn main() -> Result<()> {
         } => {
             let cfg = Config::resolve(&preset, &overrides)?;
             println!("{}", dice_server::bench::bench_config_step(&cfg, steps)?);
+        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Serve {
+                    preset,
+                    clients,
+                    k,
+                    seconds,
+                    data_dir,
+                    limits,
+                },
+        } => {
+            let clients = clients
+                .split(',')
+                .map(|c| c.trim().parse::<usize>())
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .context("--clients: expected comma-separated counts like 1,8,64")?;
+            let opts = ServeBenchOptions {
+                preset,
+                clients,
+                k,
+                seconds,
+                limits: limits.options(data_dir.clone(), device).limits,
+            };
+            let report = runtime()?.block_on(bench_serve(&opts, &data_dir, device))?;
+            for c in &report.cases {
+                eprintln!(
+                    "{:>3} clients batching {:<5} {:8.1} actions/s  p50 {:7.2} ms  p99 {:7.2} ms  {:5.1} req/pass",
+                    c.clients, c.batching, c.actions_per_s, c.p50_ms, c.p99_ms, c.mean_batch_requests
+                );
+            }
+            println!("{}", serde_json::to_string(&report)?);
         }
         Cmd::Bench {
             what: BenchCmd::Env { steps },

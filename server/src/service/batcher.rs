@@ -327,3 +327,124 @@ fn request(job: &ActJob) -> ActRequest<'_> {
             .map(|(z, base)| ExternalProposals { z, base }),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::Agent;
+
+    fn agent() -> Agent {
+        let cfg = Config::resolve("builtin", &["prior.width=16".into()]).unwrap();
+        let norm = Normalizer::identity(cfg.task.obs_dim, cfg.task.act_dim);
+        Agent::new(cfg, Device::Cpu, norm).unwrap()
+    }
+
+    fn batcher(agent: &Agent, max_wait_us: u64) -> Batcher {
+        let b = Batcher::spawn(
+            "test",
+            Device::Cpu,
+            BatchLimits {
+                max_rows: 64,
+                max_wait_us,
+            },
+            7,
+        );
+        b.publish(PolicyUpdate {
+            rebuild: Some(agent.cfg.clone()),
+            norm: agent.norm.clone(),
+            weights: agent.nets.acting_weights(true),
+            version: 3,
+        });
+        b
+    }
+
+    fn job(i: usize, deadline: Option<Instant>) -> ActJob {
+        ActJob {
+            obs: (0..6).map(|j| ((i * 6 + j) as f32 * 0.37).sin()).collect(),
+            states: 1,
+            mode: ActMode::BestOfN,
+            k: 4,
+            seed: Some(100 + i as u64),
+            return_candidates: true,
+            external: None,
+            deadline,
+        }
+    }
+
+    #[test]
+    fn batched_replies_match_single_requests_for_the_same_seed() {
+        let agent = agent();
+        let b = batcher(&agent, 200_000);
+        let rx: Vec<_> = (0..8).map(|i| b.submit(job(i, None))).collect();
+        for (i, rx) in rx.into_iter().enumerate() {
+            let (out, t) = rx.blocking_recv().unwrap().unwrap();
+            let j = job(i, None);
+            let alone = agent
+                .policy()
+                .act_batch(&[&request(&j)], &[j.seed.unwrap()])
+                .unwrap();
+            assert_eq!(out.chosen, alone[0].chosen);
+            for (a, b) in out.chunks.iter().zip(&alone[0].chunks) {
+                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+            }
+            assert_eq!(out.q_heads.as_ref().map(Vec::len), Some(5 * 4));
+            assert_eq!(out.policy_version, 3);
+            assert!(t.batch_requests >= 1);
+        }
+        let stats = b.stats.lock().unwrap().clone();
+        assert_eq!(stats.requests, 8);
+        assert!(stats.batches < 8, "8 requests in {} passes", stats.batches);
+        assert!(stats.max_rows > 1);
+    }
+
+    #[test]
+    fn cancelled_and_expired_requests_are_dropped_before_the_forward_pass() {
+        let agent = agent();
+        let b = batcher(&agent, 500_000);
+        let kept = b.submit(job(0, None));
+        drop(b.submit(job(1, None)));
+        let expired = b.submit(job(2, Some(Instant::now())));
+        assert!(kept.blocking_recv().unwrap().is_ok());
+        let err = expired.blocking_recv().unwrap().unwrap_err();
+        assert!(matches!(*err, DiceError::DeadlineExceeded(_)), "{err}");
+        let stats = b.stats.lock().unwrap().clone();
+        assert_eq!((stats.requests, stats.dropped), (1, 2));
+    }
+
+    #[test]
+    fn requests_before_any_weights_fail_with_a_precondition() {
+        let b = Batcher::spawn(
+            "empty",
+            Device::Cpu,
+            BatchLimits {
+                max_rows: 8,
+                max_wait_us: 0,
+            },
+            1,
+        );
+        let err = b.submit(job(0, None)).blocking_recv().unwrap().unwrap_err();
+        assert!(matches!(*err, DiceError::FailedPrecondition(_)), "{err}");
+    }
+
+    #[test]
+    fn published_weights_reach_later_requests() {
+        let mut agent = agent();
+        let b = batcher(&agent, 0);
+        let before = b.submit(job(0, None)).blocking_recv().unwrap().unwrap().0;
+        tch::no_grad(|| {
+            for (_, t) in agent.nets.critic_vs.variables() {
+                let _ = t.shallow_clone().fill_(0.5);
+            }
+        });
+        agent.counters.policy_version = 9;
+        b.publish(PolicyUpdate {
+            rebuild: None,
+            norm: agent.norm.clone(),
+            weights: agent.nets.acting_weights(false),
+            version: 9,
+        });
+        let after = b.submit(job(0, None)).blocking_recv().unwrap().unwrap().0;
+        assert_eq!((before.policy_version, after.policy_version), (3, 9));
+        assert_ne!(before.q, after.q);
+    }
+}

@@ -2,6 +2,8 @@
 //! throughput. Prints one JSON object per config; `bench/learner.sh` compares the numbers
 //! with PyTorch references measured in the same run.
 
+pub mod serve;
+
 use crate::agent::act::{ActMode, ActRequest};
 use crate::agent::normalize::Normalizer;
 use crate::agent::Agent;
