@@ -20,7 +20,7 @@ out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 
 RUST_LOG=${RUST_LOG:-warn} "$dice" --threads "${THREADS:-2}" bench serve --data-dir "$out" "$@" \
-  2> >(cat >&2) > "$out/report.json"
+  > "$out/report.json"
 
 python3 - "$out/report.json" <<'PY'
 import json, sys

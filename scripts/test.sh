@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Every test: set-up, formatting and lints, then the Rust unit and integration tests
-# (they drive the real `dice` binary and the real engine; learning tests run on fixed seeds).
+# Every test: set-up, formatting and lints (Rust and Python), the Rust unit and integration
+# tests, then the Python tests. They drive the real `dice` binary over loopback gRPC, the
+# real engine and real MuJoCo simulators; learning tests run on fixed seeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -12,3 +13,13 @@ cargo clippy --release --locked --all-targets -- -D warnings
 # Two test threads on two cores; each test pins libtorch to one intra-op thread, so the
 # OpenMP pools never oversubscribe the machine.
 cargo test --release --locked -- --test-threads=2
+
+ruff check clients/python tests/python
+ruff format --check clients/python tests/python
+# pytest exits 5 when it collects nothing: that is a broken suite here, not a pass.
+status=0
+python -m pytest -q tests/python || status=$?
+if [ "$status" -eq 5 ]; then
+  echo "pytest collected no tests under tests/python" >&2
+fi
+exit "$status"

@@ -35,7 +35,15 @@ impl DeviceChoice {
 pub fn describe(device: Device) -> String {
     match device {
         Device::Cpu => format!("cpu ({} threads)", tch::get_num_threads()),
+        other => name(other),
+    }
+}
+
+/// The device's name: `cpu`, `cuda:0`, ...
+pub fn name(device: Device) -> String {
+    match device {
+        Device::Cpu => "cpu".into(),
         Device::Cuda(i) => format!("cuda:{i}"),
-        other => format!("{other:?}"),
+        other => format!("{other:?}").to_lowercase(),
     }
 }

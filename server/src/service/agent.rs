@@ -214,7 +214,7 @@ impl agent_server::Agent for AgentService {
             version: env!("CARGO_PKG_VERSION").into(),
             max_message_bytes: self.opts.max_message_bytes as u64,
             presets: PRESETS.iter().map(|(n, _)| n.to_string()).collect(),
-            device: crate::device::describe(self.registry.opts.device),
+            device: crate::device::name(self.registry.opts.device),
             max_batch_rows: self.opts.limits.max_rows as u32,
             max_wait_us: self.opts.limits.max_wait_us,
         }))
@@ -316,32 +316,28 @@ impl agent_server::Agent for AgentService {
         let handle = self.agent(&req.agent_id)?;
         let (tx, rx) = tokio::sync::mpsc::channel(64);
         tokio::task::spawn_blocking(move || {
+            let mut last = pb::PretrainProgress::default();
             let mut on_tick = |t: &crate::prior::pretrain::PretrainTick| {
+                last.step = t.step as u64;
+                last.total = t.total as u64;
+                last.train_loss = t.train_loss;
+                last.val_loss = t.val_loss.unwrap_or(last.val_loss);
+                let mut msg = last.clone();
+                msg.val_loss = t.val_loss.unwrap_or(f64::NAN);
                 // A full channel only delays a progress message; a closed one means the
                 // client left, and pretraining still finishes.
-                let _ = tx.try_send(Ok(pb::PretrainProgress {
-                    step: t.step as u64,
-                    total: t.total as u64,
-                    train_loss: t.train_loss,
-                    val_loss: t.val_loss.unwrap_or(f64::NAN),
-                    ..Default::default()
-                }));
+                let _ = tx.try_send(Ok(msg));
             };
-            let last = match handle.pretrain(req.steps, &mut on_tick) {
-                Ok((chosen, demo)) => {
-                    let steps = handle.config().pretrain.steps as u64;
-                    Ok(pb::PretrainProgress {
-                        step: steps,
-                        total: steps,
-                        done: true,
-                        chosen_step: chosen,
-                        demo_transitions: demo,
-                        ..Default::default()
-                    })
-                }
-                Err(e) => Err(status_of(e)),
-            };
-            let _ = tx.blocking_send(last);
+            let result = handle.pretrain(req.steps, &mut on_tick);
+            let done = result
+                .map_err(status_of)
+                .map(|(chosen, demo)| pb::PretrainProgress {
+                    done: true,
+                    chosen_step: chosen,
+                    demo_transitions: demo,
+                    ..last
+                });
+            let _ = tx.blocking_send(done);
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }

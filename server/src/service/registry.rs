@@ -9,10 +9,11 @@ use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
 use crate::prior::pretrain::PretrainTick;
 use crate::replay::Episode;
+use parking_lot::{FairMutex, FairMutexGuard};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard, RwLock};
+use std::sync::{Arc, Condvar, Mutex, RwLock};
 use std::time::{Duration, Instant};
 use tch::Device;
 
@@ -118,7 +119,8 @@ pub struct Flags {
 pub struct AgentHandle {
     /// Id.
     pub id: String,
-    engine: Mutex<Engine>,
+    // Fair, so a learner that re-locks right after each step cannot starve pushes.
+    engine: FairMutex<Engine>,
     /// The config acting validates against, readable without waiting for the learner.
     cfg: RwLock<Arc<Config>>,
     /// Its batcher (acting snapshot).
@@ -138,7 +140,7 @@ impl AgentHandle {
         let batcher = Batcher::spawn(&id, agent.device, limits, agent.cfg.seed ^ 0xBA7C4);
         let handle = Arc::new(Self {
             id,
-            engine: Mutex::new(Engine {
+            engine: FairMutex::new(Engine {
                 cfg: agent.cfg.clone(),
                 counters: agent.counters.clone(),
                 agent: None,
@@ -170,10 +172,9 @@ impl AgentHandle {
         handle
     }
 
-    /// Locks the engine (a panic elsewhere does not make the state unusable: every engine
-    /// operation validates before it mutates).
-    pub fn engine(&self) -> MutexGuard<'_, Engine> {
-        self.engine.lock().unwrap_or_else(|e| e.into_inner())
+    /// Locks the engine.
+    pub fn engine(&self) -> FairMutexGuard<'_, Engine> {
+        self.engine.lock()
     }
 
     /// Puts `agent` in place (new, pretrained or loaded) and rebuilds the acting snapshot.
@@ -181,10 +182,6 @@ impl AgentHandle {
         let mut eng = self.engine();
         eng.cfg = agent.cfg.clone();
         *self.cfg.write().unwrap_or_else(|e| e.into_inner()) = Arc::new(agent.cfg.clone());
-        eng.counters = agent.counters.clone();
-        self.flags
-            .env_steps
-            .store(agent.counters.env_steps, Ordering::Relaxed);
         if ready {
             eng.bounds = Some((agent.norm.act.lo.clone(), agent.norm.act.hi.clone()));
             self.batcher.publish(PolicyUpdate {
@@ -195,6 +192,20 @@ impl AgentHandle {
             });
         }
         self.flags.ready.store(ready, Ordering::Release);
+        self.put_back(&mut eng, agent);
+    }
+
+    /// Returns the agent to the engine and refreshes what readers see without it.
+    fn put_back(&self, eng: &mut Engine, agent: Agent) {
+        eng.counters = agent.counters.clone();
+        eng.replay_sizes = (
+            agent.replay.demo.len() as u64,
+            agent.replay.online.len() as u64,
+            agent.staged_steps() as u64,
+        );
+        self.flags
+            .env_steps
+            .store(agent.counters.env_steps, Ordering::Relaxed);
         eng.agent = Some(agent);
     }
 
@@ -209,16 +220,7 @@ impl AgentHandle {
             ))
         })?;
         let out = f(&mut agent, eng);
-        eng.counters = agent.counters.clone();
-        eng.replay_sizes = (
-            agent.replay.demo.len() as u64,
-            agent.replay.online.len() as u64,
-            agent.staged_steps() as u64,
-        );
-        self.flags
-            .env_steps
-            .store(agent.counters.env_steps, Ordering::Relaxed);
-        eng.agent = Some(agent);
+        self.put_back(eng, agent);
         out
     }
 
@@ -321,7 +323,7 @@ impl AgentHandle {
             Err(e) => {
                 let mut eng = self.engine();
                 eng.pending_demos = demos;
-                eng.agent = Some(agent);
+                self.put_back(&mut eng, agent);
                 Err(e)
             }
         }

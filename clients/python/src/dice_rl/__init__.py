@@ -1,0 +1,70 @@
+"""dice_rl: the Python client of the dice-rl DICE-RL service.
+
+- `Agent`: create, pretrain, act (prior, residual, best-of-N), push, train, checkpoints.
+- `launch_server`: start a local `dice serve` process.
+- `VectorRunner` / `EnvRunner`: drive Gymnasium envs with an agent, one act per chunk.
+- `serve_env` / `RemoteEnv`: any Gymnasium env as the Env service, and back.
+- `save_episodes` / `load_episodes`: the demo file format.
+
+Example:
+    >>> import dice_rl
+    >>> issubclass(dice_rl.InvalidArgumentError, ValueError)
+    True
+"""
+
+from dice_rl.client import (
+    ActMode,
+    ActResult,
+    ActTimings,
+    Agent,
+    PretrainProgress,
+    PushResult,
+    UploadResult,
+    list_checkpoints,
+    server_info,
+)
+from dice_rl.demos import Episode, load_episodes, save_episodes
+from dice_rl.env_server import EnvServer, RemoteEnv, serve_env
+from dice_rl.errors import (
+    DiceError,
+    FailedPreconditionError,
+    InvalidArgumentError,
+    NotFoundError,
+    ResourceExhaustedError,
+)
+from dice_rl.gym import EnvRunner, VectorRunner
+from dice_rl.server import Server, find_binary, launch_server
+from dice_rl.tensor import box_from_spec, to_numpy, to_tensor
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ActMode",
+    "ActResult",
+    "ActTimings",
+    "Agent",
+    "DiceError",
+    "EnvRunner",
+    "EnvServer",
+    "Episode",
+    "FailedPreconditionError",
+    "InvalidArgumentError",
+    "NotFoundError",
+    "PretrainProgress",
+    "PushResult",
+    "RemoteEnv",
+    "ResourceExhaustedError",
+    "Server",
+    "UploadResult",
+    "VectorRunner",
+    "box_from_spec",
+    "find_binary",
+    "launch_server",
+    "list_checkpoints",
+    "load_episodes",
+    "save_episodes",
+    "serve_env",
+    "server_info",
+    "to_numpy",
+    "to_tensor",
+]

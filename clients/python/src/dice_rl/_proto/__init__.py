@@ -1,0 +1,1 @@
+"""Generated protobuf and gRPC stubs (scripts/gen_stubs.py); do not edit."""

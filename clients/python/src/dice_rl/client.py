@@ -1,0 +1,643 @@
+"""The `Agent` client of the dice.v1 Agent service.
+
+Example:
+    >>> import dice_rl
+    >>> with dice_rl.launch_server() as server:                      # doctest: +SKIP
+    ...     agent = dice_rl.Agent.create(server.address, preset="builtin",
+    ...                                  overrides={"pretrain.steps": 200})
+    ...     agent.upload_demos(dice_rl.load_episodes("demos.pb"))
+    ...     agent.pretrain(progress=False).done
+    ...     agent.act([0.1, 0.8, 0.0, 0.0, 0.1, 1.4], seed=0).chunks.shape
+    True
+    (1, 4, 2)
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, TypeVar
+
+import grpc
+import numpy as np
+import numpy.typing as npt
+from tqdm.auto import tqdm
+
+from dice_rl._proto.dice.v1 import agent_pb2, agent_pb2_grpc
+from dice_rl.demos import Episode, as_proto
+from dice_rl.errors import DiceError, from_code, from_rpc_error
+from dice_rl.tensor import to_numpy, to_tensor
+
+__all__ = [
+    "ActMode",
+    "ActResult",
+    "ActTimings",
+    "Agent",
+    "PretrainProgress",
+    "PushResult",
+    "UploadResult",
+    "act_request",
+    "format_overrides",
+    "list_checkpoints",
+    "open_channel",
+    "server_info",
+]
+
+ActMode = Literal["prior_only", "residual", "best_of_n"]
+"""How a chunk is chosen; `None` is the agent's rollout default."""
+
+_MODES: dict[str | None, int] = {
+    None: agent_pb2.ACT_MODE_UNSPECIFIED,
+    "prior_only": agent_pb2.ACT_MODE_PRIOR_ONLY,
+    "residual": agent_pb2.ACT_MODE_RESIDUAL,
+    "best_of_n": agent_pb2.ACT_MODE_BEST_OF_N,
+}
+# Large enough for GetServerInfo before the advertised limit is known.
+_BOOTSTRAP_MESSAGE_BYTES = 4 * 1024 * 1024
+_T = TypeVar("_T")
+
+
+def open_channel(address: str, max_message_bytes: int | None = None) -> grpc.Channel:
+    """An insecure channel to `address` with the message size limits raised.
+
+    Args:
+        address: `host:port` of a dice server.
+        max_message_bytes: Send and receive limit; `None` asks the server
+            (`GetServerInfo.max_message_bytes`) and uses its advertised limit.
+    """
+    if max_message_bytes is None:
+        max_message_bytes = server_info(address).max_message_bytes or _BOOTSTRAP_MESSAGE_BYTES
+    limit = min(int(max_message_bytes), 2**31 - 1)
+    return grpc.insecure_channel(
+        address,
+        options=[
+            ("grpc.max_send_message_length", limit),
+            ("grpc.max_receive_message_length", limit),
+        ],
+    )
+
+
+def _call(fn: Callable[..., _T], request: Any, timeout: float | None = None) -> _T:
+    try:
+        return fn(request, timeout=timeout)
+    except grpc.RpcError as err:
+        raise from_rpc_error(err) from None
+
+
+def server_info(address: str, *, timeout: float | None = 30.0) -> agent_pb2.ServerInfo:
+    """Version, limits and presets of the server at `address`."""
+    with grpc.insecure_channel(address) as channel:
+        stub = agent_pb2_grpc.AgentStub(channel)
+        return _call(stub.GetServerInfo, agent_pb2.GetServerInfoRequest(), timeout)
+
+
+def list_checkpoints(
+    address: str, *, timeout: float | None = 30.0
+) -> list[agent_pb2.CheckpointInfo]:
+    """The checkpoints in the data directory of the server at `address`."""
+    with grpc.insecure_channel(address) as channel:
+        stub = agent_pb2_grpc.AgentStub(channel)
+        reply = _call(stub.ListCheckpoints, agent_pb2.ListCheckpointsRequest(), timeout)
+        return list(reply.checkpoints)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float | np.integer | np.floating):
+        return repr(value.item() if isinstance(value, np.generic) else value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, Sequence | np.ndarray):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"override value {value!r}: expected bool, number, str or a list of them")
+
+
+def format_overrides(overrides: Mapping[str, Any] | Sequence[str] | None) -> list[str]:
+    """`section.key=value` strings; dict values are written as TOML.
+
+    Example:
+        >>> format_overrides({"pretrain.steps": 200, "prior.kind": "external",
+        ...                   "actor.hidden": [64, 64]})
+        ['pretrain.steps=200', 'prior.kind="external"', 'actor.hidden=[64, 64]']
+        >>> format_overrides({"learner.filter": False})
+        ['learner.filter=false']
+    """
+    if overrides is None:
+        return []
+    if isinstance(overrides, Mapping):
+        return [f"{k}={_toml_value(v)}" for k, v in overrides.items()]
+    return [str(o) for o in overrides]
+
+
+@dataclass(frozen=True)
+class ActTimings:
+    """Where the time of one act call went, microseconds (see `dice.v1.ActTimings`)."""
+
+    queue_us: int
+    compute_us: int
+    total_us: int
+    batch_rows: int
+    batch_requests: int
+
+
+@dataclass(frozen=True)
+class ActResult:
+    """The chosen chunks of one act call on S states (arrays are read-only views).
+
+    Args:
+        chunks: Raw chunks to execute, float32 [S, horizon, act_dim].
+        q: Reduced Q of each chosen chunk, float32 [S].
+        chosen: Index of the chosen candidate, int64 [S].
+        candidates: With `return_candidates`: float32 [S, K, horizon, act_dim], else None.
+        q_heads: With `return_candidates`: per-head Q, float32 [E, S, K], else None.
+        policy_version: The weights that produced this reply.
+        request_id: Echo of the request id.
+        timings: Queue, compute and total time, and the batch this request rode in.
+    """
+
+    chunks: npt.NDArray[np.float32]
+    q: npt.NDArray[np.float32]
+    chosen: npt.NDArray[np.int64]
+    candidates: npt.NDArray[np.float32] | None
+    q_heads: npt.NDArray[np.float32] | None
+    policy_version: int
+    request_id: str
+    timings: ActTimings
+
+    @classmethod
+    def from_proto(cls, msg: agent_pb2.ActResponse) -> ActResult:
+        """Decodes an `ActResponse` (zero copy)."""
+        t = msg.timings
+        return cls(
+            chunks=to_numpy(msg.chunks),
+            q=to_numpy(msg.q),
+            chosen=to_numpy(msg.chosen),
+            candidates=to_numpy(msg.candidates) if msg.HasField("candidates") else None,
+            q_heads=to_numpy(msg.q_heads) if msg.HasField("q_heads") else None,
+            policy_version=msg.policy_version,
+            request_id=msg.request_id,
+            timings=ActTimings(
+                t.queue_us, t.compute_us, t.total_us, t.batch_rows, t.batch_requests
+            ),
+        )
+
+
+@dataclass(frozen=True)
+class PretrainProgress:
+    """One progress message of `Pretrain` (see `dice.v1.PretrainProgress`)."""
+
+    step: int
+    total: int
+    train_loss: float
+    val_loss: float
+    done: bool
+    chosen_step: int
+    demo_transitions: int
+
+
+@dataclass(frozen=True)
+class UploadResult:
+    """What `upload_demos` stored."""
+
+    episodes: int
+    steps: int
+    pending_demos: int
+    demo_transitions: int
+
+
+@dataclass(frozen=True)
+class PushResult:
+    """Acknowledgement of one push.
+
+    Args:
+        accepted: Steps stored (0 for a duplicate).
+        duplicate: This (session, seq_no) had already been stored.
+        committed: Chunk transitions committed to replay by episodes this push ended.
+        env_steps: The agent's environment-step counter after the push.
+        seq_no: The sequence number the push was sent with.
+    """
+
+    accepted: int
+    duplicate: bool
+    committed: int
+    env_steps: int
+    seq_no: int
+
+
+def act_request(
+    agent_id: str,
+    obs: npt.ArrayLike,
+    *,
+    mode: ActMode | None = None,
+    k: int | None = None,
+    seed: int | None = None,
+    return_candidates: bool = False,
+    base_chunks: npt.ArrayLike | None = None,
+    noise: npt.ArrayLike | None = None,
+    request_id: str | None = None,
+) -> agent_pb2.ActRequest:
+    """Builds an `ActRequest`; a 1-D `obs` is sent as one row [1, obs_dim].
+
+    Args:
+        agent_id: Agent to ask.
+        obs: Raw observations [S, obs_dim] or [obs_dim] (any float dtype; sent as float32).
+        mode: "prior_only", "residual", "best_of_n", or None for the agent's default.
+        k: Candidates per state for best-of-N (None: the config's `act.k`).
+        seed: Makes the reply a pure function of (weights, obs, seed).
+        return_candidates: Also return every candidate and the per-head Q.
+        base_chunks: External prior: raw base chunks [S, K, horizon, act_dim].
+        noise: External prior: the latents that made them, same shape.
+        request_id: Echoed in the reply.
+    """
+    if mode not in _MODES:
+        raise ValueError(
+            f"mode: expected one of {sorted(m for m in _MODES if m)} or None, got {mode!r}"
+        )
+    rows = np.asarray(obs, dtype=np.float32)
+    if rows.ndim == 1:
+        rows = rows[None]
+    req = agent_pb2.ActRequest(
+        agent_id=agent_id,
+        request_id=request_id or "",
+        obs=to_tensor(rows),
+        mode=_MODES[mode],  # type: ignore[arg-type]
+        k=int(k or 0),
+        return_candidates=return_candidates,
+    )
+    if seed is not None:
+        req.seed = int(seed)
+    if base_chunks is not None:
+        req.base_chunks.CopyFrom(to_tensor(base_chunks))
+    if noise is not None:
+        req.noise.CopyFrom(to_tensor(noise))
+    return req
+
+
+class Agent:
+    """A client of one agent on a dice server.
+
+    Attaching checks that the agent exists (`NotFoundError` otherwise). Each client object
+    is one push session: it numbers its pushes itself, so a retried push is never stored
+    twice. The client is thread-safe; pushes from several threads are serialised.
+
+    Args:
+        address: `host:port` of the dice server.
+        agent_id: Id of an existing agent (see `Agent.create` to make one).
+        timeout: Deadline of each unary call in seconds (None: no deadline).
+
+    Example:
+        >>> agent = Agent("127.0.0.1:50051", "my-agent")              # doctest: +SKIP
+        >>> agent.describe().ready                                     # doctest: +SKIP
+        True
+        >>> agent.close()                                              # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        address: str,
+        agent_id: str,
+        *,
+        timeout: float | None = 60.0,
+        _info: agent_pb2.AgentInfo | None = None,
+    ) -> None:
+        self.address = address
+        self.agent_id = agent_id
+        self.timeout = timeout
+        self.session = uuid.uuid4().hex
+        self._next_seq = 0
+        self._push_lock = threading.Lock()
+        self._closed = False
+        self.server_info = server_info(address, timeout=timeout)
+        self._channel = open_channel(address, self.server_info.max_message_bytes or None)
+        self._stub = agent_pb2_grpc.AgentStub(self._channel)
+        self._info = _info if _info is not None else self.describe()
+
+    @classmethod
+    def create(
+        cls,
+        address: str,
+        preset: str = "builtin",
+        overrides: Mapping[str, Any] | Sequence[str] | None = None,
+        *,
+        agent_id: str | None = None,
+        background_training: bool = False,
+        checkpoint: str | None = None,
+        timeout: float | None = 60.0,
+    ) -> Agent:
+        """Creates an agent on the server and returns a client of it.
+
+        Args:
+            address: `host:port` of the dice server.
+            preset: Config preset ("builtin", "cpu-small", "can", ...); ignored with
+                `checkpoint`.
+            overrides: `{"section.key": value}` (values written as TOML) or
+                `["section.key=value", ...]`.
+            agent_id: Id to use ([A-Za-z0-9_.-], 1-64 chars); None lets the server choose.
+            background_training: Run the background learner at the configured UTD ratio.
+            checkpoint: Name of a saved checkpoint to start from instead of a preset.
+            timeout: Deadline of each unary call in seconds.
+        """
+        req = agent_pb2.CreateAgentRequest(
+            agent_id=agent_id or "",
+            preset=preset or "",
+            overrides=format_overrides(overrides),
+            checkpoint=checkpoint or "",
+            background_training=background_training,
+        )
+        with grpc.insecure_channel(address) as channel:
+            info = _call(agent_pb2_grpc.AgentStub(channel).CreateAgent, req, timeout)
+        return cls(address, info.agent_id, timeout=timeout, _info=info)
+
+    # -- description ------------------------------------------------------------------
+
+    @property
+    def info(self) -> agent_pb2.AgentInfo:
+        """The `AgentInfo` last fetched (`describe()` refreshes it)."""
+        return self._info
+
+    def describe(self) -> agent_pb2.AgentInfo:
+        """Fetches specs, config, counters and policy version of the agent."""
+        self._info = self._unary(self._stub.DescribeAgent, self._ref())
+        return self._info
+
+    @property
+    def obs_dim(self) -> int:
+        """Observation length."""
+        return int(self._info.obs_spec.shape[-1])
+
+    @property
+    def horizon(self) -> int:
+        """Steps per action chunk."""
+        return int(self._info.chunk_spec.shape[-2])
+
+    @property
+    def act_dim(self) -> int:
+        """Action length."""
+        return int(self._info.chunk_spec.shape[-1])
+
+    def stats(self) -> agent_pb2.AgentStats:
+        """Replay sizes, counters, recent losses, Q statistics, batching and latencies."""
+        return self._unary(self._stub.GetStats, self._ref())
+
+    # -- demonstrations and pretraining -----------------------------------------------
+
+    def upload_demos(self, episodes: Iterable[Episode | agent_pb2.Episode]) -> UploadResult:
+        """Uploads demonstration episodes in one stream; one bad episode stores none.
+
+        Args:
+            episodes: `Episode` objects (see `dice_rl.demos`) or `dice.v1.Episode` messages.
+        """
+
+        def requests() -> Iterator[agent_pb2.UploadDemosRequest]:
+            for ep in episodes:
+                yield agent_pb2.UploadDemosRequest(agent_id=self.agent_id, episode=as_proto(ep))
+
+        reply = self._unary(self._stub.UploadDemos, requests())
+        return UploadResult(
+            reply.episodes, reply.steps, reply.pending_demos, reply.demo_transitions
+        )
+
+    def pretrain_iter(self, steps: int | None = None) -> Iterator[PretrainProgress]:
+        """Starts pretraining and yields its progress; the last message has `done` set.
+
+        Args:
+            steps: Gradient steps (None: the config's `pretrain.steps`).
+        """
+        req = agent_pb2.PretrainRequest(agent_id=self.agent_id, steps=int(steps or 0))
+        try:
+            for m in self._stub.Pretrain(req):
+                yield PretrainProgress(
+                    m.step,
+                    m.total,
+                    m.train_loss,
+                    m.val_loss,
+                    m.done,
+                    m.chosen_step,
+                    m.demo_transitions,
+                )
+        except grpc.RpcError as err:
+            raise from_rpc_error(err) from None
+
+    def pretrain(self, steps: int | None = None, progress: bool = True) -> PretrainProgress:
+        """Pretrains the prior on the uploaded demos; returns the final (`done`) progress.
+
+        Args:
+            steps: Gradient steps (None: the config's `pretrain.steps`).
+            progress: Show a tqdm bar.
+
+        Raises:
+            DiceError: The stream ended without a `done` message.
+        """
+        last: PretrainProgress | None = None
+        bar = None
+        try:
+            for p in self.pretrain_iter(steps):
+                if progress and bar is None:
+                    bar = tqdm(total=p.total, desc=f"pretrain {self.agent_id}", unit="step")
+                if bar is not None:
+                    bar.update(p.step - bar.n)
+                    bar.set_postfix(loss=f"{p.train_loss:.4f}")
+                last = p
+        finally:
+            if bar is not None:
+                bar.close()
+        if last is None or not last.done:
+            raise DiceError(grpc.StatusCode.UNKNOWN, "pretrain stream ended before `done`")
+        return last
+
+    # -- acting -----------------------------------------------------------------------
+
+    def act(
+        self,
+        obs: npt.ArrayLike,
+        *,
+        mode: ActMode | None = None,
+        k: int | None = None,
+        seed: int | None = None,
+        return_candidates: bool = False,
+        base_chunks: npt.ArrayLike | None = None,
+        noise: npt.ArrayLike | None = None,
+        request_id: str | None = None,
+    ) -> ActResult:
+        """Chooses one action chunk per observation.
+
+        A 1-D `obs` is one state: the result keeps the leading S = 1 dimension
+        (`chunks` is [1, horizon, act_dim]); nothing is squeezed.
+
+        Args:
+            obs: Raw observations [S, obs_dim] or [obs_dim]; float64 is sent as float32.
+            mode: "prior_only", "residual", "best_of_n", or None for the agent's default.
+            k: Candidates per state for best-of-N (None: the config's `act.k`).
+            seed: Makes the reply a pure function of (weights, obs, seed).
+            return_candidates: Also return every candidate and the per-head Q.
+            base_chunks: External prior: raw base chunks [S, K, horizon, act_dim].
+            noise: External prior: the latents that made them, same shape.
+            request_id: Echoed in the reply.
+        """
+        req = act_request(
+            self.agent_id, obs, mode=mode, k=k, seed=seed, return_candidates=return_candidates,
+            base_chunks=base_chunks, noise=noise, request_id=request_id,
+        )  # fmt: skip
+        return ActResult.from_proto(self._unary(self._stub.Act, req))
+
+    def act_stream(
+        self, requests: Iterable[Mapping[str, Any] | agent_pb2.ActRequest]
+    ) -> Iterator[ActResult | DiceError]:
+        """Acts on a stream of requests, replies in request order.
+
+        A refused message does not end the stream: its reply is a `DiceError` (yielded,
+        not raised) carrying the code, the server's message and the request id.
+
+        Args:
+            requests: Keyword dicts of `act` (`{"obs": ..., "seed": 3}`), or prebuilt
+                `ActRequest` messages (sent as they are, agent id filled in when empty).
+        """
+
+        def messages() -> Iterator[agent_pb2.ActRequest]:
+            for r in requests:
+                if isinstance(r, agent_pb2.ActRequest):
+                    if not r.agent_id:
+                        r = agent_pb2.ActRequest(agent_id=self.agent_id, **_fields(r))
+                    yield r
+                else:
+                    yield act_request(self.agent_id, **r)
+
+        try:
+            for reply in self._stub.ActStream(messages()):
+                if reply.WhichOneof("result") == "error":
+                    yield from_code(reply.error.code, reply.error.message, reply.request_id)
+                else:
+                    yield ActResult.from_proto(reply.response)
+        except grpc.RpcError as err:
+            raise from_rpc_error(err) from None
+
+    # -- experience and learning ------------------------------------------------------
+
+    def push(
+        self,
+        env_ids: npt.ArrayLike,
+        obs: npt.ArrayLike,
+        actions: npt.ArrayLike,
+        rewards: npt.ArrayLike,
+        terminated: npt.ArrayLike,
+        truncated: npt.ArrayLike,
+        next_obs: npt.ArrayLike,
+    ) -> PushResult:
+        """Stores N environment steps (possibly of several envs, each in time order).
+
+        The push is numbered within this client's session; a push that fails with
+        UNAVAILABLE is retried once with the same number, so it is stored at most once.
+        A refused push consumes no number.
+
+        Args:
+            env_ids: Environment of each step, int [N].
+            obs: Observation before each step, [N, obs_dim].
+            actions: Action executed, [N, act_dim].
+            rewards: Reward, [N].
+            terminated: Terminal state reached, bool [N].
+            truncated: Episode cut (time limit), bool [N].
+            next_obs: Observation after the step, [N, obs_dim].
+        """
+        req = agent_pb2.PushTransitionsRequest(
+            agent_id=self.agent_id,
+            session=self.session,
+            env_ids=to_tensor(env_ids, np.int64),
+            obs=to_tensor(obs),
+            actions=to_tensor(actions),
+            rewards=to_tensor(rewards),
+            terminated=to_tensor(terminated, np.bool_),
+            truncated=to_tensor(truncated, np.bool_),
+            next_obs=to_tensor(next_obs),
+        )
+        with self._push_lock:
+            req.seq_no = self._next_seq
+            reply = self._push_request(req)
+            self._next_seq += 1
+        return PushResult(
+            reply.accepted, reply.duplicate, reply.committed, reply.env_steps, req.seq_no
+        )
+
+    def _push_request(
+        self, req: agent_pb2.PushTransitionsRequest
+    ) -> agent_pb2.PushTransitionsResponse:
+        """Sends a prebuilt push (session and seq_no as set), retrying once on UNAVAILABLE."""
+        try:
+            return self._stub.PushTransitions(req, timeout=self.timeout)
+        except grpc.RpcError as err:
+            if isinstance(err, grpc.Call) and err.code() == grpc.StatusCode.UNAVAILABLE:
+                return self._unary(self._stub.PushTransitions, req)
+            raise from_rpc_error(err) from None
+
+    def train(self, steps: int) -> dict[str, Any]:
+        """Runs `steps` gradient steps now (1 ..= 10000).
+
+        Returns:
+            `{"steps", "grad_steps", "policy_version", "losses": {name: mean}}` with stable
+            loss names such as `critic/loss` and `actor/bc_loss`.
+        """
+        reply = self._unary(
+            self._stub.Train, agent_pb2.TrainRequest(agent_id=self.agent_id, steps=int(steps))
+        )
+        return {
+            "steps": reply.steps,
+            "grad_steps": reply.grad_steps,
+            "policy_version": reply.policy_version,
+            "losses": dict(reply.losses),
+        }
+
+    def set_background_training(self, enabled: bool) -> agent_pb2.AgentInfo:
+        """Turns the background learner on or off; returns the updated `AgentInfo`."""
+        req = agent_pb2.SetBackgroundTrainingRequest(agent_id=self.agent_id, enabled=enabled)
+        self._info = self._unary(self._stub.SetBackgroundTraining, req)
+        return self._info
+
+    # -- checkpoints and lifetime -----------------------------------------------------
+
+    def save(self, name: str) -> agent_pb2.CheckpointInfo:
+        """Saves networks, optimisers, replay and counters as checkpoint `name`."""
+        req = agent_pb2.SaveCheckpointRequest(agent_id=self.agent_id, name=name)
+        return self._unary(self._stub.SaveCheckpoint, req)
+
+    def load(self, name: str) -> agent_pb2.AgentInfo:
+        """Replaces this agent's state with checkpoint `name`."""
+        req = agent_pb2.LoadCheckpointRequest(agent_id=self.agent_id, name=name)
+        self._info = self._unary(self._stub.LoadCheckpoint, req)
+        return self._info
+
+    def delete(self) -> None:
+        """Removes the agent from the server (its checkpoints stay) and closes the client."""
+        self._unary(self._stub.DeleteAgent, self._ref())
+        self.close()
+
+    def close(self) -> None:
+        """Closes the channel; idempotent. The agent stays on the server."""
+        if not self._closed:
+            self._closed = True
+            self._channel.close()
+
+    def __enter__(self) -> Agent:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Agent(address={self.address!r}, agent_id={self.agent_id!r})"
+
+    # -- plumbing ---------------------------------------------------------------------
+
+    def _ref(self) -> agent_pb2.AgentRef:
+        return agent_pb2.AgentRef(agent_id=self.agent_id)
+
+    def _unary(self, fn: Callable[..., _T], request: Any) -> _T:
+        if self._closed:
+            raise ValueError(f"{self!r} is closed")
+        return _call(fn, request, self.timeout)
+
+
+def _fields(msg: agent_pb2.ActRequest) -> dict[str, Any]:
+    return {f.name: v for f, v in msg.ListFields() if f.name != "agent_id"}

@@ -1,0 +1,150 @@
+"""Demonstration episodes and the demo file format.
+
+A demo file is a sequence of length-delimited `dice.v1.Episode` messages: the message's
+byte length as a varint, then the message. That is what prost's `encode_length_delimited`
+writes (`dice demos --out FILE`) and what `load_episodes` reads.
+
+Example:
+    >>> import numpy as np, tempfile, os
+    >>> from dice_rl.demos import Episode, save_episodes, load_episodes
+    >>> ep = Episode(obs=np.zeros((4, 6)), actions=np.ones((3, 2)),
+    ...              rewards=[0, 0, 1], terminated=True)
+    >>> path = os.path.join(tempfile.mkdtemp(), "demos.pb")
+    >>> save_episodes(path, [ep, ep])
+    2
+    >>> [len(e) for e in load_episodes(path)]
+    [3, 3]
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from dice_rl._proto.dice.v1 import agent_pb2
+from dice_rl.tensor import to_numpy, to_tensor
+
+__all__ = ["Episode", "iter_episodes", "load_episodes", "save_episodes"]
+
+
+@dataclass
+class Episode:
+    """One demonstration episode of T steps (converted to float32 on construction).
+
+    Args:
+        obs: Observations s_0 .. s_T, [T+1, obs_dim]: row t is seen before action t, the
+            last row is the final observation (after the last action).
+        actions: Actions, [T, act_dim].
+        rewards: Rewards, [T].
+        terminated: The episode ended in a terminal state (success), not a time-out.
+    """
+
+    obs: npt.NDArray[np.float32]
+    actions: npt.NDArray[np.float32]
+    rewards: npt.NDArray[np.float32]
+    terminated: bool = True
+
+    def __post_init__(self) -> None:
+        self.obs = np.asarray(self.obs, dtype=np.float32)
+        self.actions = np.asarray(self.actions, dtype=np.float32)
+        self.rewards = np.asarray(self.rewards, dtype=np.float32)
+        self.terminated = bool(self.terminated)
+
+    def __len__(self) -> int:
+        """Steps T (actions)."""
+        return int(self.actions.shape[0]) if self.actions.ndim else 0
+
+    def to_proto(self) -> agent_pb2.Episode:
+        """The `dice.v1.Episode` message."""
+        return agent_pb2.Episode(
+            obs=to_tensor(self.obs),
+            actions=to_tensor(self.actions),
+            rewards=to_tensor(self.rewards),
+            terminated=self.terminated,
+        )
+
+    @classmethod
+    def from_proto(cls, msg: agent_pb2.Episode) -> Episode:
+        """Decodes a `dice.v1.Episode` message."""
+        return cls(
+            obs=to_numpy(msg.obs),
+            actions=to_numpy(msg.actions),
+            rewards=to_numpy(msg.rewards),
+            terminated=msg.terminated,
+        )
+
+
+def as_proto(episode: Episode | agent_pb2.Episode) -> agent_pb2.Episode:
+    """An episode as a message (messages pass through unchanged)."""
+    return episode if isinstance(episode, agent_pb2.Episode) else episode.to_proto()
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        bits = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(bits | 0x80)
+        else:
+            out.append(bits)
+            return bytes(out)
+
+
+def save_episodes(
+    path: str | os.PathLike[str], episodes: Iterable[Episode | agent_pb2.Episode]
+) -> int:
+    """Writes episodes as length-delimited messages; returns how many were written.
+
+    Args:
+        path: File to (over)write.
+        episodes: `Episode` objects or `dice.v1.Episode` messages.
+    """
+    n = 0
+    with open(path, "wb") as f:
+        for ep in episodes:
+            data = as_proto(ep).SerializeToString()
+            f.write(_varint(len(data)))
+            f.write(data)
+            n += 1
+    return n
+
+
+def iter_episodes(path: str | os.PathLike[str]) -> Iterator[agent_pb2.Episode]:
+    """Yields the `dice.v1.Episode` messages of a demo file in order.
+
+    Raises:
+        ValueError: The file ends inside a length prefix or a message.
+    """
+    with open(path, "rb") as f:
+        buf = f.read()
+    pos = 0
+    while pos < len(buf):
+        size, shift = 0, 0
+        while True:
+            if pos >= len(buf) or shift > 63:
+                raise ValueError(f"{os.fspath(path)}: truncated length prefix at byte {pos}")
+            b = buf[pos]
+            pos += 1
+            size |= (b & 0x7F) << shift
+            shift += 7
+            if not b & 0x80:
+                break
+        if pos + size > len(buf):
+            raise ValueError(
+                f"{os.fspath(path)}: message of {size} bytes at byte {pos} runs past the end "
+                f"({len(buf)} bytes)"
+            )
+        msg = agent_pb2.Episode()
+        msg.ParseFromString(buf[pos : pos + size])
+        pos += size
+        yield msg
+
+
+def load_episodes(path: str | os.PathLike[str]) -> list[Episode]:
+    """Reads every episode of a demo file (see the module docstring for the format)."""
+    return [Episode.from_proto(m) for m in iter_episodes(path)]

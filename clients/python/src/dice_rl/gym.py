@@ -1,0 +1,455 @@
+"""Driving Gymnasium envs with an `Agent`: one act call per action chunk.
+
+`VectorRunner` drives a `gymnasium.vector.VectorEnv`: it asks the agent once per chunk for
+all envs, executes the chunk step by step (`horizon` steps), sums each env's rewards over
+the chunk, ends an env's episode on success (`info["success"]` or `info["is_success"]`),
+pushes every real transition to the agent (never an autoreset pseudo-step) and reports
+finished episodes like Gymnasium's `RecordEpisodeStatistics`. `EnvRunner` does the same
+for one plain `gymnasium.Env`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from dice_rl.client import ActMode, ActResult, Agent
+from dice_rl.env_server import is_success
+
+__all__ = ["EnvRunner", "VectorRunner"]
+
+_SUCCESS_KEYS = ("success", "is_success")
+Array = npt.NDArray[Any]
+
+
+@dataclass
+class _Rows:
+    """Steps collected during one chunk, pushed in one call (time order per env)."""
+
+    env_ids: list[Array] = field(default_factory=list)
+    obs: list[Array] = field(default_factory=list)
+    actions: list[Array] = field(default_factory=list)
+    rewards: list[Array] = field(default_factory=list)
+    terminated: list[Array] = field(default_factory=list)
+    truncated: list[Array] = field(default_factory=list)
+    next_obs: list[Array] = field(default_factory=list)
+
+    def add(self, mask: npt.ArrayLike, **cols: npt.ArrayLike) -> None:
+        keep = np.asarray(mask, dtype=bool)
+        for name, col in cols.items():
+            getattr(self, name).append(np.asarray(col)[keep])
+
+    def push(self, agent: Agent) -> int:
+        n = sum(len(e) for e in self.env_ids)
+        if n:
+            agent.push(*(np.concatenate(getattr(self, c)) for c in _Rows.__dataclass_fields__))
+        return n
+
+
+def _mask_of(infos: dict[str, Any], key: str, n: int) -> Array:
+    values = np.zeros(n, dtype=bool)
+    if key in infos:
+        values = np.asarray(infos[key]).astype(bool).reshape(n)
+        values &= np.asarray(infos.get(f"_{key}", np.ones(n, dtype=bool)), dtype=bool)
+    return values
+
+
+def _vector_success(infos: dict[str, Any], n: int) -> Array:
+    out = np.zeros(n, dtype=bool)
+    for key in _SUCCESS_KEYS:
+        out |= _mask_of(infos, key, n)
+    return out
+
+
+class VectorRunner:
+    """Runs a `VectorEnv` with an `Agent`, one act call per chunk for all envs.
+
+    Every real step is pushed with its true `next_obs` (`final_obs` in SAME_STEP mode) and
+    `terminated` (env termination or success) / `truncated` (time limit, not a success)
+    flags. An env whose episode ends inside a chunk starts its next episode and executes
+    the rest of the chunk there (those steps are real and pushed); a NEXT_STEP autoreset
+    pseudo-step inside a chunk is executed by the vector env but never pushed, and an env
+    still waiting for its autoreset at a chunk boundary is reset at once (`reset_mask`), so
+    every chunk is chosen on a real observation. Success ends an episode by resetting that
+    env with `reset_mask`. All three `autoreset_mode`s work (DISABLED resets every ended
+    env that way).
+
+    Args:
+        envs: The vector env (`Box` observation [obs_dim] and action [act_dim] spaces).
+        agent: The agent to act with and push to.
+        mode: Act mode (None: the agent's rollout default).
+        k: Candidates per state for best-of-N (None: the config's `act.k`).
+        act_seed: When set, act call j uses seed `act_seed + j` (reproducible actions).
+        push: Push the transitions (False for evaluation).
+        end_on_success: End an env's episode at its success step.
+        env_id_offset: Env ids pushed are `env_id_offset + i` (keep runners sharing an
+            agent apart).
+
+    Example:
+        >>> import gymnasium as gym, dice_rl
+        >>> envs = gym.vector.SyncVectorEnv(                           # doctest: +SKIP
+        ...     [lambda: dice_rl.RemoteEnv(addr) for _ in range(4)])
+        >>> runner = VectorRunner(envs, agent)                         # doctest: +SKIP
+        >>> obs, info = runner.reset(seed=0)                           # doctest: +SKIP
+        >>> obs, rewards, terminations, truncations, infos = runner.step()  # doctest: +SKIP
+        >>> infos["_episode"].shape                                    # doctest: +SKIP
+        (4,)
+    """
+
+    def __init__(
+        self,
+        envs: VectorEnv[Any, Any, Any],
+        agent: Agent,
+        *,
+        mode: ActMode | None = None,
+        k: int | None = None,
+        act_seed: int | None = None,
+        push: bool = True,
+        end_on_success: bool = True,
+        env_id_offset: int = 0,
+    ) -> None:
+        self.envs, self.agent = envs, agent
+        self.num_envs = envs.num_envs
+        self.single_observation_space = envs.single_observation_space
+        self.single_action_space = envs.single_action_space
+        self.autoreset_mode = AutoresetMode(
+            envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+        )
+        self.horizon = agent.horizon
+        obs_shape = self.single_observation_space.shape
+        act_shape = self.single_action_space.shape
+        assert obs_shape == (agent.obs_dim,), (
+            f"observation shape {obs_shape} does not match the agent's obs_dim "
+            f"{agent.obs_dim}: create the agent with task.obs_dim={obs_shape}"
+        )
+        assert act_shape == (agent.act_dim,), (
+            f"action shape {act_shape} does not match the agent's act_dim {agent.act_dim}: "
+            "create the agent with the env's task.act_dim"
+        )
+        self.mode, self.k, self.act_seed = mode, k, act_seed
+        self.push_transitions, self.end_on_success = push, end_on_success
+        self.env_ids = np.arange(env_id_offset, env_id_offset + self.num_envs, dtype=np.int64)
+        self.env_steps = 0
+        """Real env steps executed (autoreset pseudo-steps excluded)."""
+        self.pushed_steps = 0
+        """Steps pushed to the agent."""
+        self.act_calls = 0
+        """Act calls made."""
+        self.autoreset_steps = 0
+        """NEXT_STEP autoreset pseudo-steps executed inside chunks (never pushed)."""
+        self.episodes: list[dict[str, Any]] = []
+        """Every finished episode: `env`, `r` (return), `l` (length), `success`."""
+        self._obs: Array | None = None
+        self._pending = np.zeros(self.num_envs, dtype=bool)
+        self._closed = False
+        self._reset_stats(np.ones(self.num_envs, dtype=bool))
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Array, dict[str, Any]]:
+        """Resets every env (Gymnasium `VectorEnv.reset`).
+
+        Episodes in progress are dropped from the statistics (their pushed steps stay staged
+        on the server).
+        """
+        obs, info = self.envs.reset(seed=seed, options=options)  # type: ignore[arg-type]
+        self._obs = np.array(obs, dtype=np.float32)
+        self._pending[:] = False
+        self._reset_stats(np.ones(self.num_envs, dtype=bool))
+        return np.array(self._obs), info
+
+    def step(self) -> tuple[Array, Array, Array, Array, dict[str, Any]]:
+        """Chooses one chunk per env and executes it.
+
+        Returns:
+            `(obs, rewards, terminations, truncations, infos)` for the chunk: `obs` is each
+            env's current observation (the next episode's first one where an episode
+            ended); `rewards` sums each env's rewards over the chunk within the episode
+            that was running at its start; terminations / truncations say how that episode
+            ended in this chunk; `infos["episode"]` has `r`, `l`, `t`, `success` arrays with
+            the `_episode` mask, and `infos["final_obs"]` (mask `_final_obs`) the last
+            observation of those episodes. `infos["q"]` is the chosen chunks' Q.
+        """
+        if self._obs is None:
+            raise RuntimeError("VectorRunner.step() before reset(): call reset(seed=...) first")
+        n = self.num_envs
+        if self._pending.any():  # NEXT_STEP autoreset due: act on the real first obs
+            self._reset_envs(self._pending)
+        result = self._act(self._obs)
+        rewards = np.zeros(n, dtype=np.float64)
+        terms, truncs, ended = (np.zeros(n, dtype=bool) for _ in range(3))
+        final_obs = np.zeros_like(self._obs)
+        ep = {
+            "r": np.zeros(n),
+            "l": np.zeros(n, dtype=np.int64),
+            "t": np.zeros(n),
+            "success": np.zeros(n, dtype=bool),
+        }
+        rows = _Rows()
+        for t in range(self.horizon):
+            actions = np.asarray(result.chunks[:, t], dtype=np.float32)
+            obs, rew, term, trunc, infos = self.envs.step(actions)
+            obs = np.array(obs, dtype=np.float32)
+            rew = np.asarray(rew, dtype=np.float64)
+            env_done = np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool)
+            real = ~self._pending
+            self.autoreset_steps += int(self._pending.sum())
+            success = self._success(infos, env_done) & real
+            done_term = np.asarray(term, dtype=bool) | (success & self.end_on_success)
+            done_trunc = np.asarray(trunc, dtype=bool) & ~done_term
+            done = real & (done_term | done_trunc)
+            next_obs = np.array(obs)
+            if self.autoreset_mode == AutoresetMode.SAME_STEP and env_done.any():
+                fin = np.asarray(infos.get("_final_obs", np.zeros(n, bool)), bool) & env_done
+                for i in np.flatnonzero(fin):
+                    next_obs[i] = np.asarray(infos["final_obs"][i], dtype=np.float32)
+            rows.add(
+                real, env_ids=self.env_ids, obs=self._obs, actions=actions,
+                rewards=rew.astype(np.float32), terminated=done_term, truncated=done_trunc,
+                next_obs=next_obs,
+            )  # fmt: skip
+            self.env_steps += int(real.sum())
+            self._ep_return[real] += rew[real]
+            self._ep_length[real] += 1
+            self._ep_success |= success
+            rewards[real & ~ended] += rew[real & ~ended]
+            for i in np.flatnonzero(done):
+                record = self._finish(int(i))
+                if not ended[i]:
+                    ended[i], terms[i], truncs[i] = True, done_term[i], done_trunc[i]
+                    final_obs[i] = next_obs[i]
+                    for key in ep:
+                        ep[key][i] = record[key]
+            self._obs = obs
+            if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+                self._pending = env_done & real
+                forced = done & ~env_done
+            elif self.autoreset_mode == AutoresetMode.SAME_STEP:
+                forced = done & ~env_done
+            else:
+                forced = done
+            if forced.any():
+                self._reset_envs(forced)
+        if self.push_transitions:
+            self.pushed_steps += rows.push(self.agent)
+        infos_out: dict[str, Any] = {
+            "episode": ep, "_episode": ended, "final_obs": final_obs, "_final_obs": ended,
+            "q": np.array(result.q), "_q": np.ones(n, dtype=bool),
+        }  # fmt: skip
+        return np.array(self._obs), rewards, terms, truncs, infos_out
+
+    def run(
+        self,
+        num_chunks: int | None = None,
+        *,
+        num_episodes: int | None = None,
+        seed: int | None = None,
+    ) -> dict[str, Any]:
+        """Steps until `num_chunks` chunks ran or `num_episodes` episodes finished.
+
+        Resets first when `seed` is given or nothing has run yet.
+
+        Returns:
+            `env_steps`, `pushed_steps`, `act_calls`, `episodes`, `mean_return` and
+            `success_rate` over the episodes finished during this call.
+        """
+        if num_chunks is None and num_episodes is None:
+            raise ValueError("run(): give num_chunks or num_episodes")
+        if seed is not None or self._obs is None:
+            self.reset(seed=seed)
+        first = len(self.episodes)
+        steps0, pushed0, calls0 = self.env_steps, self.pushed_steps, self.act_calls
+        chunks = 0
+        while (num_chunks is None or chunks < num_chunks) and (
+            num_episodes is None or len(self.episodes) - first < num_episodes
+        ):
+            self.step()
+            chunks += 1
+        done = self.episodes[first:]
+        return {
+            "env_steps": self.env_steps - steps0,
+            "pushed_steps": self.pushed_steps - pushed0,
+            "act_calls": self.act_calls - calls0,
+            "episodes": len(done),
+            "mean_return": float(np.mean([e["r"] for e in done])) if done else float("nan"),
+            "success_rate": float(np.mean([e["success"] for e in done])) if done else float("nan"),
+        }
+
+    def close(self) -> None:
+        """Closes the vector env; idempotent (the agent stays open)."""
+        if not self._closed:
+            self._closed = True
+            self.envs.close()
+
+    def __repr__(self) -> str:
+        return f"VectorRunner({self.envs}, {self.agent})"
+
+    # -- plumbing ---------------------------------------------------------------------
+
+    def _act(self, obs: Array) -> ActResult:
+        seed = None if self.act_seed is None else self.act_seed + self.act_calls
+        self.act_calls += 1
+        return self.agent.act(obs.reshape(self.num_envs, -1), mode=self.mode, k=self.k, seed=seed)
+
+    def _success(self, infos: dict[str, Any], env_done: Array) -> Array:
+        success = _vector_success(infos, self.num_envs)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and "final_info" in infos:
+            # The top-level info of an env reset in this step is its reset info.
+            final = _vector_success(infos["final_info"], self.num_envs)
+            success = np.where(env_done, final, success)
+        return success
+
+    def _reset_envs(self, mask: Array) -> None:
+        obs, _ = self.envs.reset(options={"reset_mask": np.array(mask, dtype=bool)})
+        assert self._obs is not None
+        self._obs[mask] = np.asarray(obs, dtype=np.float32)[mask]
+        self._pending[mask] = False
+
+    def _reset_stats(self, mask: Array) -> None:
+        if not hasattr(self, "_ep_return"):
+            self._ep_return = np.zeros(self.num_envs)
+            self._ep_length = np.zeros(self.num_envs, dtype=np.int64)
+            self._ep_success = np.zeros(self.num_envs, dtype=bool)
+            self._ep_start = np.full(self.num_envs, time.perf_counter())
+        self._ep_return[mask] = 0.0
+        self._ep_length[mask] = 0
+        self._ep_success[mask] = False
+        self._ep_start[mask] = time.perf_counter()
+
+    def _finish(self, i: int) -> dict[str, Any]:
+        record = {
+            "env": int(self.env_ids[i]),
+            "r": float(self._ep_return[i]),
+            "l": int(self._ep_length[i]),
+            "t": round(time.perf_counter() - float(self._ep_start[i]), 6),
+            "success": bool(self._ep_success[i]),
+        }
+        self.episodes.append(record)
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[i] = True
+        self._reset_stats(mask)
+        return record
+
+
+class EnvRunner:
+    """Runs one plain `gymnasium.Env` with an `Agent`, one act call per chunk.
+
+    A chunk stops early at the end of the episode (termination, truncation, or success
+    with `end_on_success`); every executed step is pushed.
+
+    Args:
+        env: The env (`Box` observation [obs_dim] and action [act_dim] spaces).
+        agent: The agent to act with and push to.
+        mode: Act mode (None: the agent's rollout default).
+        k: Candidates per state for best-of-N.
+        act_seed: When set, act call j uses seed `act_seed + j`.
+        push: Push the transitions (False for evaluation).
+        end_on_success: End the episode at its success step.
+        env_id: Env id of the pushed steps.
+
+    Example:
+        >>> runner = EnvRunner(dice_rl.RemoteEnv(addr), agent)         # doctest: +SKIP
+        >>> runner.run_episode(seed=0)["l"] > 0                        # doctest: +SKIP
+        True
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        agent: Agent,
+        *,
+        mode: ActMode | None = None,
+        k: int | None = None,
+        act_seed: int | None = None,
+        push: bool = True,
+        end_on_success: bool = True,
+        env_id: int = 0,
+    ) -> None:
+        self.env, self.agent = env, agent
+        self.observation_space, self.action_space = env.observation_space, env.action_space
+        self.horizon = agent.horizon
+        self.mode, self.k, self.act_seed = mode, k, act_seed
+        self.push_transitions, self.end_on_success, self.env_id = push, end_on_success, env_id
+        self.env_steps = self.pushed_steps = self.act_calls = 0
+        self.episodes: list[dict[str, Any]] = []
+        self._obs: Array | None = None
+        self._ret, self._len, self._success = 0.0, 0, False
+        self._closed = False
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Array, dict[str, Any]]:
+        """Starts an episode (Gymnasium `reset`)."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs = np.asarray(obs, dtype=np.float32).ravel()
+        self._ret, self._len, self._success = 0.0, 0, False
+        return np.array(self._obs), info
+
+    def step(self) -> tuple[Array, float, bool, bool, dict[str, Any]]:
+        """Chooses one chunk and executes it, stopping early at the episode's end.
+
+        Returns:
+            `(obs, reward, terminated, truncated, info)` of the chunk: the summed reward,
+            the last observation, and in `info` the last step's info, `"steps"` executed,
+            `"q"`, and `"episode"` (`r`, `l`, `success`) when the episode ended.
+        """
+        if self._obs is None:
+            raise RuntimeError("EnvRunner.step() with no episode running: call reset() first")
+        seed = None if self.act_seed is None else self.act_seed + self.act_calls
+        self.act_calls += 1
+        result = self.agent.act(self._obs, mode=self.mode, k=self.k, seed=seed)
+        rows = _Rows()
+        total, terminated, truncated = 0.0, False, False
+        info: dict[str, Any] = {}
+        steps = 0
+        for action in np.asarray(result.chunks[0], dtype=np.float32):
+            obs, reward, term, trunc, info = self.env.step(action)
+            steps += 1
+            next_obs = np.asarray(obs, dtype=np.float32).ravel()
+            success = is_success(info)
+            self._success |= success
+            terminated = bool(term) or (success and self.end_on_success)
+            truncated = bool(trunc) and not terminated
+            one = np.ones(1, dtype=bool)
+            rows.add(
+                one, env_ids=[self.env_id], obs=self._obs[None], actions=action[None],
+                rewards=[float(reward)], terminated=[terminated], truncated=[truncated],
+                next_obs=next_obs[None],
+            )  # fmt: skip
+            total += float(reward)
+            self._obs = next_obs
+            if terminated or truncated:
+                break
+        self.env_steps += steps
+        self._ret += total
+        self._len += steps
+        if self.push_transitions:
+            self.pushed_steps += rows.push(self.agent)
+        out = dict(info)
+        out.update(steps=steps, q=float(result.q[0]))
+        last = self._obs
+        if terminated or truncated:
+            out["episode"] = {"r": self._ret, "l": self._len, "success": self._success}
+            self.episodes.append(dict(out["episode"]))
+            self._obs = None
+        return np.array(last), total, terminated, truncated, out
+
+    def run_episode(self, *, seed: int | None = None) -> dict[str, Any]:
+        """Resets, runs one whole episode and returns its `{"r", "l", "success"}`."""
+        self.reset(seed=seed)
+        while True:
+            _, _, terminated, truncated, info = self.step()
+            if terminated or truncated:
+                return dict(info["episode"])
+
+    def close(self) -> None:
+        """Closes the env; idempotent."""
+        if not self._closed:
+            self._closed = True
+            self.env.close()

@@ -1,0 +1,217 @@
+"""Starting a local `dice` server process.
+
+Example:
+    >>> import dice_rl
+    >>> with dice_rl.launch_server() as server:                      # doctest: +SKIP
+    ...     dice_rl.server_info(server.address).presets[:2]
+    ['builtin', 'cpu-small']
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import shutil
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+__all__ = ["Server", "find_binary", "launch_server", "wait_for_health"]
+
+_LISTENING = "listening on "
+
+
+def find_binary(binary: str | os.PathLike[str] | None = None) -> Path:
+    """The `dice` binary.
+
+    Looks at `binary`, else `$DICE_BIN`, else `target/release/dice` of this checkout, else
+    `dice` on PATH.
+
+    Raises:
+        FileNotFoundError: None of them exists; the message lists where it looked.
+    """
+    tried: list[str] = []
+    candidates: list[str | os.PathLike[str]] = []
+    if binary is not None:
+        candidates.append(binary)
+    elif os.environ.get("DICE_BIN"):
+        candidates.append(os.environ["DICE_BIN"])
+    else:
+        # clients/python/src/dice_rl/server.py -> repository root.
+        candidates.append(Path(__file__).resolve().parents[4] / "target" / "release" / "dice")
+        on_path = shutil.which("dice")
+        if on_path:
+            candidates.append(on_path)
+    for c in candidates:
+        path = Path(c)
+        tried.append(str(path))
+        if path.is_file() and os.access(path, os.X_OK):
+            return path
+    raise FileNotFoundError(
+        f"dice binary not found (tried {', '.join(tried)}); build it with "
+        "`cargo build --release -p dice-server` or set DICE_BIN"
+    )
+
+
+def wait_for_health(address: str, timeout: float = 30.0, service: str = "") -> None:
+    """Blocks until the gRPC health service at `address` reports SERVING.
+
+    Raises:
+        TimeoutError: Not SERVING within `timeout` seconds.
+    """
+    deadline = time.monotonic() + timeout
+    last: object = None
+    with grpc.insecure_channel(address) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        while time.monotonic() < deadline:
+            try:
+                reply = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=2.0)
+                if reply.status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+                last = health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
+            except grpc.RpcError as err:
+                last = err.code() if isinstance(err, grpc.Call) else err
+            time.sleep(0.05)
+    raise TimeoutError(f"{address}: not SERVING after {timeout}s (last: {last})")
+
+
+def read_listening_line(
+    proc: subprocess.Popen[str], timeout: float, what: str = "server"
+) -> tuple[str, threading.Thread]:
+    """Reads the `listening on HOST:PORT` line of `proc`.
+
+    Returns the address and the thread that keeps draining its stdout afterwards (so the
+    pipe never fills).
+
+    Raises:
+        RuntimeError: The process exited or printed something else first.
+        TimeoutError: No line within `timeout` seconds.
+    """
+    assert proc.stdout is not None, "start the process with stdout=subprocess.PIPE"
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def pump(stream: IO[str]) -> None:
+        for line in stream:
+            lines.put(line)
+        lines.put(None)
+
+    thread = threading.Thread(target=pump, args=(proc.stdout,), daemon=True)
+    thread.start()
+    try:
+        first = lines.get(timeout=timeout)
+    except queue.Empty:
+        raise TimeoutError(f"{what}: no `listening on` line after {timeout}s") from None
+    if first is None:
+        raise RuntimeError(f"{what} exited with {proc.wait()} before listening")
+    if not first.startswith(_LISTENING):
+        raise RuntimeError(f"{what}: expected `listening on HOST:PORT`, got {first!r}")
+    return first[len(_LISTENING) :].strip(), thread
+
+
+class Server:
+    """A running `dice serve` process; `close()` stops it (SIGTERM, then SIGKILL).
+
+    Made by `launch_server`.
+
+    Args:
+        proc: The process.
+        address: `127.0.0.1:PORT` it listens on.
+        data_dir: Its data directory (checkpoints).
+        tmp: A temporary data directory owned by this object, removed on close.
+    """
+
+    def __init__(
+        self,
+        proc: subprocess.Popen[str],
+        address: str,
+        data_dir: Path,
+        tmp: tempfile.TemporaryDirectory[str] | None = None,
+    ) -> None:
+        self.proc = proc
+        self.address = address
+        self.data_dir = data_dir
+        self._tmp = tmp
+
+    @property
+    def running(self) -> bool:
+        """The process has not exited."""
+        return self.proc.poll() is None
+
+    def close(self, timeout: float = 10.0) -> int | None:
+        """Stops the server; idempotent. Returns its exit status."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+        return self.proc.returncode
+
+    def __enter__(self) -> Server:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Server(address={self.address!r}, pid={self.proc.pid}, running={self.running})"
+
+
+def launch_server(
+    data_dir: str | os.PathLike[str] | None = None,
+    *,
+    binary: str | os.PathLike[str] | None = None,
+    extra_args: Sequence[str] = (),
+    global_args: Sequence[str] = (),
+    env: dict[str, str] | None = None,
+    stderr: IO[str] | int | None = None,
+    timeout: float = 60.0,
+) -> Server:
+    """Starts `dice serve --addr 127.0.0.1:0`, waits until it is healthy, returns it.
+
+    Args:
+        data_dir: Data directory for checkpoints (None: a temporary one, removed on close).
+        binary: The `dice` binary (see `find_binary`).
+        extra_args: More `serve` flags, e.g. `["--max-message-bytes", "65536"]`.
+        global_args: Flags before the subcommand, e.g. `["--threads", "1"]`.
+        env: Environment of the process (None: inherit).
+        stderr: Where its logs go (None: inherit).
+        timeout: Seconds to wait for the `listening on` line and for health.
+
+    Example:
+        >>> with launch_server() as server:                          # doctest: +SKIP
+        ...     server.running
+        True
+    """
+    exe = find_binary(binary)
+    tmp = None
+    if data_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="dice-data-")
+        data_dir = tmp.name
+    cmd = [
+        str(exe), *global_args, "serve", "--addr", "127.0.0.1:0", "--data-dir",
+        os.fspath(data_dir), *extra_args,
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=stderr, stdin=subprocess.DEVNULL, text=True, env=env
+    )
+    server = Server(proc, "", Path(data_dir), tmp)
+    try:
+        server.address, _ = read_listening_line(proc, timeout, " ".join(cmd))
+        wait_for_health(server.address, timeout)
+    except BaseException:
+        server.close()
+        raise
+    return server

@@ -1,0 +1,154 @@
+"""Shared fixtures: the real `dice` binary, servers on port 0, demos, a pretrained agent.
+
+The integration tests talk to the real binary over loopback (no mocks). When the binary
+is missing they fail with a message saying how to build it; nothing is skipped.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Quiet gRPC core logs (GOAWAY notices when a test server stops); set before grpc loads.
+os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
+
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dice_rl
+from dice_rl.server import read_listening_line
+
+REPO = Path(__file__).resolve().parents[2]
+# One intra-op thread per process: the reference machine has two cores, and the server,
+# the driver and the tests share them.
+CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+GLOBAL_ARGS = ("--threads", "1")
+# Small budgets for the builtin task (obs_dim 6, act_dim 2, horizon 4).
+SMALL = {
+    "seed": 3,
+    "pretrain.steps": 200,
+    "pretrain.batch_size": 64,
+    "learner.batch_size": 64,
+    "act.k": 8,
+}
+
+
+def dice_binary() -> Path:
+    """The `dice` binary, or a test failure that says how to get one."""
+    try:
+        return dice_rl.find_binary()
+    except FileNotFoundError as err:
+        pytest.fail(
+            f"{err}. The Python integration tests drive the real server: build it first "
+            "(`cargo build --release -p dice-server`) or point DICE_BIN at it.",
+            pytrace=False,
+        )
+
+
+def run_dice(*args: str | os.PathLike[str], timeout: float = 300) -> subprocess.CompletedProcess:
+    """Runs `dice ARGS` to completion; fails the test with its stderr when it fails."""
+    cmd = [str(dice_binary()), *GLOBAL_ARGS, *map(str, args)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=CHILD_ENV)
+    if proc.returncode != 0:
+        pytest.fail(f"{' '.join(cmd)} exited {proc.returncode}:\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def start_server(data_dir: Path, *extra_args: str) -> dice_rl.Server:
+    """`dice serve` on 127.0.0.1:0 with one intra-op thread."""
+    return dice_rl.launch_server(
+        data_dir,
+        binary=dice_binary(),
+        extra_args=extra_args,
+        global_args=GLOBAL_ARGS,
+        env=CHILD_ENV,
+    )
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dice_rl.Server]:
+    """One `dice serve` shared by the session."""
+    with start_server(tmp_path_factory.mktemp("data")) as s:
+        yield s
+    assert s.proc.returncode is not None
+
+
+def builtin_expert(obs: np.ndarray) -> np.ndarray:
+    """Builtin slot insertion by hand: around the bar, under it, then down the slot.
+
+    obs = [x, y, gx, jammed, x - gx, y - floor_y]; moves are clip(a, -1, 1) * 0.1.
+    """
+    x, y, gx = (float(v) for v in obs[:3])
+    side = gx - 0.45 if x < gx else gx + 0.45
+    if y > -0.45 and abs(x - gx) < 0.42:
+        target = (side, y)
+    elif y > -0.45:
+        target = (x, -0.5)
+    elif abs(x - gx) > 0.005:
+        target = (gx, y)
+    else:
+        target = (x, -1.0)
+    return np.clip((np.array(target) - [x, y]) / 0.1, -1.0, 1.0).astype(np.float32)
+
+
+def serve_builtin_env() -> tuple[subprocess.Popen, str]:
+    """`dice serve-env --task builtin` on port 0; returns the process and its address."""
+    cmd = [str(dice_binary()), *GLOBAL_ARGS, "serve-env", "--task", "builtin"]
+    cmd += ["--addr", "127.0.0.1:0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=CHILD_ENV)
+    try:
+        address, _ = read_listening_line(proc, 60, "dice serve-env")
+    except BaseException:
+        proc.kill()
+        raise
+    return proc, address
+
+
+@pytest.fixture(scope="session")
+def demos() -> Iterator[list[dice_rl.Episode]]:
+    """20 successful episodes of the builtin task: a noisy `builtin_expert` through
+    RemoteEnv against `dice serve-env` (`dice demos` output is tested on its own)."""
+    proc, address = serve_builtin_env()
+    env = dice_rl.RemoteEnv(address)
+    rng = np.random.default_rng(0)
+    episodes = []
+    try:
+        for seed in range(20):
+            obs, _ = env.reset(seed=seed)
+            rows, actions, rewards = [], [], []
+            terminated = truncated = False
+            while not (terminated or truncated):
+                action = np.clip(builtin_expert(obs) + rng.normal(0, 0.05, 2), -1, 1)
+                rows.append(obs)
+                actions.append(action)
+                obs, reward, terminated, truncated, _ = env.step(action)
+                rewards.append(reward)
+            assert terminated and sum(rewards) == 1.0, "the builtin expert must succeed"
+            rows.append(obs)  # s_T: obs has T+1 rows
+            episodes.append(dice_rl.Episode(np.array(rows), np.array(actions), rewards, True))
+        yield episodes
+    finally:
+        env.close()
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+@pytest.fixture(scope="session")
+def agent(server: dice_rl.Server, demos: list[dice_rl.Episode]) -> Iterator[dice_rl.Agent]:
+    """A pretrained builtin agent shared by the session (tests must not retrain it)."""
+    a = dice_rl.Agent.create(server.address, "builtin", SMALL, agent_id="shared")
+    a.upload_demos(demos)
+    a.pretrain(progress=False)
+    yield a
+    a.close()
+
+
+def new_agent(server: dice_rl.Server, demos: list[dice_rl.Episode], **overrides: object):
+    """A fresh pretrained builtin agent with SMALL plus `overrides`."""
+    a = dice_rl.Agent.create(server.address, "builtin", {**SMALL, **overrides})
+    a.upload_demos(demos)
+    a.pretrain(progress=False)
+    return a

@@ -1,0 +1,275 @@
+"""The Env service both ways: Gymnasium MuJoCo envs driven by `dice finetune`, and
+`dice serve-env` driven from Python (RemoteEnv, the env checker, the vector runner)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from gymnasium.wrappers import TimeLimit
+
+import dice_rl
+
+from conftest import builtin_expert, new_agent, run_dice, serve_builtin_env
+
+
+class StepCounter(gym.Wrapper):
+    """Counts `step` calls (real env steps; resets are not steps)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.steps = 0
+
+    def step(self, action):
+        self.steps += 1
+        return super().step(action)
+
+
+# -- (a) Gymnasium MuJoCo envs served to the Rust training driver ----------------------
+
+
+def _pendulum() -> gym.Env:
+    return gym.make("InvertedPendulum-v5", max_episode_steps=100)
+
+
+def _controller(obs: np.ndarray) -> np.ndarray:
+    x, theta, x_dot, theta_dot = obs
+    return np.clip([1.0 * x + 10.0 * theta + 0.5 * x_dot + 1.0 * theta_dot], -3.0, 3.0)
+
+
+def _pendulum_demos(n: int) -> list[dice_rl.Episode]:
+    env = _pendulum()
+    episodes = []
+    for seed in range(n):
+        obs, _ = env.reset(seed=seed)
+        rows, actions, rewards = [], [], []
+        for _ in range(40):
+            action = _controller(obs)
+            rows.append(obs)
+            actions.append(action)
+            obs, reward, terminated, _, _ = env.step(action.astype(np.float32))
+            rewards.append(reward)
+            assert not terminated, "the hand-written controller must balance the pole"
+        rows.append(obs)  # s_T
+        episodes.append(dice_rl.Episode(np.array(rows), np.array(actions), rewards, False))
+    env.close()
+    return episodes
+
+
+def test_finetune_driver_steps_served_mujoco_envs_exactly(tmp_path, server):
+    demos = tmp_path / "pendulum.pb"
+    assert dice_rl.save_episodes(demos, _pendulum_demos(8)) == 8
+    envs = [StepCounter(_pendulum()) for _ in range(2)]
+    servers = [dice_rl.serve_env(env) for env in envs]
+    try:
+        budget = [
+            "pretrain.steps=100",
+            "pretrain.batch_size=64",
+            "learner.batch_size=64",
+            "finetune.learning_starts=100",
+            "act.warmup_env_steps=100",
+            "finetune.utd=1",
+            "act.k=4",
+        ]
+        proc = run_dice(
+            "finetune",
+            *[a for s in servers for a in ("--env-endpoint", s.address)],
+            "--demos", demos,
+            "--preset", "cpu-small",
+            *[a for kv in budget for a in ("-s", kv)],
+            "--env-steps", "400",
+            "--eval-episodes", "2",
+            "--seed", "0",
+            "--json",
+            "--quiet",
+            "--server", server.address,
+        )  # fmt: skip
+    finally:
+        for s in servers:
+            s.stop()
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    total = sum(env.steps for env in envs)
+    assert report["endpoints"] == [s.address for s in servers], report
+    assert report["env_steps"] + report["eval_env_steps"] == total, (report, total)
+    assert report["env_steps"] >= 400 and report["eval_env_steps"] > 0
+    assert report["episodes"] > 0 and report["grad_steps"] > 0
+    assert report["online_transitions"] > 0
+    for key in ("prior_success", "finetuned_success"):
+        assert 0.0 <= report[key] <= 1.0, report
+    assert report["wall_s"] > 0
+    assert all(env.steps > 0 for env in envs)  # both endpoints were stepped
+
+
+def test_finetune_driver_through_python_proxies_without_eval(tmp_path, server, demos):
+    # Rust driver -> serve_env(StepCounter(RemoteEnv)) -> `dice serve-env`: both Env service
+    # implementations in one chain, and the proxy counts every step.
+    path = tmp_path / "builtin.pb"
+    dice_rl.save_episodes(path, demos)  # a Python-written demo file read by the Rust driver
+    procs = [serve_builtin_env() for _ in range(2)]
+    proxies = [StepCounter(dice_rl.RemoteEnv(address)) for _, address in procs]
+    servers = [dice_rl.serve_env(env, env_id="builtin") for env in proxies]
+    try:
+        proc = run_dice(
+            "finetune",
+            *[a for s in servers for a in ("--env-endpoint", s.address)],
+            "--demos", path,
+            "-s", "pretrain.steps=50",
+            "-s", "learner.batch_size=64",
+            "-s", "finetune.learning_starts=40",
+            "--env-steps", "120",
+            "--eval-episodes", "0",
+            "--json",
+            "--quiet",
+            "--server", server.address,
+        )  # fmt: skip
+    finally:
+        for s in servers:
+            s.stop()
+        for p, _ in procs:
+            p.terminate()
+            p.wait(timeout=20)
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["prior_success"] is None and report["finetuned_success"] is None
+    assert report["eval_env_steps"] == 0
+    assert report["env_steps"] == sum(env.steps for env in proxies) >= 120
+    assert report["demo_episodes"] == len(demos) and report["obs_dim"] == 6
+    assert report["env_id"] == "builtin" and report["episodes"] > 0
+
+
+# -- (b) `dice serve-env` driven from Python -------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def builtin_envs() -> Iterator[list[str]]:
+    procs = []
+    try:
+        for _ in range(3):
+            procs.append(serve_builtin_env())
+        yield [address for _, address in procs]
+    finally:
+        for proc, _ in procs:
+            proc.terminate()
+            assert proc.wait(timeout=20) is not None
+
+
+def test_remote_builtin_env_passes_the_gymnasium_checker(builtin_envs):
+    env = dice_rl.RemoteEnv(builtin_envs[0])
+    assert env.env_spec.env_id == "builtin" and env.max_episode_steps == 60
+    assert env.observation_space.shape == (6,) and env.action_space.shape == (2,)
+    check_env(env, skip_render_check=True)
+    env.close()
+    env.close()
+
+
+def test_remote_builtin_reset_is_reproducible(builtin_envs):
+    env = dice_rl.RemoteEnv(builtin_envs[0])
+    a, _ = env.reset(seed=5)
+    steps_a = [env.step(np.array([0.5, -1.0]))[0] for _ in range(3)]
+    b, _ = env.reset(seed=5)
+    steps_b = [env.step(np.array([0.5, -1.0]))[0] for _ in range(3)]
+    c, _ = env.reset(seed=6)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(np.array(steps_a), np.array(steps_b))
+    assert not np.array_equal(a, c)
+    env.close()
+
+
+def test_remote_builtin_episode_ends_one_step_after_success(builtin_envs):
+    env = dice_rl.RemoteEnv(builtin_envs[0])
+    obs, _ = env.reset(seed=0)
+    rewards, successes, terminated, truncated = [], [], False, False
+    while not (terminated or truncated):
+        obs, reward, terminated, truncated, info = env.step(builtin_expert(obs))
+        rewards.append(reward)
+        successes.append(info["success"])
+    assert terminated and not truncated and len(rewards) < 60
+    # Reward 1 on the success step; the episode terminates on the step after it.
+    assert successes[-2] and rewards[-2:] == [1.0, 0.0]
+    assert sum(rewards) == 1.0
+    env.reset(seed=0)
+    _, rewards, terminated, truncated, _ = env.step_chunk(np.zeros((100, 2)))
+    assert len(rewards) == 60 and truncated and not terminated  # the time limit
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("end_on_success", "limit"),
+    [(True, None), (False, None), (True, 10)],
+    ids=["end-on-success", "run-to-termination", "time-limit-10"],
+)
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_vector_runner_pushes_exactly_the_steps_it_executed(
+    builtin_envs, server, demos, mode, end_on_success, limit
+):
+    agent = new_agent(server, demos)
+    counters = [StepCounter(dice_rl.RemoteEnv(a)) for a in builtin_envs]
+    # A 10-step limit ends episodes inside a chunk (horizon 4): NEXT_STEP then executes
+    # autoreset pseudo-steps, which must not be pushed.
+    wrapped = [c if limit is None else TimeLimit(c, limit) for c in counters]
+    envs = SyncVectorEnv([lambda e=e: e for e in wrapped], autoreset_mode=mode)
+    assert envs.metadata["autoreset_mode"] == mode
+    runner = dice_rl.VectorRunner(
+        envs, agent, mode="prior_only", act_seed=0, end_on_success=end_on_success
+    )
+    max_len = limit or 60
+    try:
+        runner.reset(seed=0)
+        seen = 0
+        for _ in range(25):  # 100 steps per env: every env finishes an episode
+            obs, rewards, terms, truncs, infos = runner.step()
+            assert obs.shape == (3, 6) and rewards.shape == (3,)
+            mask = infos["_episode"]
+            np.testing.assert_array_equal(mask, terms | truncs)
+            assert not np.any(terms & truncs)
+            assert np.all(infos["episode"]["l"][mask] <= max_len)
+            assert np.all(infos["episode"]["l"][mask] >= 1)
+            assert np.all(infos["episode"]["r"][~mask] == 0)
+            assert np.all(infos["final_obs"][~mask] == 0)
+            seen += int(mask.sum())
+        pseudo_before = runner.autoreset_steps
+        summary = runner.run(num_chunks=2)
+        assert summary["act_calls"] == 2
+        assert summary["env_steps"] + runner.autoreset_steps - pseudo_before == 2 * 4 * 3
+        executed = sum(c.steps for c in counters)
+        stats = agent.stats()
+        assert runner.env_steps == executed == runner.pushed_steps
+        assert stats.pushed_steps == executed and stats.counters.env_steps == executed
+        assert runner.act_calls == 27
+        assert executed + runner.autoreset_steps == 27 * 4 * 3
+        if limit is not None and mode == AutoresetMode.NEXT_STEP:
+            assert runner.autoreset_steps > 0
+        if mode == AutoresetMode.SAME_STEP:
+            assert runner.autoreset_steps == 0
+        assert seen >= 3 and len(runner.episodes) >= seen
+        # The server committed exactly the episodes the runner ended; the rest is staged.
+        assert stats.counters.episodes == len(runner.episodes)
+        assert stats.staged_steps == executed - sum(e["l"] for e in runner.episodes)
+        for ep in runner.episodes:
+            if ep["success"] and end_on_success:
+                assert ep["r"] == 1.0
+    finally:
+        runner.close()
+        runner.close()
+        agent.delete()
+
+
+def test_env_runner_pushes_every_step_of_an_episode(builtin_envs, server, demos):
+    agent = new_agent(server, demos)
+    env = StepCounter(dice_rl.RemoteEnv(builtin_envs[1]))
+    runner = dice_rl.EnvRunner(env, agent, mode="prior_only", act_seed=1)
+    try:
+        first = runner.run_episode(seed=3)
+        second = runner.run_episode(seed=4)
+        assert 1 <= first["l"] <= 60 and 1 <= second["l"] <= 60
+        assert env.steps == first["l"] + second["l"] == runner.env_steps
+        stats = agent.stats()
+        assert stats.pushed_steps == env.steps and stats.counters.episodes == 2
+        assert stats.staged_steps == 0
+    finally:
+        runner.close()
+        agent.delete()

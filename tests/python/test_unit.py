@@ -1,0 +1,313 @@
+"""Fast pure-Python tests: tensors, demo files, errors, overrides, serve_env + RemoteEnv."""
+
+from __future__ import annotations
+
+import doctest
+import importlib
+import signal
+import subprocess
+import sys
+from typing import Any
+
+import grpc
+import gymnasium as gym
+import numpy as np
+import pytest
+from google.protobuf.internal.encoder import _VarintBytes
+from gymnasium import spaces
+from gymnasium.utils.env_checker import check_env
+
+import dice_rl
+from dice_rl.client import format_overrides
+from dice_rl.demos import iter_episodes
+from dice_rl.env_server import numeric_info
+from dice_rl.errors import from_code
+from dice_rl.pb import env_pb2, env_pb2_grpc, tensor_pb2
+from dice_rl.tensor import box_from_spec, spec_from_box, to_numpy, to_tensor
+
+# -- tensors ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("dtype", "wire"),
+    [
+        (np.float32, tensor_pb2.DTYPE_FLOAT32),
+        (np.float64, tensor_pb2.DTYPE_FLOAT64),
+        (np.int64, tensor_pb2.DTYPE_INT64),
+        (np.int32, tensor_pb2.DTYPE_INT32),
+        (np.uint8, tensor_pb2.DTYPE_UINT8),
+        (np.bool_, tensor_pb2.DTYPE_BOOL),
+    ],
+)
+def test_tensor_round_trips_every_dtype(dtype, wire):
+    x = (np.arange(24) % 7).reshape(2, 3, 4).astype(dtype)
+    t = to_tensor(x, dtype)
+    assert t.dtype == wire
+    assert list(t.shape) == [2, 3, 4]
+    assert len(t.data) == x.size * np.dtype(dtype).itemsize
+    y = to_numpy(t)
+    assert y.dtype == np.dtype(dtype)
+    np.testing.assert_array_equal(y, x)
+
+
+def test_decode_is_zero_copy_and_read_only():
+    t = to_tensor(np.ones((3, 2)))
+    y = to_numpy(t)
+    assert not y.flags.writeable
+    assert not y.flags.owndata  # a view of the message bytes
+    with pytest.raises(ValueError):
+        y[0, 0] = 2.0
+
+
+def test_encode_converts_float64_and_layout():
+    x = np.arange(6, dtype=np.float64).reshape(2, 3).T  # float64, Fortran order
+    t = to_tensor(x)
+    assert t.dtype == tensor_pb2.DTYPE_FLOAT32
+    assert t.data == np.ascontiguousarray(x, dtype="<f4").tobytes()
+    big = np.arange(4, dtype=">f4")
+    assert to_tensor(big).data == np.arange(4, dtype="<f4").tobytes()
+    scalar = to_tensor(2.5)
+    assert list(scalar.shape) == [] and to_numpy(scalar) == np.float32(2.5)
+
+
+def test_decode_refuses_wrong_byte_length_and_unspecified_dtype():
+    t = tensor_pb2.Tensor(dtype=tensor_pb2.DTYPE_FLOAT32, shape=[2, 3], data=b"\0" * 20)
+    with pytest.raises(ValueError, match="expected 24 bytes"):
+        to_numpy(t)
+    with pytest.raises(ValueError):
+        to_numpy(tensor_pb2.Tensor(shape=[1], data=b"\0" * 4))
+
+
+def test_box_from_spec_drops_batch_dims_and_fills_missing_bounds():
+    spec = tensor_pb2.TensorSpec(
+        name="chunks", dtype=1, shape=[-1, 4, 2], low=[-1.0] * 8, high=[2.0] * 8
+    )
+    box = box_from_spec(spec)
+    assert box.shape == (4, 2) and box.dtype == np.float32
+    assert np.all(box.low == -1.0) and np.all(box.high == 2.0)
+    free = box_from_spec(tensor_pb2.TensorSpec(name="obs", dtype=1, shape=[-1, 6]))
+    assert free.shape == (6,) and np.all(np.isinf(free.low)) and np.all(np.isinf(free.high))
+    with pytest.raises(ValueError, match="low has 3 values"):
+        box_from_spec(tensor_pb2.TensorSpec(name="x", dtype=1, shape=[2], low=[0, 0, 0]))
+
+
+def test_spec_from_box_sends_only_finite_bounds():
+    bounded = spec_from_box("action", spaces.Box(-3.0, 3.0, (2,), np.float32))
+    assert list(bounded.low) == [-3.0, -3.0] and list(bounded.high) == [3.0, 3.0]
+    unbounded = spec_from_box("obs", spaces.Box(-np.inf, np.inf, (4,), np.float64))
+    assert list(unbounded.shape) == [4] and not unbounded.low and not unbounded.high
+    assert unbounded.dtype == tensor_pb2.DTYPE_FLOAT32
+
+
+# -- demo files ------------------------------------------------------------------------
+
+
+def _episode(t: int, seed: int) -> dice_rl.Episode:
+    rng = np.random.default_rng(seed)
+    return dice_rl.Episode(
+        obs=rng.normal(size=(t + 1, 6)),
+        actions=rng.uniform(-1, 1, size=(t, 2)),
+        rewards=np.eye(t)[-1],
+        terminated=seed % 2 == 0,
+    )
+
+
+def test_demo_file_round_trip(tmp_path):
+    episodes = [_episode(t, s) for s, t in enumerate([1, 5, 60, 300])]
+    path = tmp_path / "demos.pb"
+    assert dice_rl.save_episodes(path, episodes) == 4
+    loaded = dice_rl.load_episodes(path)
+    assert len(loaded) == 4
+    for a, b in zip(episodes, loaded, strict=True):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        assert a.terminated == b.terminated and b.obs.dtype == np.float32
+
+
+def test_demo_file_is_varint_length_delimited(tmp_path):
+    ep = _episode(700, 1)  # > 16 KiB: a three-byte length prefix
+    path = tmp_path / "one.pb"
+    dice_rl.save_episodes(path, [ep, ep.to_proto()])
+    data = ep.to_proto().SerializeToString()
+    record = _VarintBytes(len(data)) + data
+    assert len(_VarintBytes(len(data))) == 3
+    assert path.read_bytes() == record + record
+
+
+def test_truncated_demo_file_is_refused(tmp_path):
+    path = tmp_path / "cut.pb"
+    dice_rl.save_episodes(path, [_episode(10, 0)])
+    path.write_bytes(path.read_bytes()[:-5])
+    with pytest.raises(ValueError, match="runs past the end"):
+        list(iter_episodes(path))
+
+
+# -- errors and overrides --------------------------------------------------------------
+
+
+def test_status_codes_map_to_python_exceptions():
+    cases = {
+        3: (dice_rl.InvalidArgumentError, ValueError),
+        5: (dice_rl.NotFoundError, LookupError),
+        9: (dice_rl.FailedPreconditionError, RuntimeError),
+        8: (dice_rl.ResourceExhaustedError, RuntimeError),
+    }
+    for code, (cls, builtin) in cases.items():
+        err = from_code(code, "obs.shape: expected [-1, 6], got [1, 5]", "r1")
+        assert type(err) is cls and isinstance(err, builtin)
+        assert isinstance(err, dice_rl.DiceError) and err.code.value[0] == code
+        assert "expected [-1, 6]" in str(err) and err.request_id == "r1"
+    other = from_code(grpc.StatusCode.INTERNAL, "boom")
+    assert type(other) is dice_rl.DiceError and other.code == grpc.StatusCode.INTERNAL
+
+
+def test_overrides_are_written_as_toml():
+    assert format_overrides({"seed": 3, "learner.reduction": "mean", "x.on": True}) == [
+        "seed=3",
+        'learner.reduction="mean"',
+        "x.on=true",
+    ]
+    assert format_overrides(["a.b=1"]) == ["a.b=1"]
+    assert format_overrides({"actor.hidden": np.array([64, 64])}) == ["actor.hidden=[64, 64]"]
+
+
+# -- serve_env and RemoteEnv against each other ----------------------------------------
+
+
+class LineEnv(gym.Env):
+    """Walk along a line; success (`is_success`) and termination at x >= 3."""
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
+
+    def __init__(self) -> None:
+        self.observation_space = spaces.Box(-10.0, 10.0, (2,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.steps = 0
+        self.x = 0.0
+        self.start = 0.0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.start = float(self.np_random.uniform(-1, 1))
+        self.x = self.start
+        return self._obs(), {"start": self.start}
+
+    def step(self, action):
+        self.steps += 1
+        self.x += float(np.clip(action[0], -1, 1))
+        done = self.x >= 3.0
+        info = {"is_success": done, "x": np.float32(self.x), "vec": np.zeros(2), "tag": "a"}
+        return self._obs(), float(done), done, False, info
+
+    def _obs(self):
+        return np.array([self.x, self.start], dtype=np.float32)
+
+
+@pytest.fixture
+def line_env():
+    env = LineEnv()
+    with dice_rl.serve_env(env, env_id="line") as server:
+        remote = dice_rl.RemoteEnv(server.address)
+        yield env, remote, server
+        remote.close()
+
+
+def test_remote_env_spaces_come_from_the_spec(line_env):
+    _, remote, _ = line_env
+    assert remote.env_spec.env_id == "line"
+    assert remote.observation_space == spaces.Box(-10.0, 10.0, (2,), np.float32)
+    assert remote.action_space == spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+def test_remote_env_passes_the_gymnasium_checker(line_env):
+    _, remote, _ = line_env
+    check_env(remote, skip_render_check=True)
+
+
+def test_remote_reset_is_seeded_and_infos_are_numeric(line_env):
+    _, remote, _ = line_env
+    obs_a, info_a = remote.reset(seed=7)
+    obs_b, info_b = remote.reset(seed=7)
+    obs_c, _ = remote.reset(seed=8)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    assert not np.array_equal(obs_a, obs_c)
+    assert info_a == info_b and set(info_a) == {"start"}
+
+
+def test_step_chunk_stops_at_episode_end_and_reports_success(line_env):
+    env, remote, _ = line_env
+    remote.reset(seed=0)
+    before = env.steps
+    obs, rewards, terminated, truncated, info = remote.step_chunk(np.ones((10, 1)))
+    executed = env.steps - before
+    assert 3 <= executed <= 4 and obs.shape == (executed, 2) and rewards.shape == (executed,)
+    assert terminated and not truncated and info["success"] is True
+    assert rewards[-1] == 1.0 and np.all(rewards[:-1] == 0.0)
+    assert info["x"] == pytest.approx(float(obs[-1, 0]))
+    assert "vec" not in info and "tag" not in info
+    with pytest.raises(dice_rl.FailedPreconditionError, match="Reset"):
+        remote.step(np.zeros(1))
+
+
+def test_env_service_refuses_malformed_actions(line_env):
+    env, remote, server = line_env
+    remote.reset(seed=0)
+    stub = env_pb2_grpc.EnvStub(grpc.insecure_channel(server.address))
+    bad = [
+        (to_tensor(np.zeros((1, 1)), np.float64), "actions.dtype", "DTYPE_FLOAT32"),
+        (to_tensor(np.zeros((1, 3))), "actions.shape", "[1, 3]"),
+        (tensor_pb2.Tensor(dtype=1, shape=[2, 1], data=b"\0" * 4), "actions.data", "8 bytes"),
+        (to_tensor(np.full((1, 1), np.nan)), "actions", "NaN"),
+    ]
+    for tensor, field, detail in bad:
+        with pytest.raises(grpc.RpcError) as exc:
+            stub.Step(env_pb2.StepRequest(actions=tensor))
+        assert exc.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert field in exc.value.details() and detail in exc.value.details()
+    assert env.steps == 0  # nothing was executed
+    remote.step(np.zeros(1))
+    assert env.steps == 1
+
+
+def test_numeric_info_keeps_scalars_only():
+    info = {"a": 1, "b": np.float64(2.5), "c": np.array([3.0]), "d": [1], "e": np.zeros(2)}
+    assert numeric_info(info) == {"a": 1.0, "b": 2.5, "c": 3.0}
+
+
+def test_serve_env_module_prints_listening_and_stops_on_sigterm():
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dice_rl.serve_env", "--env-id", "Pendulum-v1"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("listening on 127.0.0.1:"), line
+        env = dice_rl.RemoteEnv(line.split()[-1])
+        assert env.env_spec.env_id == "Pendulum-v1" and env.env_spec.max_episode_steps == 200
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (3,)
+        env.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_serve_env_stays_callable_after_importing_the_cli_module():
+    importlib.import_module("dice_rl.serve_env")
+    with dice_rl.serve_env(LineEnv()) as server:
+        assert dice_rl.RemoteEnv(server.address).env_spec.action.shape == [1]
+    server.stop()  # idempotent
+
+
+@pytest.mark.parametrize(
+    "module", ["client", "demos", "env_server", "errors", "pb", "tensor", "__init__"]
+)
+def test_docstring_examples_run(module):
+    mod = importlib.import_module("dice_rl" if module == "__init__" else f"dice_rl.{module}")
+    result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0
+    assert result.attempted > 0 or module in ("errors",)
