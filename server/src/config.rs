@@ -517,6 +517,15 @@ impl Config {
         pos("critic.ensemble_size", self.critic.ensemble_size)?;
         pos("act.k", self.act.k)?;
         pos("prior.sample_steps", self.prior.sample_steps)?;
+        if self.prior.kind == PriorKind::External && self.replay.proposal_cache == 0 {
+            // The server cannot sample an external prior: TD targets and actor losses read
+            // the client's proposals stored with each transition.
+            return Err(DiceError::invalid(
+                "replay.proposal_cache",
+                ">= 1 proposals per state when prior.kind = \"external\"",
+                0,
+            ));
+        }
         if self.learner.reduction == HeadReductionKind::RandomPair && self.critic.ensemble_size < 2
         {
             return Err(DiceError::invalid(

@@ -152,3 +152,36 @@ def new_agent(server: dice_rl.Server, demos: list[dice_rl.Episode], **overrides:
     a.upload_demos(demos)
     a.pretrain(progress=False)
     return a
+
+
+def proposals(rng: np.random.Generator, rows: int, m: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Client-side proposals, as a VLA prior would send them: latents and base chunks."""
+    return rng.normal(size=(rows, m, 4, 2)), rng.uniform(-0.5, 0.5, size=(rows, m, 4, 2))
+
+
+def with_proposals(demos: list[dice_rl.Episode], m: int = 4, seed: int = 0) -> list:
+    """The demos with M client proposals for every observation (external prior)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for ep in demos:
+        noise, chunks = proposals(rng, len(ep) + 1, m)
+        out.append(
+            dice_rl.Episode(
+                ep.obs,
+                ep.actions,
+                ep.rewards,
+                ep.terminated,
+                proposal_noise=noise,
+                proposal_chunks=chunks,
+            )
+        )
+    return out
+
+
+def external_agent(server: dice_rl.Server, demos: list[dice_rl.Episode]) -> dice_rl.Agent:
+    """A ready builtin agent whose prior is external (the client sends proposals)."""
+    ext = {**SMALL, "prior.kind": "external", "replay.proposal_cache": 4}
+    a = dice_rl.Agent.create(server.address, "builtin", ext)
+    a.upload_demos(with_proposals(demos))
+    a.pretrain(progress=False)
+    return a

@@ -9,7 +9,7 @@ import tomllib
 
 import dice_rl
 
-from conftest import SMALL, new_agent, run_dice, start_server
+from conftest import SMALL, new_agent, proposals, run_dice, start_server, with_proposals
 
 MODES = ("prior_only", "residual", "best_of_n")
 
@@ -227,18 +227,21 @@ def test_background_training_runs_gradient_steps(server, demos):
         a.delete()
 
 
-def test_external_prior_scores_the_clients_proposals(server, demos):
-    a = dice_rl.Agent.create(server.address, "builtin", {**SMALL, "prior.kind": "external"})
+def test_external_prior_scores_the_clients_proposals_and_trains_on_them(server, demos):
+    ext = {**SMALL, "prior.kind": "external", "replay.proposal_cache": 4}
+    a = dice_rl.Agent.create(server.address, "builtin", ext)
     try:
         assert a.info.prior_kind == "external"
-        a.upload_demos(demos)
+        rng = np.random.default_rng(0)
+        with pytest.raises(dice_rl.InvalidArgumentError, match="proposal_noise"):
+            a.upload_demos(demos[:1])
+        a.upload_demos(with_proposals(demos))
         a.pretrain(progress=False)
         assert a.describe().ready
-        rng = np.random.default_rng(0)
+        assert a.stats().demo_transitions == sum(len(e) for e in demos)
         s, k = 3, 5
         obs = _obs(demos, s)
-        base = rng.uniform(-0.5, 0.5, size=(s, k, 4, 2))
-        noise = rng.normal(size=(s, k, 4, 2))
+        noise, base = proposals(rng, s, m=k)
         r = a.act(obs, mode="best_of_n", k=k, base_chunks=base, noise=noise, return_candidates=True)
         assert r.candidates.shape == (s, k, 4, 2) and r.q_heads.shape[1:] == (s, k)
         assert np.all((r.chosen >= 0) & (r.chosen < k))
@@ -248,5 +251,39 @@ def test_external_prior_scores_the_clients_proposals(server, demos):
         prior = a.act(obs, mode="prior_only", base_chunks=base[:, :1], noise=noise[:, :1])
         # The residual is zero-initialised: the prior-only chunk is the client's proposal.
         np.testing.assert_allclose(prior.chunks, base[:, 0], atol=1e-4)
+
+        # Pushes carry the proposals; replay keeps them, so training never calls the prior.
+        ep = demos[0]
+        t = len(ep)
+        done = np.zeros(t, bool)
+        done[-1] = True
+        steps = dict(
+            env_ids=np.zeros(t, np.int64),
+            obs=ep.obs[:-1],
+            actions=ep.actions,
+            rewards=ep.rewards,
+            terminated=done,
+            truncated=np.zeros(t, bool),
+            next_obs=ep.obs[1:],
+        )
+        before = a.stats()
+        with pytest.raises(dice_rl.InvalidArgumentError, match="proposal_noise"):
+            a.push(**steps)
+        noise, chunks = proposals(rng, t)
+        with pytest.raises(dice_rl.InvalidArgumentError, match="final_proposal_noise"):
+            a.push(**steps, proposal_noise=noise, proposal_chunks=chunks)
+        assert a.stats().pushed_steps == before.pushed_steps
+        fnoise, fchunks = proposals(rng, 1)
+        ack = a.push(
+            **steps,
+            proposal_noise=noise,
+            proposal_chunks=chunks,
+            final_proposal_noise=fnoise,
+            final_proposal_chunks=fchunks,
+        )
+        assert ack.accepted == t and ack.committed == t
+        assert a.stats().online_transitions == t
+        out = a.train(3)
+        assert out["grad_steps"] == 3 and np.isfinite(out["losses"]["critic/loss"])
     finally:
         a.delete()

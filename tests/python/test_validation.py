@@ -15,7 +15,7 @@ from dice_rl.client import act_request
 from dice_rl.pb import agent_pb2, agent_pb2_grpc, tensor_pb2
 from dice_rl.tensor import to_tensor
 
-from conftest import SMALL, start_server
+from conftest import SMALL, external_agent, start_server
 
 INVALID = grpc.StatusCode.INVALID_ARGUMENT
 
@@ -145,11 +145,15 @@ def test_act_before_pretraining_fails_precondition(server, demos):
         fresh.delete()
 
 
+def test_external_prior_needs_a_proposal_cache(server):
+    with pytest.raises(dice_rl.InvalidArgumentError, match=r"replay\.proposal_cache") as exc:
+        dice_rl.Agent.create(server.address, "builtin", {**SMALL, "prior.kind": "external"})
+    assert "expected >= 1" in exc.value.message and "got 0" in exc.value.message
+
+
 def test_external_prior_requires_base_chunks(server, demos):
-    ext = dice_rl.Agent.create(server.address, "builtin", {**SMALL, "prior.kind": "external"})
+    ext = external_agent(server, demos)
     try:
-        ext.upload_demos(demos)
-        ext.pretrain(progress=False)
         with pytest.raises(dice_rl.DiceError) as exc:
             ext.act(demos[0].obs[:2], mode="best_of_n")
         assert exc.value.code in (INVALID, grpc.StatusCode.FAILED_PRECONDITION)

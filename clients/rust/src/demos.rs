@@ -6,7 +6,8 @@
 //! use dice_client::demos::{episode, read_episodes, write_episodes};
 //!
 //! let path = std::env::temp_dir().join(format!("doc-demos-{}.pb", std::process::id()));
-//! let ep = episode(&[0.0; 6], &[0.5, -0.5], &[1.0], true, 6, 2);
+//! // One step: two observations (before and after the action), one action, one reward.
+//! let ep = episode(&[0.0; 12], &[0.5, -0.5], &[1.0], true, 6, 2);
 //! write_episodes(&path, &[ep.clone()]).unwrap();
 //! assert_eq!(read_episodes(&path).unwrap(), vec![ep]);
 //! # std::fs::remove_file(&path).unwrap();
@@ -24,16 +25,15 @@ use crate::tensor::{f32_tensor, to_f32, TensorError};
 #[derive(Debug, thiserror::Error)]
 pub enum DemoError {
     /// Reading, writing or renaming the file failed.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
         /// The I/O error.
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// An episode's bytes do not decode (truncated or not a demo file).
-    #[error("{}: episode {index} (at byte {offset}) is corrupt: {source}", path.display())]
+    #[error("{}: episode {index} (at byte {offset}) is corrupt: {error}", path.display())]
     Corrupt {
         /// The file.
         path: PathBuf,
@@ -42,8 +42,7 @@ pub enum DemoError {
         /// Byte offset where it starts.
         offset: usize,
         /// The decode error.
-        #[source]
-        source: prost::DecodeError,
+        error: prost::DecodeError,
     },
     /// An episode decodes but its tensors are inconsistent.
     #[error("{}: episode {index}: {reason}", path.display())]
@@ -72,7 +71,8 @@ pub struct EpisodeDims {
 /// observation before each action, then the final one), `actions [T, act_dim]`, `rewards [T]`.
 ///
 /// # Panics
-/// If `obs` or `actions` do not hold `T` rows of `obs_dim` / `act_dim` values.
+/// If `obs` does not hold `T + 1` rows of `obs_dim` values or `actions` `T` rows of
+/// `act_dim` values.
 pub fn episode(
     obs: &[f32],
     actions: &[f32],
@@ -87,10 +87,12 @@ pub fn episode(
         actions: Some(f32_tensor(actions, &[t, act_dim as i64])),
         rewards: Some(f32_tensor(rewards, &[t])),
         terminated,
+        ..Default::default()
     }
 }
 
-/// Checks that `ep` holds T >= 1 steps of float32 obs/actions/rewards with agreeing shapes.
+/// Checks that `ep` holds T >= 1 steps of float32 obs (`[T+1, obs_dim]`), actions
+/// (`[T, act_dim]`) and rewards (`[T]`).
 pub fn episode_dims(ep: &pb::Episode) -> Result<EpisodeDims, String> {
     fn get<'a>(name: &str, t: &'a Option<pb::Tensor>) -> Result<&'a pb::Tensor, String> {
         let t = t.as_ref().ok_or_else(|| format!("{name} is missing"))?;
@@ -133,9 +135,9 @@ pub fn write_episodes(path: impl AsRef<Path>, episodes: &[pb::Episode]) -> Resul
         ep.encode_length_delimited(&mut buf)
             .expect("a Vec grows as needed. This is a bug.");
     }
-    let io = |source| DemoError::Io {
+    let io = |error| DemoError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     };
     let mut tmp_name = path.file_name().unwrap_or_default().to_os_string();
     tmp_name.push(format!(".tmp-{}", std::process::id()));
@@ -156,20 +158,20 @@ pub fn write_episodes(path: impl AsRef<Path>, episodes: &[pb::Episode]) -> Resul
 /// Reads every episode of the demo file at `path`, checking each one's tensors.
 pub fn read_episodes(path: impl AsRef<Path>) -> Result<Vec<pb::Episode>, DemoError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| DemoError::Io {
+    let bytes = std::fs::read(path).map_err(|error| DemoError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     })?;
     let mut rest: &[u8] = &bytes;
     let mut episodes = Vec::new();
     while !rest.is_empty() {
         let (index, offset) = (episodes.len(), bytes.len() - rest.len());
-        let ep = pb::Episode::decode_length_delimited(&mut rest).map_err(|source| {
+        let ep = pb::Episode::decode_length_delimited(&mut rest).map_err(|error| {
             DemoError::Corrupt {
                 path: path.to_path_buf(),
                 index,
                 offset,
-                source,
+                error,
             }
         })?;
         episode_dims(&ep).map_err(|reason| DemoError::Invalid {
@@ -191,7 +193,7 @@ mod tests {
     }
 
     fn sample(t: usize) -> pb::Episode {
-        let obs: Vec<f32> = (0..t * 3).map(|i| i as f32).collect();
+        let obs: Vec<f32> = (0..(t + 1) * 3).map(|i| i as f32).collect();
         let act: Vec<f32> = (0..t * 2).map(|i| -(i as f32)).collect();
         episode(&obs, &act, &vec![0.0; t], t.is_multiple_of(2), 3, 2)
     }
@@ -239,7 +241,7 @@ mod tests {
         let err = write_episodes(&path, &[sample(1), bad]).unwrap_err();
         assert!(
             err.to_string()
-                .contains("episode 1: obs: expected shape [2, dim]"),
+                .contains("episode 1: obs: expected shape [3, dim]"),
             "{err}"
         );
         assert!(!path.exists());

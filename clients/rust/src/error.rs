@@ -22,22 +22,20 @@ pub enum ClientError {
         reason: String,
     },
     /// Connecting to the server failed.
-    #[error("cannot connect to {addr}: {source}")]
+    #[error("cannot connect to {addr}: {reason}")]
     Transport {
         /// Endpoint URI.
         addr: String,
-        /// The transport error.
-        #[source]
-        source: tonic::transport::Error,
+        /// The transport error with its causes, e.g. `tcp connect error: Connection refused`.
+        reason: String,
     },
     /// A tensor in a reply (or in local input) is malformed.
-    #[error("{field}: {source}")]
+    #[error("{field}: {error}")]
     Tensor {
         /// Where the tensor was, e.g. `ActResponse.chunks`.
         field: String,
         /// What is wrong with it.
-        #[source]
-        source: TensorError,
+        error: TensorError,
     },
     /// A reply is well-formed protobuf but breaks the service contract (a missing field, a
     /// shape that disagrees with the request or the spec).
@@ -77,9 +75,9 @@ impl ClientError {
 
     /// A malformed tensor at `field`.
     pub(crate) fn tensor(field: &str) -> impl FnOnce(TensorError) -> ClientError + '_ {
-        move |source| ClientError::Tensor {
+        move |error| ClientError::Tensor {
             field: field.to_string(),
-            source,
+            error,
         }
     }
 
@@ -117,10 +115,25 @@ pub(crate) async fn connect_channel(addr: &str) -> Result<tonic::transport::Chan
     endpoint
         .connect()
         .await
-        .map_err(|source| ClientError::Transport {
+        .map_err(|e| ClientError::Transport {
             addr: endpoint.uri().to_string(),
-            source,
+            reason: error_chain(&e),
         })
+}
+
+/// `e` and its causes joined by `: `, skipping a cause that repeats the previous message
+/// (hyper and tonic wrap errors several times with the same text).
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut next = Some(e);
+    while let Some(err) = next {
+        let text = err.to_string();
+        if parts.last() != Some(&text) {
+            parts.push(text);
+        }
+        next = err.source();
+    }
+    parts.join(": ")
 }
 
 #[cfg(test)]
@@ -142,6 +155,18 @@ mod tests {
         let text = err.to_string();
         assert!(text.starts_with("Act failed: InvalidArgument"), "{text}");
         assert!(text.contains("obs: expected [-1, 6]"), "{text}");
+    }
+
+    #[test]
+    fn error_chain_skips_repeats() {
+        #[derive(Debug, thiserror::Error)]
+        #[error("outer")]
+        struct Outer(#[source] Mid);
+        #[derive(Debug, thiserror::Error)]
+        #[error("outer")]
+        struct Mid(#[source] std::io::Error);
+        let e = Outer(Mid(std::io::Error::other("refused")));
+        assert_eq!(error_chain(&e), "outer: refused");
     }
 
     #[test]

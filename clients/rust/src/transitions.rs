@@ -110,6 +110,7 @@ impl Transitions {
             terminated: Some(bool_tensor(&self.terminated, &[n])),
             truncated: Some(bool_tensor(&self.truncated, &[n])),
             next_obs: Some(f32_tensor(&self.next_obs, &[n, o])),
+            ..Default::default()
         }
     }
 }

@@ -341,6 +341,7 @@ async fn run_finetune_against_two_env_services() {
         overrides: vec![
             "pretrain.steps=300".into(),
             "finetune.learning_starts=100".into(),
+            "learner.batch_size=64".into(),
         ],
         demos,
         env_steps: 800,

@@ -20,7 +20,7 @@ use crate::prior::pretrain::{pretrain, BcData, PretrainModels, PretrainReport, P
 use crate::prior::{build_prior, Prior};
 use crate::replay::{
     self, build_chunk_transitions, Batch, ChunkTransitions, Episode, EpisodeStager, MixedReplay,
-    ReplayBuffer,
+    ReplayBuffer, Step,
 };
 use normalize::Normalizer;
 use rand::rngs::StdRng;
@@ -247,8 +247,14 @@ impl Agent {
             capacity: r.capacity.max(1),
             ..rcfg.clone()
         })?;
+        // Server-side priors get their proposals at commit (one prior call per episode);
+        // an external prior's come with every pushed step.
         let stager = EpisodeStager::new(&replay::ReplayConfig {
-            proposals: 0,
+            proposals: if cfg.prior.kind == PriorKind::External {
+                rcfg.proposals
+            } else {
+                0
+            },
             ..rcfg.clone()
         })?;
         let batch = Batch::new(&rcfg, l.batch_size);
@@ -350,12 +356,23 @@ impl Agent {
         })
     }
 
-    /// A copy of `ep` with normalised observations and actions.
+    /// A copy of `ep` with normalised observations, actions and proposal base chunks.
     fn normalize_episode(&self, ep: &Episode) -> Episode {
         let mut ep = ep.clone();
         self.norm.obs.normalize(&mut ep.obs);
         self.norm.act.normalize(&mut ep.actions);
+        if let Some(p) = ep.proposals.as_mut() {
+            self.normalize_proposals(p);
+        }
         ep
+    }
+
+    /// Normalises the base-chunk half of proposals stored as rows of `z ‖ a_pre` (`2C`).
+    fn normalize_proposals(&self, p: &mut [f32]) {
+        let c = self.cfg.chunk_dim();
+        for row in p.chunks_exact_mut(2 * c) {
+            self.norm.act.normalize(&mut row[c..]);
+        }
     }
 
     /// Adds raw demonstration episodes to the demo buffer; returns transitions added.
@@ -364,7 +381,9 @@ impl Agent {
         let mut added = 0;
         for ep in demos {
             let mut tr = build_chunk_transitions(&cfg, &self.normalize_episode(ep))?;
-            self.attach_proposals(&mut tr)?;
+            if tr.proposals.is_none() {
+                self.attach_proposals(&mut tr)?;
+            }
             self.replay.demo.insert(&tr)?;
             added += tr.len;
         }
@@ -384,17 +403,58 @@ impl Agent {
         truncated: bool,
         next_obs: &[f32],
     ) -> Result<usize> {
-        let (mut o, mut a, mut no) = (obs.to_vec(), action.to_vec(), next_obs.to_vec());
+        self.observe_step(
+            env_id,
+            &Step {
+                obs,
+                action,
+                reward,
+                terminated,
+                truncated,
+                next_obs,
+                proposals: None,
+                next_proposals: None,
+            },
+        )
+    }
+
+    /// [`Agent::observe`] for a raw step that may carry the client's proposals (external
+    /// prior): rows of `z ‖ a_pre` with raw base chunks, `[M * 2C]` for `obs` and, on the
+    /// step that ends the episode, for `next_obs`.
+    pub fn observe_step(&mut self, env_id: u64, step: &Step<'_>) -> Result<usize> {
+        let (mut o, mut a, mut no) = (
+            step.obs.to_vec(),
+            step.action.to_vec(),
+            step.next_obs.to_vec(),
+        );
         self.norm.obs.normalize(&mut o);
         self.norm.act.normalize(&mut a);
         self.norm.obs.normalize(&mut no);
-        let finished = self
-            .stager
-            .push_step(env_id, &o, &a, reward, terminated, truncated, &no)?;
+        let norm_props = |p: Option<&[f32]>| {
+            p.map(|p| {
+                let mut p = p.to_vec();
+                self.normalize_proposals(&mut p);
+                p
+            })
+        };
+        let (p, np) = (norm_props(step.proposals), norm_props(step.next_proposals));
+        let finished = self.stager.push(
+            env_id,
+            &Step {
+                obs: &o,
+                action: &a,
+                next_obs: &no,
+                proposals: p.as_deref(),
+                next_proposals: np.as_deref(),
+                ..*step
+            },
+        )?;
         self.counters.env_steps += 1;
         let Some(ep) = finished else { return Ok(0) };
         let mut tr = build_chunk_transitions(&replay_config(&self.cfg), &ep)?;
-        self.attach_proposals(&mut tr)?;
+        if tr.proposals.is_none() {
+            self.attach_proposals(&mut tr)?;
+        }
         self.replay.online.insert(&tr)?;
         self.counters.episodes += 1;
         Ok(tr.len)

@@ -2,7 +2,7 @@
 //! (on a blocking thread when it computes) and maps errors through `status_of`.
 
 use super::batcher::ActJob;
-use super::convert::{self, f32_rows, f32_tensor, i64_tensor, spec};
+use super::convert::{self, f32_rows, f32_tensor, i64_tensor, spec, Dims};
 use super::registry::{check_name, dir_bytes, AgentHandle, AgentSource, Registry};
 use super::{deadline_of, status_of, ServeOptions};
 use crate::agent::act::{rollout_mode, ActMode};
@@ -284,13 +284,8 @@ impl agent_server::Agent for AgentService {
             };
             let cfg = h.config();
             episodes.push(
-                convert::episode(
-                    &field,
-                    msg.episode.as_ref(),
-                    cfg.task.obs_dim,
-                    cfg.task.act_dim,
-                )
-                .map_err(status_of)?,
+                convert::episode(&field, msg.episode.as_ref(), Dims::of(&cfg))
+                    .map_err(status_of)?,
             );
             handle = Some(h);
         }
@@ -322,7 +317,7 @@ impl agent_server::Agent for AgentService {
                 last.total = t.total as u64;
                 last.train_loss = t.train_loss;
                 last.val_loss = t.val_loss.unwrap_or(last.val_loss);
-                let mut msg = last.clone();
+                let mut msg = last;
                 msg.val_loss = t.val_loss.unwrap_or(f64::NAN);
                 // A full channel only delays a progress message; a closed one means the
                 // client left, and pretraining still finishes.
@@ -391,8 +386,7 @@ impl agent_server::Agent for AgentService {
             )));
         }
         let cfg = handle.config();
-        let steps =
-            convert::pushed_steps(&req, cfg.task.obs_dim, cfg.task.act_dim).map_err(status_of)?;
+        let steps = convert::pushed_steps(&req, Dims::of(&cfg)).map_err(status_of)?;
         let ack = blocking(move || handle.push(&req.session, req.seq_no, &steps)).await?;
         Ok(Response::new(pb::PushTransitionsResponse {
             accepted: ack.accepted,

@@ -2,6 +2,7 @@
 //! Every error names the field, what was expected and what arrived.
 
 use super::registry::PushedStep;
+use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
 use crate::replay::Episode;
 use dice_client::pb::{self, DType};
@@ -188,68 +189,165 @@ pub fn spec(name: &str, dims: &[usize], bounds: Option<(&[f32], &[f32])>) -> pb:
     }
 }
 
-/// A demonstration episode `[T+1, obs_dim]` / `[T, act_dim]` / `[T]`, validated.
-pub fn episode(
-    field: &str,
-    ep: Option<&pb::Episode>,
-    obs_dim: usize,
-    act_dim: usize,
-) -> Result<Episode> {
+/// The shapes incoming data must have for one agent.
+#[derive(Debug, Clone, Copy)]
+pub struct Dims {
+    /// Observation size.
+    pub obs: usize,
+    /// Action size.
+    pub act: usize,
+    /// Chunk length.
+    pub horizon: usize,
+    /// Proposals per state the client must send (external prior), else 0.
+    pub proposals: usize,
+}
+
+impl Dims {
+    /// The shapes of `cfg`'s agent.
+    pub fn of(cfg: &Config) -> Self {
+        Self {
+            obs: cfg.task.obs_dim,
+            act: cfg.task.act_dim,
+            horizon: cfg.task.horizon,
+            proposals: if cfg.prior.kind == PriorKind::External {
+                cfg.replay.proposal_cache
+            } else {
+                0
+            },
+        }
+    }
+}
+
+/// Client proposals for `rows` states as rows of `z ‖ base` (`[rows * M * 2C]`): required
+/// for an external prior, refused otherwise.
+fn proposals(
+    (noise_field, chunks_field): (&str, &str),
+    (noise, chunks): (Option<&pb::Tensor>, Option<&pb::Tensor>),
+    rows: usize,
+    d: Dims,
+) -> Result<Option<Vec<f32>>> {
+    if d.proposals == 0 {
+        if noise.is_some() || chunks.is_some() {
+            let field = if noise.is_some() {
+                noise_field
+            } else {
+                chunks_field
+            };
+            return Err(DiceError::invalid(
+                field,
+                "none (this agent's prior is server-side)",
+                "a tensor",
+            ));
+        }
+        return Ok(None);
+    }
+    let inner = [d.proposals, d.horizon, d.act];
+    let (rz, z) = f32_rows(noise_field, noise, &inner, false)?;
+    expect_rows(noise_field, rz, rows)?;
+    let (rb, base) = f32_rows(chunks_field, chunks, &inner, false)?;
+    expect_rows(chunks_field, rb, rows)?;
+    let c = d.horizon * d.act;
+    Ok(Some(
+        z.chunks_exact(c)
+            .zip(base.chunks_exact(c))
+            .flat_map(|(z, b)| z.iter().chain(b).copied())
+            .collect(),
+    ))
+}
+
+/// A demonstration episode `[T+1, obs_dim]` / `[T, act_dim]` / `[T]` (plus proposals
+/// `[T+1, M, h, A]` for an external prior), validated.
+pub fn episode(field: &str, ep: Option<&pb::Episode>, d: Dims) -> Result<Episode> {
     let ep = ep.ok_or_else(|| DiceError::invalid(field, "an episode", "none"))?;
-    let (t, actions) = f32_rows(
-        &format!("{field}.actions"),
-        ep.actions.as_ref(),
-        &[act_dim],
-        false,
-    )?;
+    let f = |name: &str| format!("{field}.{name}");
+    let (t, actions) = f32_rows(&f("actions"), ep.actions.as_ref(), &[d.act], false)?;
     if t == 0 {
         return Err(DiceError::invalid(
-            format!("{field}.actions.shape[0]"),
+            f("actions.shape[0]"),
             "at least one step",
             0,
         ));
     }
-    let (to, obs) = f32_rows(&format!("{field}.obs"), ep.obs.as_ref(), &[obs_dim], false)?;
+    let (to, obs) = f32_rows(&f("obs"), ep.obs.as_ref(), &[d.obs], false)?;
     if to != t + 1 {
         return Err(DiceError::invalid(
-            format!("{field}.obs.shape[0]"),
+            f("obs.shape[0]"),
             format!("T+1 = {} rows (s_0 .. s_T, T = {t} actions)", t + 1),
             to,
         ));
     }
-    let (tr, rewards) = f32_rows(&format!("{field}.rewards"), ep.rewards.as_ref(), &[], false)?;
-    expect_rows(&format!("{field}.rewards"), tr, t)?;
-    Ok(Episode::new(obs, actions, rewards, ep.terminated))
+    let (tr, rewards) = f32_rows(&f("rewards"), ep.rewards.as_ref(), &[], false)?;
+    expect_rows(&f("rewards"), tr, t)?;
+    let props = proposals(
+        (&f("proposal_noise"), &f("proposal_chunks")),
+        (ep.proposal_noise.as_ref(), ep.proposal_chunks.as_ref()),
+        t + 1,
+        d,
+    )?;
+    Ok(Episode {
+        proposals: props,
+        ..Episode::new(obs, actions, rewards, ep.terminated)
+    })
 }
 
 /// The steps of a push, validated: every field has the same number of rows `N >= 1`.
-pub fn pushed_steps(
-    req: &pb::PushTransitionsRequest,
-    obs_dim: usize,
-    act_dim: usize,
-) -> Result<Vec<PushedStep>> {
-    let (n, obs) = f32_rows("obs", req.obs.as_ref(), &[obs_dim], false)?;
+pub fn pushed_steps(req: &pb::PushTransitionsRequest, d: Dims) -> Result<Vec<PushedStep>> {
+    let (n, obs) = f32_rows("obs", req.obs.as_ref(), &[d.obs], false)?;
     if n == 0 {
         return Err(DiceError::invalid("obs.shape[0]", "at least one step", 0));
     }
-    let (na, actions) = f32_rows("actions", req.actions.as_ref(), &[act_dim], false)?;
+    let (na, actions) = f32_rows("actions", req.actions.as_ref(), &[d.act], false)?;
     expect_rows("actions", na, n)?;
-    let (nn, next_obs) = f32_rows("next_obs", req.next_obs.as_ref(), &[obs_dim], false)?;
+    let (nn, next_obs) = f32_rows("next_obs", req.next_obs.as_ref(), &[d.obs], false)?;
     expect_rows("next_obs", nn, n)?;
     let (nr, rewards) = f32_rows("rewards", req.rewards.as_ref(), &[], false)?;
     expect_rows("rewards", nr, n)?;
     let terminated = bools("terminated", req.terminated.as_ref(), n)?;
     let truncated = bools("truncated", req.truncated.as_ref(), n)?;
     let env_ids = ids("env_ids", req.env_ids.as_ref(), n)?;
+    let ends = (0..n).filter(|&i| terminated[i] || truncated[i]).count();
+    let props = proposals(
+        ("proposal_noise", "proposal_chunks"),
+        (req.proposal_noise.as_ref(), req.proposal_chunks.as_ref()),
+        n,
+        d,
+    )?;
+    let finals = proposals(
+        ("final_proposal_noise", "final_proposal_chunks"),
+        (
+            req.final_proposal_noise.as_ref(),
+            req.final_proposal_chunks.as_ref(),
+        ),
+        ends,
+        Dims {
+            proposals: if ends == 0 && req.final_proposal_noise.is_none() {
+                0
+            } else {
+                d.proposals
+            },
+            ..d
+        },
+    )?;
+    let per = d.proposals * 2 * d.horizon * d.act;
+    let mut final_rows = finals.as_deref().map(|f| f.chunks_exact(per.max(1)));
     Ok((0..n)
         .map(|i| PushedStep {
             env_id: env_ids[i],
-            obs: obs[i * obs_dim..(i + 1) * obs_dim].to_vec(),
-            action: actions[i * act_dim..(i + 1) * act_dim].to_vec(),
+            obs: obs[i * d.obs..(i + 1) * d.obs].to_vec(),
+            action: actions[i * d.act..(i + 1) * d.act].to_vec(),
             reward: rewards[i],
             terminated: terminated[i],
             truncated: truncated[i],
-            next_obs: next_obs[i * obs_dim..(i + 1) * obs_dim].to_vec(),
+            next_obs: next_obs[i * d.obs..(i + 1) * d.obs].to_vec(),
+            proposals: props.as_ref().map(|p| p[i * per..(i + 1) * per].to_vec()),
+            next_proposals: (terminated[i] || truncated[i])
+                .then(|| {
+                    final_rows
+                        .as_mut()
+                        .and_then(|r| r.next())
+                        .map(<[f32]>::to_vec)
+                })
+                .flatten(),
         })
         .collect())
 }

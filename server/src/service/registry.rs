@@ -8,7 +8,7 @@ use crate::agent::{Agent, Counters};
 use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
 use crate::prior::pretrain::PretrainTick;
-use crate::replay::Episode;
+use crate::replay::{Episode, Step};
 use parking_lot::{FairMutex, FairMutexGuard};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -50,6 +50,10 @@ pub struct PushedStep {
     pub truncated: bool,
     /// Observation after.
     pub next_obs: Vec<f32>,
+    /// External prior: proposals for `obs`, rows of `z ‖ raw base chunk` (`[M * 2C]`).
+    pub proposals: Option<Vec<f32>>,
+    /// External prior, on a step that ends its episode: proposals for `next_obs`.
+    pub next_proposals: Option<Vec<f32>>,
 }
 
 /// Result of a push.
@@ -348,7 +352,17 @@ impl AgentHandle {
             }
             let mut committed = 0;
             for s in steps {
-                committed += agent.observe(s.env_id, &s.obs, &s.action, s.reward, s.terminated, s.truncated, &s.next_obs)?;
+                let step = Step {
+                    obs: &s.obs,
+                    action: &s.action,
+                    reward: s.reward,
+                    terminated: s.terminated,
+                    truncated: s.truncated,
+                    next_obs: &s.next_obs,
+                    proposals: s.proposals.as_deref(),
+                    next_proposals: s.next_proposals.as_deref(),
+                };
+                committed += agent.observe_step(s.env_id, &step)?;
             }
             eng.sessions.insert(session.to_string(), seq_no);
             eng.pushed_steps += steps.len() as u64;

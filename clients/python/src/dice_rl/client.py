@@ -526,6 +526,11 @@ class Agent:
         terminated: npt.ArrayLike,
         truncated: npt.ArrayLike,
         next_obs: npt.ArrayLike,
+        *,
+        proposal_noise: npt.ArrayLike | None = None,
+        proposal_chunks: npt.ArrayLike | None = None,
+        final_proposal_noise: npt.ArrayLike | None = None,
+        final_proposal_chunks: npt.ArrayLike | None = None,
     ) -> PushResult:
         """Stores N environment steps (possibly of several envs, each in time order).
 
@@ -541,6 +546,12 @@ class Agent:
             terminated: Terminal state reached, bool [N].
             truncated: Episode cut (time limit), bool [N].
             next_obs: Observation after the step, [N, obs_dim].
+            proposal_noise: External prior only: latents of M proposals for `obs`,
+                [N, M, horizon, act_dim] (kept in replay for TD targets and actor losses).
+            proposal_chunks: External prior only: the raw base chunks they made, same shape.
+            final_proposal_noise: External prior only: proposals for `next_obs` of the E
+                steps that end an episode, in order, [E, M, horizon, act_dim].
+            final_proposal_chunks: External prior only: their raw base chunks, same shape.
         """
         req = agent_pb2.PushTransitionsRequest(
             agent_id=self.agent_id,
@@ -553,6 +564,14 @@ class Agent:
             truncated=to_tensor(truncated, np.bool_),
             next_obs=to_tensor(next_obs),
         )
+        for name, value in (
+            ("proposal_noise", proposal_noise),
+            ("proposal_chunks", proposal_chunks),
+            ("final_proposal_noise", final_proposal_noise),
+            ("final_proposal_chunks", final_proposal_chunks),
+        ):
+            if value is not None:
+                getattr(req, name).CopyFrom(to_tensor(value))
         with self._push_lock:
             req.seq_no = self._next_seq
             reply = self._push_request(req)

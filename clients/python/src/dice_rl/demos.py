@@ -41,18 +41,27 @@ class Episode:
         actions: Actions, [T, act_dim].
         rewards: Rewards, [T].
         terminated: The episode ended in a terminal state (success), not a time-out.
+        proposal_noise: External prior only: latents of M proposals for every observation,
+            [T+1, M, horizon, act_dim].
+        proposal_chunks: External prior only: the raw base chunks they made, same shape.
     """
 
     obs: npt.NDArray[np.float32]
     actions: npt.NDArray[np.float32]
     rewards: npt.NDArray[np.float32]
     terminated: bool = True
+    proposal_noise: npt.NDArray[np.float32] | None = None
+    proposal_chunks: npt.NDArray[np.float32] | None = None
 
     def __post_init__(self) -> None:
         self.obs = np.asarray(self.obs, dtype=np.float32)
         self.actions = np.asarray(self.actions, dtype=np.float32)
         self.rewards = np.asarray(self.rewards, dtype=np.float32)
         self.terminated = bool(self.terminated)
+        if self.proposal_noise is not None:
+            self.proposal_noise = np.asarray(self.proposal_noise, dtype=np.float32)
+        if self.proposal_chunks is not None:
+            self.proposal_chunks = np.asarray(self.proposal_chunks, dtype=np.float32)
 
     def __len__(self) -> int:
         """Steps T (actions)."""
@@ -60,12 +69,17 @@ class Episode:
 
     def to_proto(self) -> agent_pb2.Episode:
         """The `dice.v1.Episode` message."""
-        return agent_pb2.Episode(
+        msg = agent_pb2.Episode(
             obs=to_tensor(self.obs),
             actions=to_tensor(self.actions),
             rewards=to_tensor(self.rewards),
             terminated=self.terminated,
         )
+        if self.proposal_noise is not None:
+            msg.proposal_noise.CopyFrom(to_tensor(self.proposal_noise))
+        if self.proposal_chunks is not None:
+            msg.proposal_chunks.CopyFrom(to_tensor(self.proposal_chunks))
+        return msg
 
     @classmethod
     def from_proto(cls, msg: agent_pb2.Episode) -> Episode:
@@ -75,6 +89,10 @@ class Episode:
             actions=to_numpy(msg.actions),
             rewards=to_numpy(msg.rewards),
             terminated=msg.terminated,
+            proposal_noise=to_numpy(msg.proposal_noise) if msg.HasField("proposal_noise") else None,
+            proposal_chunks=(
+                to_numpy(msg.proposal_chunks) if msg.HasField("proposal_chunks") else None
+            ),
         )
 
 

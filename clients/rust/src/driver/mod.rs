@@ -5,6 +5,8 @@
 
 mod eval;
 mod rollout;
+
+pub use rollout::Waits;
 mod setup;
 
 use std::path::PathBuf;
@@ -107,6 +109,9 @@ pub struct FinetuneReport {
     pub pretrain_s: f64,
     /// Seconds of online finetuning.
     pub finetune_s: f64,
+    /// Seconds the finetuning tasks waited on Act, Env and PushTransitions calls, summed
+    /// over endpoints (where the finetuning time went).
+    pub finetune_waits: Waits,
     /// Seconds in all.
     pub wall_s: f64,
 }
@@ -174,6 +179,7 @@ pub async fn run_finetune(opts: &FinetuneOptions) -> anyhow::Result<FinetuneRepo
         checkpoint: opts.checkpoint.clone(),
         pretrain_s: setup.pretrain_s,
         finetune_s,
+        finetune_waits: train.waits,
         wall_s: start.elapsed().as_secs_f64(),
     })
 }

@@ -30,6 +30,38 @@ pub(crate) struct TrainOutcome {
     pub episodes: u64,
     /// (env steps executed by all envs when the episode ended, success) per episode.
     pub ends: Vec<(u64, bool)>,
+    /// Seconds waited on each kind of call, summed over the endpoint tasks.
+    pub waits: Waits,
+}
+
+/// Seconds waited on each kind of call.
+#[derive(Debug, Default, Clone, Copy, serde::Serialize)]
+pub struct Waits {
+    /// `Act` calls.
+    pub act_s: f64,
+    /// `Env.Step` and `Env.Reset` calls.
+    pub env_s: f64,
+    /// `PushTransitions` calls.
+    pub push_s: f64,
+}
+
+impl std::ops::Add for Waits {
+    type Output = Waits;
+    fn add(self, o: Waits) -> Waits {
+        Waits {
+            act_s: self.act_s + o.act_s,
+            env_s: self.env_s + o.env_s,
+            push_s: self.push_s + o.push_s,
+        }
+    }
+}
+
+/// Awaits `f`, adding its duration to `slot`.
+async fn timed<T>(slot: &mut f64, f: impl std::future::Future<Output = T>) -> T {
+    let t = std::time::Instant::now();
+    let out = f.await;
+    *slot += t.elapsed().as_secs_f64();
+    out
 }
 
 impl TrainOutcome {
@@ -160,33 +192,35 @@ pub(crate) async fn finetune(run: &Run, budget: u64) -> anyhow::Result<TrainOutc
         .set_background_training(&run.agent_id, false)
         .await;
     shared.bar.finish_and_clear();
-    let episodes = result?.iter().sum();
+    let per_env = result?;
     off.context("turning background training off")?;
     let ends = shared.ends.into_inner().unwrap_or_else(|p| p.into_inner());
     Ok(TrainOutcome {
         env_steps: shared.executed.into_inner(),
-        episodes,
+        episodes: per_env.iter().map(|(n, _)| n).sum(),
         ends,
+        waits: per_env.iter().fold(Waits::default(), |a, (_, w)| a + *w),
     })
 }
 
-/// The loop of one endpoint; returns the episodes it finished.
+/// The loop of one endpoint; returns the episodes it finished and where its time went.
 async fn drive_env(
     run: &Run,
     client: &AgentClient,
     e: usize,
     env: &RemoteEnv,
     shared: &Shared,
-) -> anyhow::Result<u64> {
+) -> anyhow::Result<(u64, Waits)> {
     let episode_base = seed_for(run.seed, EPISODE_SEED_SALT);
     let act_base = seed_for(run.seed ^ ACT_SEED_SALT, e as u64);
     let episode_seed = |ep: u64| seed_for(episode_base, ((e as u64) << 32) | ep);
     let (mut episodes, mut env_steps, mut solved) = (0u64, 0u64, false);
-    let mut obs = env.reset(Some(episode_seed(0))).await?;
+    let mut w = Waits::default();
+    let mut obs = timed(&mut w.env_s, env.reset(Some(episode_seed(0)))).await?;
     loop {
         let claim = shared.claim(run.horizon as u64);
         if claim == 0 {
-            return Ok(episodes);
+            return Ok((episodes, w));
         }
         let req = act_request(
             &run.agent_id,
@@ -195,7 +229,7 @@ async fn drive_env(
             pb::ActMode::Unspecified,
             Some(seed_for(act_base, env_steps)),
         );
-        let act = client.act(req).await?;
+        let act = timed(&mut w.act_s, client.act(req)).await?;
         ensure!(
             act.act_dim == run.act_dim && act.horizon == run.horizon,
             "Act returned chunks [{}, {}, {}], expected [1, {}, {}]",
@@ -206,11 +240,11 @@ async fn drive_env(
             run.act_dim
         );
         let chunk = act.chunk(0);
-        let out = env.step(chunk, claim as usize).await?;
+        let out = timed(&mut w.env_s, env.step(chunk, claim as usize)).await?;
         let k = out.executed() as u64;
         shared.give_back(claim - k);
         let tr = chunk_transitions(e as i64, &obs, chunk, &out, run.act_dim);
-        let ack = client.push(&run.agent_id, &tr).await?;
+        let ack = timed(&mut w.push_s, client.push(&run.agent_id, &tr)).await?;
         ensure!(
             ack.accepted == k && !ack.duplicate,
             "PushTransitions stored {} of {k} steps (duplicate: {})",
@@ -224,7 +258,7 @@ async fn drive_env(
             shared.episode_end(at, solved);
             episodes += 1;
             solved = false;
-            obs = env.reset(Some(episode_seed(episodes))).await?;
+            obs = timed(&mut w.env_s, env.reset(Some(episode_seed(episodes)))).await?;
         } else if let Some(last) = out.observations.last() {
             obs.clone_from(last);
         }
@@ -277,6 +311,7 @@ mod tests {
             env_steps: 100,
             episodes: 4,
             ends: vec![(10, true), (50, true), (85, false), (100, true)],
+            waits: Waits::default(),
         };
         assert_eq!(t.window_episodes(), 2);
         assert_eq!(t.window_success_rate(), 0.5);

@@ -118,16 +118,20 @@ class DeleteAgentResponse(_message.Message):
     def __init__(self) -> None: ...
 
 class Episode(_message.Message):
-    __slots__ = ("obs", "actions", "rewards", "terminated")
+    __slots__ = ("obs", "actions", "rewards", "terminated", "proposal_noise", "proposal_chunks")
     OBS_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     REWARDS_FIELD_NUMBER: _ClassVar[int]
     TERMINATED_FIELD_NUMBER: _ClassVar[int]
+    PROPOSAL_NOISE_FIELD_NUMBER: _ClassVar[int]
+    PROPOSAL_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     obs: _tensor_pb2.Tensor
     actions: _tensor_pb2.Tensor
     rewards: _tensor_pb2.Tensor
     terminated: bool
-    def __init__(self, obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[bool] = ...) -> None: ...
+    proposal_noise: _tensor_pb2.Tensor
+    proposal_chunks: _tensor_pb2.Tensor
+    def __init__(self, obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[bool] = ..., proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
 
 class UploadDemosRequest(_message.Message):
     __slots__ = ("agent_id", "episode")
@@ -250,7 +254,7 @@ class ActStreamResponse(_message.Message):
     def __init__(self, request_id: _Optional[str] = ..., response: _Optional[_Union[ActResponse, _Mapping]] = ..., error: _Optional[_Union[ActError, _Mapping]] = ...) -> None: ...
 
 class PushTransitionsRequest(_message.Message):
-    __slots__ = ("agent_id", "session", "seq_no", "env_ids", "obs", "actions", "rewards", "terminated", "truncated", "next_obs")
+    __slots__ = ("agent_id", "session", "seq_no", "env_ids", "obs", "actions", "rewards", "terminated", "truncated", "next_obs", "proposal_noise", "proposal_chunks", "final_proposal_noise", "final_proposal_chunks")
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     SESSION_FIELD_NUMBER: _ClassVar[int]
     SEQ_NO_FIELD_NUMBER: _ClassVar[int]
@@ -261,6 +265,10 @@ class PushTransitionsRequest(_message.Message):
     TERMINATED_FIELD_NUMBER: _ClassVar[int]
     TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     NEXT_OBS_FIELD_NUMBER: _ClassVar[int]
+    PROPOSAL_NOISE_FIELD_NUMBER: _ClassVar[int]
+    PROPOSAL_CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    FINAL_PROPOSAL_NOISE_FIELD_NUMBER: _ClassVar[int]
+    FINAL_PROPOSAL_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     agent_id: str
     session: str
     seq_no: int
@@ -271,7 +279,11 @@ class PushTransitionsRequest(_message.Message):
     terminated: _tensor_pb2.Tensor
     truncated: _tensor_pb2.Tensor
     next_obs: _tensor_pb2.Tensor
-    def __init__(self, agent_id: _Optional[str] = ..., session: _Optional[str] = ..., seq_no: _Optional[int] = ..., env_ids: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., truncated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    proposal_noise: _tensor_pb2.Tensor
+    proposal_chunks: _tensor_pb2.Tensor
+    final_proposal_noise: _tensor_pb2.Tensor
+    final_proposal_chunks: _tensor_pb2.Tensor
+    def __init__(self, agent_id: _Optional[str] = ..., session: _Optional[str] = ..., seq_no: _Optional[int] = ..., env_ids: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., truncated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
 
 class PushTransitionsResponse(_message.Message):
     __slots__ = ("accepted", "duplicate", "committed", "env_steps")
