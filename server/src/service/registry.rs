@@ -12,7 +12,7 @@ use crate::replay::{Episode, Step};
 use parking_lot::{FairMutex, FairMutexGuard};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, RwLock};
 use std::time::{Duration, Instant};
 use tch::Device;
@@ -21,6 +21,10 @@ use tch::Device;
 const LOSS_WINDOW: usize = 100;
 /// The background learner publishes weights at least this often while it catches up.
 const PUBLISH_EVERY_STEPS: u64 = 8;
+/// Longest a push is held back by the rate limiter.
+const PUSH_THROTTLE_MAX: Duration = Duration::from_secs(30);
+/// Longest the learner waits for queued pushes between two steps.
+const PUSH_YIELD_MAX: Duration = Duration::from_millis(50);
 
 /// Server-wide settings shared by every agent.
 #[derive(Debug, Clone)]
@@ -116,6 +120,10 @@ pub struct Flags {
     pub stopped: AtomicBool,
     /// Env steps (for the rollout mode without locking the engine).
     pub env_steps: AtomicU64,
+    /// Pushes waiting for the engine: the learner lets them through between steps.
+    push_waiters: AtomicUsize,
+    /// Gradient steps (for the rate limiter without locking the engine).
+    grad_steps: AtomicU64,
     wake: (Mutex<()>, Condvar),
 }
 
@@ -164,6 +172,8 @@ impl AgentHandle {
                 background: AtomicBool::new(background),
                 stopped: AtomicBool::new(false),
                 env_steps: AtomicU64::new(agent.counters.env_steps),
+                push_waiters: AtomicUsize::new(0),
+                grad_steps: AtomicU64::new(agent.counters.grad_steps),
                 wake: (Mutex::new(()), Condvar::new()),
             },
         });
@@ -210,6 +220,9 @@ impl AgentHandle {
         self.flags
             .env_steps
             .store(agent.counters.env_steps, Ordering::Relaxed);
+        self.flags
+            .grad_steps
+            .store(agent.counters.grad_steps, Ordering::Relaxed);
         eng.agent = Some(agent);
     }
 
@@ -336,6 +349,8 @@ impl AgentHandle {
     /// Stores a validated batch of steps unless `(session, seq_no)` was stored before.
     pub fn push(&self, session: &str, seq_no: u64, steps: &[PushedStep]) -> Result<PushAck> {
         self.require_ready()?;
+        self.wait_for_learner();
+        self.flags.push_waiters.fetch_add(1, Ordering::AcqRel);
         let ack = self.with_agent(|agent, eng| {
             match eng.sessions.get(session) {
                 Some(&last) if seq_no <= last => {
@@ -372,9 +387,10 @@ impl AgentHandle {
                 committed: committed as u64,
                 env_steps: agent.counters.env_steps,
             })
-        })?;
+        });
+        self.flags.push_waiters.fetch_sub(1, Ordering::AcqRel);
         self.wake();
-        Ok(ack)
+        ack
     }
 
     /// Runs `steps` gradient steps, releasing the engine between steps so pushes
@@ -407,6 +423,30 @@ impl AgentHandle {
         })
     }
 
+    /// With the background learner on, holds a push while the learner is more than one
+    /// round (`utd` steps) behind its target, so simulators cannot outrun the configured
+    /// update-to-data ratio (a rate limiter, as in Reverb's `SampleToInsertRatio`). Gives
+    /// up after `PUSH_THROTTLE_MAX` so a stalled learner never blocks data for good.
+    fn wait_for_learner(&self) {
+        let t0 = Instant::now();
+        loop {
+            let cfg = self.config();
+            let counters = Counters {
+                env_steps: self.flags.env_steps.load(Ordering::Relaxed),
+                grad_steps: self.flags.grad_steps.load(Ordering::Relaxed),
+                ..Default::default()
+            };
+            let lag = grad_steps_due(&cfg, &counters).saturating_sub(counters.grad_steps);
+            let on = self.flags.background.load(Ordering::Acquire);
+            if !on || lag <= cfg.finetune.utd as u64 || t0.elapsed() > PUSH_THROTTLE_MAX {
+                return;
+            }
+            let (lock, cv) = &self.flags.wake;
+            let guard = lock.lock().unwrap_or_else(|e| e.into_inner());
+            let _ = cv.wait_timeout(guard, Duration::from_millis(20));
+        }
+    }
+
     /// Turns the background learner on or off.
     pub fn set_background(&self, on: bool) {
         self.flags.background.store(on, Ordering::Release);
@@ -425,43 +465,60 @@ impl AgentHandle {
 
     /// Keeps `grad_steps` at the configured update-to-data ratio of pushed env steps:
     /// `utd` steps per `num_envs` chunks once `learning_starts` steps are in (the same
-    /// ratio as `dice demo`'s loop).
+    /// ratio as `dice demo`'s loop). A rate limiter in both directions: the learner sleeps
+    /// when it is ahead; while it is within one round (`utd` steps) of its target, waiting
+    /// pushes go first, and beyond that pushes wait one step each, which throttles the
+    /// simulators until the learner catches up.
     fn background_loop(self: Arc<Self>) {
         let mut since_publish = 0u64;
         while !self.flags.stopped.load(Ordering::Acquire) {
-            let trained = if self.flags.background.load(Ordering::Acquire) && self.ready() {
+            let lag = if self.flags.background.load(Ordering::Acquire) && self.ready() {
                 self.with_agent(|agent, eng| {
-                    let ft = &agent.cfg.finetune;
-                    let chunk_steps = (ft.num_envs.max(1) * agent.cfg.task.horizon) as u64;
-                    let due = agent.counters.env_steps.saturating_sub(ft.learning_starts)
-                        * ft.utd as u64
-                        / chunk_steps;
-                    let behind = agent.counters.env_steps >= ft.learning_starts
-                        && agent.counters.grad_steps < due;
-                    if behind {
+                    let lag = grad_steps_due(&agent.cfg, &agent.counters)
+                        .saturating_sub(agent.counters.grad_steps);
+                    if lag > 0 {
                         train_once(agent, eng)?;
                         since_publish += 1;
                     }
-                    if since_publish > 0 && (!behind || since_publish >= PUBLISH_EVERY_STEPS) {
+                    if since_publish > 0 && (lag <= 1 || since_publish >= PUBLISH_EVERY_STEPS) {
                         self.publish(agent);
                         since_publish = 0;
                     }
-                    Ok(behind)
+                    Ok(lag.saturating_sub(1))
                 })
                 .unwrap_or_else(|e| {
                     tracing::warn!(agent = %self.id, "background training step failed: {e}");
-                    false
+                    0
                 })
             } else {
-                false
+                0
             };
-            if !trained {
+            self.wake();
+            let utd = self.config().finetune.utd as u64;
+            if lag > 0 && lag <= utd {
+                let t0 = Instant::now();
+                while self.flags.push_waiters.load(Ordering::Acquire) > 0
+                    && t0.elapsed() < PUSH_YIELD_MAX
+                {
+                    std::thread::sleep(Duration::from_micros(100));
+                }
+            } else if lag == 0 {
                 let (lock, cv) = &self.flags.wake;
                 let guard = lock.lock().unwrap_or_else(|e| e.into_inner());
                 let _ = cv.wait_timeout(guard, Duration::from_millis(20));
             }
         }
     }
+}
+
+/// Gradient steps the background learner owes after `c.env_steps` pushed steps.
+fn grad_steps_due(cfg: &Config, c: &Counters) -> u64 {
+    let ft = &cfg.finetune;
+    if c.env_steps < ft.learning_starts {
+        return 0;
+    }
+    let chunk_steps = (ft.num_envs.max(1) * cfg.task.horizon) as u64;
+    (c.env_steps - ft.learning_starts) * ft.utd as u64 / chunk_steps
 }
 
 /// One gradient step with its bookkeeping.
