@@ -15,16 +15,9 @@ use serde::Serialize;
 use std::time::Instant;
 use tch::Device;
 
-/// Evaluation seeds start here, far from the training and demo seeds.
-pub const EVAL_SEED_BASE: u64 = 1_000_000;
-
-/// Mixes two numbers into a seed (SplitMix64 finaliser).
-pub fn seed_for(a: u64, b: u64) -> u64 {
-    let mut z = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+// One seed scheme for the in-process loop and the remote driver, so `dice demo` and
+// `dice finetune` evaluate on the same episode seeds.
+pub use dice_client::driver::{seed_for, EVAL_SEED_BASE};
 
 /// Outcome of an evaluation.
 #[derive(Debug, Clone, Serialize)]

@@ -3,7 +3,8 @@
 
 use super::batcher::ActJob;
 use super::convert::{self, f32_rows, f32_tensor, i64_tensor, spec, Dims};
-use super::registry::{check_name, dir_bytes, AgentHandle, AgentSource, Registry};
+use super::handle::AgentHandle;
+use super::registry::{check_name, dir_bytes, AgentSource, Registry};
 use super::{deadline_of, status_of, ServeOptions};
 use crate::agent::act::{rollout_mode, ActMode};
 use crate::agent::Counters;

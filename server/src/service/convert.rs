@@ -1,7 +1,7 @@
 //! Tensors on the wire <-> host vectors, with validation against the expected shape.
 //! Every error names the field, what was expected and what arrived.
 
-use super::registry::PushedStep;
+use super::handle::PushedStep;
 use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
 use crate::replay::Episode;

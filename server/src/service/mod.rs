@@ -6,13 +6,16 @@ pub mod agent;
 pub mod batcher;
 pub mod convert;
 pub mod env;
+pub mod handle;
+mod learner;
 pub mod registry;
 pub mod stats;
 
 use crate::error::DiceError;
 use batcher::BatchLimits;
 use dice_client::pb;
-use registry::{AgentHandle, Registry, RegistryOptions};
+use handle::AgentHandle;
+use registry::{Registry, RegistryOptions};
 use std::borrow::Borrow;
 use std::future::Future;
 use std::path::PathBuf;

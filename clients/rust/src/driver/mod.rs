@@ -22,7 +22,8 @@ use crate::{AgentClient, RemoteEnv};
 /// same base as the in-process `dice demo`).
 pub const EVAL_SEED_BASE: u64 = 1_000_000;
 
-/// Mixes two numbers into a seed (SplitMix64 finaliser, as the server's `train::seed_for`).
+/// Mixes two numbers into a seed (SplitMix64 finaliser); the server's in-process loop
+/// uses it too.
 pub fn seed_for(a: u64, b: u64) -> u64 {
     let mut z = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);

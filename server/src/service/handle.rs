@@ -1,0 +1,434 @@
+//! One hosted agent: the engine (learner, replay, counters) behind a fair mutex, its
+//! batcher, and push de-duplication by `(session, seq_no)`.
+
+use super::batcher::{BatchLimits, Batcher, PolicyUpdate};
+use super::stats::Window;
+use crate::agent::normalize::Normalizer;
+use crate::agent::{Agent, Counters};
+use crate::config::{Config, PriorKind};
+use crate::error::{DiceError, Result};
+use crate::prior::pretrain::PretrainTick;
+use crate::replay::{Episode, Step};
+use parking_lot::{FairMutex, FairMutexGuard};
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, RwLock};
+use std::time::Instant;
+
+/// Recent gradient steps whose losses the Stats RPC averages.
+const LOSS_WINDOW: usize = 100;
+
+/// One environment step, raw, as pushed by a client.
+#[derive(Debug, Clone)]
+pub struct PushedStep {
+    /// Environment id (episode boundaries are per id).
+    pub env_id: u64,
+    /// Observation before.
+    pub obs: Vec<f32>,
+    /// Action.
+    pub action: Vec<f32>,
+    /// Reward.
+    pub reward: f32,
+    /// Terminal state reached.
+    pub terminated: bool,
+    /// Time limit hit.
+    pub truncated: bool,
+    /// Observation after.
+    pub next_obs: Vec<f32>,
+    /// External prior: proposals for `obs`, rows of `z ‖ raw base chunk` (`[M * 2C]`).
+    pub proposals: Option<Vec<f32>>,
+    /// External prior, on a step that ends its episode: proposals for `next_obs`.
+    pub next_proposals: Option<Vec<f32>>,
+}
+
+/// Result of a push.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PushAck {
+    /// Steps stored.
+    pub accepted: u64,
+    /// The (session, seq_no) was stored before.
+    pub duplicate: bool,
+    /// Chunk transitions committed.
+    pub committed: u64,
+    /// Env-step counter after the push.
+    pub env_steps: u64,
+}
+
+/// What a `Train` call did.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOutcome {
+    /// Mean named losses over the steps.
+    pub losses: Vec<(String, f64)>,
+    /// Gradient-step counter after.
+    pub grad_steps: u64,
+    /// Policy version published after.
+    pub policy_version: u64,
+}
+
+/// The learner side of an agent.
+pub struct Engine {
+    /// The agent; `None` while it is out for pretraining.
+    agent: Option<Agent>,
+    /// Config (kept while the agent is out).
+    pub cfg: Config,
+    /// Counters as of the last operation (kept while the agent is out).
+    pub counters: Counters,
+    /// Demonstrations uploaded before pretraining.
+    pub pending_demos: Vec<Episode>,
+    /// Last stored seq_no per session.
+    sessions: HashMap<String, u64>,
+    /// Steps accepted by pushes.
+    pub pushed_steps: u64,
+    /// Pushes acknowledged as duplicates.
+    pub duplicate_pushes: u64,
+    /// Named losses of recent gradient steps.
+    pub losses: VecDeque<Vec<(&'static str, f64)>>,
+    /// Gradient step time, microseconds.
+    pub train_us: Window,
+    /// Demo transitions, online transitions and staged steps as of the last operation.
+    pub replay_sizes: (u64, u64, u64),
+    /// Per-coordinate action bounds of the demos (once the normaliser is fitted).
+    pub bounds: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+/// What both the engine and the lock-free readers see.
+pub struct Flags {
+    /// The prior is trained (or loaded, or external and normalised): acting may start.
+    pub ready: AtomicBool,
+    /// The background learner is on.
+    pub background: AtomicBool,
+    /// The agent was deleted: its learner thread stops.
+    pub stopped: AtomicBool,
+    /// Env steps (for the rollout mode without locking the engine).
+    pub env_steps: AtomicU64,
+    /// Pushes waiting for the engine: the learner lets them through between steps.
+    pub(super) push_waiters: AtomicUsize,
+    /// Gradient steps (for the rate limiter without locking the engine).
+    pub(super) grad_steps: AtomicU64,
+    pub(super) wake: (Mutex<()>, Condvar),
+}
+
+/// One hosted agent.
+pub struct AgentHandle {
+    /// Id.
+    pub id: String,
+    // Fair, so a learner that re-locks right after each step cannot starve pushes.
+    engine: FairMutex<Engine>,
+    /// The config acting validates against, readable without waiting for the learner.
+    cfg: RwLock<Arc<Config>>,
+    /// Its batcher (acting snapshot).
+    pub batcher: Batcher,
+    /// Flags.
+    pub flags: Flags,
+}
+
+impl AgentHandle {
+    pub(super) fn new(
+        id: String,
+        agent: Agent,
+        ready: bool,
+        background: bool,
+        limits: BatchLimits,
+    ) -> Arc<Self> {
+        let batcher = Batcher::spawn(&id, agent.device, limits, agent.cfg.seed ^ 0xBA7C4);
+        let handle = Arc::new(Self {
+            id,
+            engine: FairMutex::new(Engine {
+                cfg: agent.cfg.clone(),
+                counters: agent.counters.clone(),
+                agent: None,
+                pending_demos: Vec::new(),
+                sessions: HashMap::new(),
+                pushed_steps: 0,
+                duplicate_pushes: 0,
+                losses: VecDeque::new(),
+                train_us: Window::default(),
+                bounds: None,
+                replay_sizes: (0, 0, 0),
+            }),
+            cfg: RwLock::new(Arc::new(agent.cfg.clone())),
+            batcher,
+            flags: Flags {
+                ready: AtomicBool::new(false),
+                background: AtomicBool::new(background),
+                stopped: AtomicBool::new(false),
+                env_steps: AtomicU64::new(agent.counters.env_steps),
+                push_waiters: AtomicUsize::new(0),
+                grad_steps: AtomicU64::new(agent.counters.grad_steps),
+                wake: (Mutex::new(()), Condvar::new()),
+            },
+        });
+        handle.install(agent, ready);
+        let learner = handle.clone();
+        std::thread::Builder::new()
+            .name(format!("learn-{}", handle.id))
+            .spawn(move || learner.background_loop())
+            .expect("spawning a thread only fails when the OS is out of resources");
+        handle
+    }
+
+    /// Locks the engine.
+    pub fn engine(&self) -> FairMutexGuard<'_, Engine> {
+        self.engine.lock()
+    }
+
+    /// Puts `agent` in place (new, pretrained or loaded) and rebuilds the acting snapshot.
+    pub(super) fn install(&self, agent: Agent, ready: bool) {
+        let mut eng = self.engine();
+        eng.cfg = agent.cfg.clone();
+        *self.cfg.write().unwrap_or_else(|e| e.into_inner()) = Arc::new(agent.cfg.clone());
+        if ready {
+            eng.bounds = Some((agent.norm.act.lo.clone(), agent.norm.act.hi.clone()));
+            self.batcher.publish(PolicyUpdate {
+                rebuild: Some(agent.cfg.clone()),
+                norm: agent.norm.clone(),
+                weights: agent.nets.acting_weights(true),
+                version: agent.counters.policy_version,
+            });
+        }
+        self.flags.ready.store(ready, Ordering::Release);
+        self.put_back(&mut eng, agent);
+    }
+
+    /// Returns the agent to the engine and refreshes what readers see without it.
+    fn put_back(&self, eng: &mut Engine, agent: Agent) {
+        eng.counters = agent.counters.clone();
+        eng.replay_sizes = (
+            agent.replay.demo.len() as u64,
+            agent.replay.online.len() as u64,
+            agent.staged_steps() as u64,
+        );
+        self.flags
+            .env_steps
+            .store(agent.counters.env_steps, Ordering::Relaxed);
+        self.flags
+            .grad_steps
+            .store(agent.counters.grad_steps, Ordering::Relaxed);
+        eng.agent = Some(agent);
+    }
+
+    /// Runs `f` on the agent under the engine lock, then refreshes the cached counters.
+    pub fn with_agent<T>(&self, f: impl FnOnce(&mut Agent, &mut Engine) -> Result<T>) -> Result<T> {
+        let mut guard = self.engine();
+        let eng = &mut *guard;
+        let mut agent = eng.agent.take().ok_or_else(|| {
+            DiceError::FailedPrecondition(format!(
+                "agent {:?} is pretraining; try again when it is done",
+                self.id
+            ))
+        })?;
+        let out = f(&mut agent, eng);
+        self.put_back(eng, agent);
+        out
+    }
+
+    /// The agent's config, without touching the engine lock.
+    pub fn config(&self) -> Arc<Config> {
+        self.cfg.read().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Whether acting may start.
+    pub fn ready(&self) -> bool {
+        self.flags.ready.load(Ordering::Acquire)
+    }
+
+    /// FAILED_PRECONDITION unless acting may start.
+    pub fn require_ready(&self) -> Result<()> {
+        if self.ready() {
+            Ok(())
+        } else {
+            Err(DiceError::FailedPrecondition(format!(
+                "agent {:?} has no trained prior yet: upload demos and call Pretrain first",
+                self.id
+            )))
+        }
+    }
+
+    /// Publishes the current actor and critic weights to the acting snapshot.
+    pub(super) fn publish(&self, agent: &Agent) {
+        self.batcher.publish(PolicyUpdate {
+            rebuild: None,
+            norm: agent.norm.clone(),
+            weights: agent.nets.acting_weights(false),
+            version: agent.counters.policy_version,
+        });
+    }
+
+    /// Stores validated demos: pending until pretraining, else straight into the demo
+    /// buffer. Returns (pending demos, chunk transitions added).
+    pub fn add_demos(&self, demos: Vec<Episode>) -> Result<(u64, u64)> {
+        self.with_agent(|agent, eng| {
+            if self.ready() {
+                Ok((0, agent.add_demos(&demos)? as u64))
+            } else {
+                eng.pending_demos.extend(demos);
+                Ok((eng.pending_demos.len() as u64, 0))
+            }
+        })
+    }
+
+    /// Fits the normaliser on the pending demos, pretrains (unless the prior is external),
+    /// fills the demo buffer and publishes. Returns (chosen step, demo transitions).
+    pub fn pretrain(
+        &self,
+        steps: u64,
+        on_tick: &mut dyn FnMut(&PretrainTick),
+    ) -> Result<(u64, u64)> {
+        let (mut agent, demos) = {
+            let mut eng = self.engine();
+            if self.ready() {
+                return Err(DiceError::FailedPrecondition(format!(
+                    "agent {:?} is already pretrained; create a new agent to pretrain again",
+                    self.id
+                )));
+            }
+            if eng.pending_demos.is_empty() {
+                return Err(DiceError::FailedPrecondition(format!(
+                    "agent {:?} has no demonstrations: upload some with UploadDemos first",
+                    self.id
+                )));
+            }
+            let agent = eng.agent.take().ok_or_else(|| {
+                DiceError::FailedPrecondition(format!("agent {:?} is already pretraining", self.id))
+            })?;
+            (agent, std::mem::take(&mut eng.pending_demos))
+        };
+        let result = (|| {
+            let (o, a) = (agent.cfg.task.obs_dim, agent.cfg.task.act_dim);
+            let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
+            let act: Vec<f32> = demos
+                .iter()
+                .flat_map(|d| d.actions.iter().copied())
+                .collect();
+            agent.norm = Normalizer::fit(&obs, o, &act, a)?;
+            if steps > 0 {
+                agent.cfg.pretrain.steps = steps as usize;
+            }
+            let chosen = if agent.cfg.prior.kind == PriorKind::External {
+                0
+            } else {
+                agent
+                    .pretrain_with(&demos, None, false, on_tick)?
+                    .chosen_step as u64
+            };
+            Ok((chosen, agent.add_demos(&demos)? as u64))
+        })();
+        match result {
+            Ok(r) => {
+                self.install(agent, true);
+                Ok(r)
+            }
+            Err(e) => {
+                let mut eng = self.engine();
+                eng.pending_demos = demos;
+                self.put_back(&mut eng, agent);
+                Err(e)
+            }
+        }
+    }
+
+    /// Stores a validated batch of steps unless `(session, seq_no)` was stored before.
+    pub fn push(&self, session: &str, seq_no: u64, steps: &[PushedStep]) -> Result<PushAck> {
+        self.require_ready()?;
+        self.wait_for_learner();
+        self.flags.push_waiters.fetch_add(1, Ordering::AcqRel);
+        let ack = self.with_agent(|agent, eng| {
+            match eng.sessions.get(session) {
+                Some(&last) if seq_no <= last => {
+                    eng.duplicate_pushes += 1;
+                    return Ok(PushAck { duplicate: true, env_steps: agent.counters.env_steps, ..Default::default() });
+                }
+                Some(&last) if seq_no != last + 1 => {
+                    return Err(DiceError::FailedPrecondition(format!(
+                        "seq_no of session {session:?}: expected {} (the last stored was {last}), got {seq_no}",
+                        last + 1
+                    )))
+                }
+                _ => {}
+            }
+            let mut committed = 0;
+            for s in steps {
+                let step = Step {
+                    obs: &s.obs,
+                    action: &s.action,
+                    reward: s.reward,
+                    terminated: s.terminated,
+                    truncated: s.truncated,
+                    next_obs: &s.next_obs,
+                    proposals: s.proposals.as_deref(),
+                    next_proposals: s.next_proposals.as_deref(),
+                };
+                committed += agent.observe_step(s.env_id, &step)?;
+            }
+            eng.sessions.insert(session.to_string(), seq_no);
+            eng.pushed_steps += steps.len() as u64;
+            Ok(PushAck {
+                accepted: steps.len() as u64,
+                duplicate: false,
+                committed: committed as u64,
+                env_steps: agent.counters.env_steps,
+            })
+        });
+        self.flags.push_waiters.fetch_sub(1, Ordering::AcqRel);
+        self.wake();
+        ack
+    }
+
+    /// Runs `steps` gradient steps, releasing the engine between steps so pushes
+    /// interleave; publishes the weights after. Returns mean named losses.
+    pub fn train(&self, steps: u32) -> Result<TrainOutcome> {
+        self.require_ready()?;
+        let mut sums: Vec<(String, f64)> = Vec::new();
+        for _ in 0..steps {
+            self.with_agent(|agent, eng| {
+                let named = train_once(agent, eng)?;
+                if sums.is_empty() {
+                    sums = named.iter().map(|(k, _)| (k.to_string(), 0.0)).collect();
+                }
+                for ((_, s), (_, v)) in sums.iter_mut().zip(&named) {
+                    *s += v;
+                }
+                Ok(())
+            })?;
+        }
+        self.with_agent(|agent, _| {
+            self.publish(agent);
+            Ok(TrainOutcome {
+                losses: sums
+                    .into_iter()
+                    .map(|(k, s)| (k, s / steps.max(1) as f64))
+                    .collect(),
+                grad_steps: agent.counters.grad_steps,
+                policy_version: agent.counters.policy_version,
+            })
+        })
+    }
+
+    /// Turns the background learner on or off.
+    pub fn set_background(&self, on: bool) {
+        self.flags.background.store(on, Ordering::Release);
+        self.wake();
+    }
+
+    pub(super) fn wake(&self) {
+        self.flags.wake.1.notify_all();
+    }
+
+    /// Stops the background learner (the agent is being deleted).
+    pub fn stop(&self) {
+        self.flags.stopped.store(true, Ordering::Release);
+        self.wake();
+    }
+}
+
+/// One gradient step with its bookkeeping.
+pub(super) fn train_once(agent: &mut Agent, eng: &mut Engine) -> Result<Vec<(&'static str, f64)>> {
+    let t0 = Instant::now();
+    let named = agent.train_step()?.named();
+    eng.train_us.push(t0.elapsed().as_micros() as f64);
+    if eng.losses.len() == LOSS_WINDOW {
+        eng.losses.pop_front();
+    }
+    eng.losses.push_back(named.clone());
+    Ok(named)
+}
