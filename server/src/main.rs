@@ -377,14 +377,16 @@ fn main() -> Result<()> {
             let opts = limits.options(data_dir, device);
             tracing::info!(device = %describe(device), ?opts, "serving");
             runtime()?.block_on(async {
+                let shutdown = shutdown_signal()?;
                 let listener = bind(&addr).await?;
-                serve_agents(listener, opts, shutdown_signal()).await
+                serve_agents(listener, opts, shutdown).await
             })?;
         }
         Cmd::ServeEnv { task, addr } => {
             runtime()?.block_on(async {
+                let shutdown = shutdown_signal()?;
                 let listener = bind(&addr).await?;
-                serve_env(listener, &task, shutdown_signal()).await
+                serve_env(listener, &task, shutdown).await
             })?;
         }
         Cmd::Demos {

@@ -1,0 +1,68 @@
+"""Task ids for real simulators: one name picks the env adapter and its scripted expert.
+
+Ids are `family/name`:
+
+- `robosuite/lift`, `robosuite/can`, `robosuite/square`: robosuite 1.5.2 with the Panda arm,
+  OSC_POSE, state observations, sparse reward (`dice_rl.envs.robosuite`);
+- `gym/<id>`: any registered Gymnasium env that reports success in `info`.
+
+Example:
+    >>> from dice_rl.tasks import parse_task
+    >>> parse_task("robosuite/can")
+    ('robosuite', 'can')
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["Expert", "make_env", "make_expert", "parse_task"]
+
+FAMILIES = ("robosuite", "gym")
+
+
+class Expert(Protocol):
+    """A scripted demonstrator: `reset` at the start of every episode, then `act` per step."""
+
+    def reset(self, obs: npt.NDArray[np.float32], *, seed: int | None = None) -> None:
+        """Starts an episode whose first observation is `obs` (`seed` seeds the noise)."""
+
+    def act(self, obs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """The action for `obs` (noise included)."""
+
+
+def parse_task(task: str) -> tuple[str, str]:
+    """Splits `family/name`; raises `ValueError` naming the known families."""
+    family, sep, name = task.partition("/")
+    if not sep or not name or family not in FAMILIES:
+        raise ValueError(f"task: expected one of {[f + '/<name>' for f in FAMILIES]}, got {task!r}")
+    return family, name
+
+
+def make_env(task: str, **kwargs: Any) -> gym.Env[Any, Any]:
+    """The Gymnasium env of `task` (keyword arguments go to the adapter)."""
+    family, name = parse_task(task)
+    if family == "robosuite":
+        from dice_rl.envs.robosuite import make_robosuite_env
+
+        return make_robosuite_env(name, **kwargs)
+    return gym.make(name, **kwargs)
+
+
+def make_expert(task: str, noise_std: float = 0.0) -> Expert:
+    """The scripted expert of `task`.
+
+    Args:
+        task: Task id, e.g. `robosuite/can`.
+        noise_std: Std of the Gaussian noise on the arm dimensions (the gripper stays clean).
+    """
+    family, name = parse_task(task)
+    if family == "robosuite":
+        from dice_rl.experts.robosuite import make_robosuite_expert
+
+        return make_robosuite_expert(name, noise_std)
+    raise ValueError(f"task: no scripted expert for {task!r} (experts exist for robosuite/*)")
