@@ -304,7 +304,19 @@ def test_serve_env_stays_callable_after_importing_the_cli_module():
 
 
 @pytest.mark.parametrize(
-    "module", ["client", "demos", "env_server", "errors", "pb", "tensor", "__init__"]
+    "module",
+    [
+        "client",
+        "demos",
+        "env_server",
+        "errors",
+        "pb",
+        "tensor",
+        "__init__",
+        "tasks",
+        "robomimic",
+        "cli",
+    ],
 )
 def test_docstring_examples_run(module):
     mod = importlib.import_module("dice_rl" if module == "__init__" else f"dice_rl.{module}")

@@ -1,0 +1,361 @@
+"""`dice-rl`: demonstration files from the command line.
+
+Subcommands (run `dice-rl demos SUBCOMMAND --help` for every option):
+
+- `dice-rl demos generate --task robosuite/lift --episodes 50 --noise 0.05 --seed 0
+  --out lift.hdf5`: roll out the task's scripted expert (episode attempt i is seeded
+  with SEED + i), keep the successful episodes (all with `--keep-failures`), write them in
+  robomimic's HDF5 layout; prints a one-line JSON summary.
+- `dice-rl demos upload FILE --server HOST:PORT (--agent ID | --create PRESET [-s k=v])`:
+  upload a `.hdf5` or `.pb` demo file to an agent (`--create` makes one whose obs/act dims
+  come from the file).
+- `dice-rl demos convert IN OUT`: between `.hdf5` (robomimic) and `.pb` (`dice demos`).
+- `dice-rl demos info FILE`: episodes, steps, dims, successes, env_args (JSON).
+
+Example:
+    .. code-block:: console
+
+        $ dice-rl demos generate --task robosuite/lift --episodes 2 --out lift.hdf5
+        {"episodes": 2, "attempts": 2, "success_rate": 1.0, "steps": 231, ...}
+        $ dice-rl demos upload lift.hdf5 --server 127.0.0.1:50051 --create cpu-small
+
+    >>> from dice_rl.cli import build_parser
+    >>> args = build_parser().parse_args(["demos", "info", "lift.hdf5"])
+    >>> args.action, args.file
+    ('info', 'lift.hdf5')
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from dice_rl import tasks
+from dice_rl.demos import Episode, load_episodes, save_episodes
+from dice_rl.errors import DiceError
+from dice_rl.robomimic import (
+    ENV_TYPE_GYM,
+    ENV_TYPE_ROBOSUITE,
+    ROBOMIMIC_LOW_DIM_KEYS,
+    is_hdf5,
+    read_hdf5_layout,
+    write_hdf5,
+)
+
+__all__ = ["build_parser", "env_args_for", "main", "obs_keys_for", "rollout"]
+
+# robosuite environment names of the task ids (robomimic's env_args["env_name"]).
+ROBOSUITE_NAMES = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
+
+
+class CliError(Exception):
+    """A failure reported as `dice-rl: error: MESSAGE` with exit status 1."""
+
+
+def rollout(env: Any, expert: tasks.Expert, seed: int) -> tuple[Episode, bool, np.ndarray | None]:
+    """One expert episode: obs before each action plus the final one, rewards, terminated.
+
+    Args:
+        env: A Gymnasium env; when its `unwrapped` has a `sim_state()` method, the
+            simulator state before each action is recorded too (robomimic's `states`).
+        expert: Its scripted expert.
+        seed: Seeds both the env reset and the expert's noise.
+
+    Returns:
+        (episode, success, states or None): success is `terminated`, or
+        `info["success"]` / `info["is_success"]` on the last step.
+    """
+    sim_state = getattr(env.unwrapped, "sim_state", None)
+    obs, _ = env.reset(seed=seed)
+    expert.reset(obs, seed=seed)
+    rows, actions, rewards, states = [obs], [], [], []
+    terminated = truncated = False
+    info: Mapping[str, Any] = {}
+    while not (terminated or truncated):
+        if callable(sim_state):
+            states.append(np.asarray(sim_state(), dtype=np.float64).ravel())
+        action = np.asarray(expert.act(obs), dtype=np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        rewards.append(float(reward))
+        rows.append(obs)
+    success = bool(terminated or info.get("success", False) or info.get("is_success", False))
+    episode = Episode(np.array(rows), np.array(actions), rewards, bool(terminated))
+    return episode, success, np.array(states) if states else None
+
+
+def env_args_for(task: str, env: Any) -> dict[str, Any]:
+    """The robomimic `env_args` of `task`, plus `dice_task` (the task id).
+
+    robosuite tasks get type 1 with the adapter's `robosuite.make` settings (Panda,
+    BASIC composite controller with the OSC_POSE arm, state observations, sparse reward);
+    Gymnasium tasks type 2 with the Gymnasium id as `env_name`.
+
+    Args:
+        task: Task id, `family/name`.
+        env: The env made by `make_env(task)`.
+    """
+    family, name = tasks.parse_task(task)
+    if family != "robosuite":
+        return {"env_name": name, "type": ENV_TYPE_GYM, "env_kwargs": {}, "dice_task": task}
+    import robosuite
+
+    unwrapped = env.unwrapped
+    spec = getattr(unwrapped, "spec_", None)
+    kwargs: dict[str, Any] = {
+        "robots": ["Panda"], "has_renderer": False, "has_offscreen_renderer": False,
+        "use_camera_obs": False, "use_object_obs": True, "reward_shaping": False,
+        "hard_reset": False, "ignore_done": True, "control_freq": 20,
+        "horizon": int(getattr(unwrapped, "horizon", 0)) or None,
+        "controller_configs": robosuite.load_composite_controller_config(controller="BASIC"),
+    }  # fmt: skip
+    return {
+        "env_name": getattr(spec, "env_name", None) or ROBOSUITE_NAMES.get(name, name),
+        "type": ENV_TYPE_ROBOSUITE,
+        "env_kwargs": kwargs,
+        "env_version": robosuite.__version__,
+        "dice_task": task,
+    }
+
+
+def obs_keys_for(task: str, obs_dim: int) -> dict[str, slice] | None:
+    """Robomimic's low-dim keys over the flat observation of a robosuite task, else None.
+
+    The robosuite adapter's vector is robomimic's `robot0_eef_pos, robot0_eef_quat,
+    robot0_gripper_qpos, object` concatenated (`dice_rl.envs.robosuite`).
+
+    Args:
+        task: Task id.
+        obs_dim: Length of its flat observation.
+    """
+    if tasks.parse_task(task)[0] != "robosuite":
+        return None
+    bounds = [0, 3, 7, 9, obs_dim]
+    spans = zip(ROBOMIMIC_LOW_DIM_KEYS, bounds[:-1], bounds[1:], strict=True)
+    return {key: slice(a, b) for key, a, b in spans}
+
+
+def _read(path: str, obs_keys: Sequence[str] | None = None) -> tuple[list[Episode], dict]:
+    """Episodes and HDF5 metadata (`env_args`, `obs_keys`) of a `.hdf5` or `.pb` file."""
+    if not Path(path).is_file():
+        raise CliError(f"{path}: no such file")
+    if is_hdf5(path):
+        episodes, env_args, layout = read_hdf5_layout(path, obs_keys=obs_keys)
+        return episodes, {"env_args": env_args, "obs_keys": layout}
+    if obs_keys:
+        raise CliError(f"{path}: --obs-keys only applies to .hdf5 files")
+    return load_episodes(path), {}
+
+
+def _dims(path: str, episodes: Sequence[Episode]) -> tuple[int, int]:
+    if not episodes:
+        raise CliError(f"{path}: no episodes")
+    return int(episodes[0].obs.shape[-1]), int(episodes[0].actions.shape[-1])
+
+
+def _generate(args: argparse.Namespace) -> int:
+    if args.episodes < 1:
+        raise CliError("--episodes must be at least 1")
+    max_attempts = args.max_attempts or 4 * args.episodes + 10
+    env = tasks.make_env(args.task)
+    kept: list[Episode] = []
+    states: list[np.ndarray | None] = []
+    attempts = successes = 0
+    start = time.perf_counter()
+    try:
+        expert = tasks.make_expert(args.task, args.noise)
+        with tqdm(total=args.episodes, desc=f"demos {args.task}", unit="ep") as bar:
+            while len(kept) < args.episodes and attempts < max_attempts:
+                episode, success, sim_states = rollout(env, expert, args.seed + attempts)
+                attempts += 1
+                successes += success
+                if success or args.keep_failures:
+                    kept.append(episode)
+                    states.append(sim_states)
+                    bar.update(1)
+                bar.set_postfix(attempts=attempts)
+        if len(kept) < args.episodes:
+            raise CliError(
+                f"{args.task}: {len(kept)} of {args.episodes} episodes kept after "
+                f"{attempts} attempts (raise --max-attempts or lower --noise)"
+            )
+        env_args = env_args_for(args.task, env)
+    finally:
+        env.close()
+    obs_keys = obs_keys_for(args.task, int(kept[0].obs.shape[-1]))
+    has_states = all(s is not None for s in states)
+    write_hdf5(
+        args.out, kept, env_args=env_args, obs_keys=obs_keys,
+        states=states if has_states else None,  # type: ignore[arg-type]
+    )  # fmt: skip
+    summary = {
+        "episodes": len(kept),
+        "attempts": attempts,
+        "success_rate": successes / attempts,
+        "steps": sum(len(e) for e in kept),
+        "wall_s": round(time.perf_counter() - start, 3),
+        "out": os.fspath(args.out),
+    }
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+def _count_success(episodes: Sequence[Episode]) -> int:
+    return sum(e.terminated for e in episodes)
+
+
+def _upload(args: argparse.Namespace) -> int:
+    from dice_rl.client import Agent
+
+    episodes, _ = _read(args.file, args.obs_keys)
+    obs_dim, act_dim = _dims(args.file, episodes)
+    if args.create is not None:
+        overrides = [f"task.obs_dim={obs_dim}", f"task.act_dim={act_dim}", *args.set]
+        agent = Agent.create(args.server, args.create, overrides, agent_id=args.agent)
+    else:
+        if args.set:
+            raise CliError("-s/--set needs --create (it configures a new agent)")
+        agent = Agent(args.server, args.agent)
+    try:
+        if (agent.obs_dim, agent.act_dim) != (obs_dim, act_dim):
+            raise CliError(
+                f"{args.file}: obs/act dims ({obs_dim}, {act_dim}) but agent "
+                f"{agent.agent_id!r} expects ({agent.obs_dim}, {agent.act_dim})"
+            )
+        bar = tqdm(episodes, desc=f"upload {agent.agent_id}", unit="ep")
+        try:
+            result = agent.upload_demos(bar)
+        finally:
+            bar.close()
+    except BaseException:
+        if args.create is not None:  # made for this upload: do not leave it behind
+            agent.delete()
+        raise
+    finally:
+        agent.close()
+    print(json.dumps({"agent": agent.agent_id, **dataclasses.asdict(result)}), flush=True)
+    return 0
+
+
+def _convert(args: argparse.Namespace) -> int:
+    episodes, meta = _read(args.input, args.obs_keys)
+    if is_hdf5(args.output):
+        env_args = json.loads(args.env_args) if args.env_args else meta.get("env_args", {})
+        write_hdf5(args.output, episodes, env_args=env_args, obs_keys=meta.get("obs_keys"))
+    else:
+        out = Path(args.output)
+        tmp = out.with_name(f".{out.name}.tmp")
+        try:
+            save_episodes(tmp, episodes)
+            os.replace(tmp, out)
+        finally:
+            tmp.unlink(missing_ok=True)
+    steps = sum(len(e) for e in episodes)
+    print(json.dumps({"episodes": len(episodes), "steps": steps, "out": args.output}))
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    episodes, meta = _read(args.file)
+    obs_dim, act_dim = _dims(args.file, episodes)
+    info: dict[str, Any] = {
+        "file": args.file,
+        "format": "hdf5" if is_hdf5(args.file) else "pb",
+        "episodes": len(episodes),
+        "steps": sum(len(e) for e in episodes),
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "successes": _count_success(episodes),
+        "mean_return": float(np.mean([e.rewards.sum() for e in episodes])),
+    }
+    if meta:
+        info["obs_keys"] = {k: s.stop - s.start for k, s in meta["obs_keys"].items()}
+        info["env_args"] = meta["env_args"]
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def _keys(text: str) -> list[str]:
+    """`--obs-keys`: comma-separated keys, or `robomimic` for `ROBOMIMIC_LOW_DIM_KEYS`."""
+    if text == "robomimic":
+        return list(ROBOMIMIC_LOW_DIM_KEYS)
+    return [k for k in text.split(",") if k]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `dice-rl` argument parser."""
+    parser = argparse.ArgumentParser(prog="dice-rl", description=__doc__.split("\n")[0])
+    top = parser.add_subparsers(dest="command", required=True)
+    demos = top.add_parser("demos", help="demonstration files").add_subparsers(
+        dest="action", required=True
+    )
+    keys_help = (
+        "observation keys of an .hdf5 file, comma separated, in flat-vector order; "
+        "`robomimic`: robot0_eef_pos,robot0_eef_quat,robot0_gripper_qpos,object (the "
+        "robosuite adapter's vector)"
+    )
+
+    g = demos.add_parser("generate", help="roll out a task's scripted expert")
+    g.add_argument("--task", required=True, help="task id, e.g. robosuite/lift")
+    g.add_argument("--episodes", type=int, default=50, help="episodes to keep")
+    g.add_argument("--noise", type=float, default=0.0, help="expert action noise (std)")
+    g.add_argument("--seed", type=int, default=0, help="attempt i is seeded SEED + i")
+    g.add_argument("--out", required=True, help="output .hdf5 file")
+    g.add_argument("--keep-failures", action="store_true", help="keep unsuccessful episodes")
+    g.add_argument("--max-attempts", type=int, default=None, help="default 4 * episodes + 10")
+    g.set_defaults(run=_generate)
+
+    u = demos.add_parser("upload", help="upload a .hdf5 or .pb file to an agent")
+    u.add_argument("file")
+    u.add_argument("--server", required=True, help="host:port of `dice serve`")
+    u.add_argument("--agent", help="agent id (with --create: the id to give it)")
+    u.add_argument("--create", metavar="PRESET", help="create the agent from this preset")
+    u.add_argument(
+        "-s", "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="config override of the created agent (repeatable)",
+    )  # fmt: skip
+    u.add_argument("--obs-keys", type=_keys, default=None, help=keys_help)
+    u.set_defaults(run=_upload)
+
+    c = demos.add_parser("convert", help="convert between .hdf5 and .pb")
+    c.add_argument("input")
+    c.add_argument("output")
+    c.add_argument("--obs-keys", type=_keys, default=None, help=keys_help)
+    c.add_argument("--env-args", default=None, help="env_args JSON of an .hdf5 output")
+    c.set_defaults(run=_convert)
+
+    i = demos.add_parser("info", help="summarise a demo file")
+    i.add_argument("file")
+    i.set_defaults(run=_info)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs `dice-rl`; returns the exit status (errors go to stderr).
+
+    Args:
+        argv: Arguments after the program name (None: `sys.argv[1:]`).
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.run is _upload and args.agent is None and args.create is None:
+        parser.error("demos upload: give --agent ID or --create PRESET")
+    try:
+        return int(args.run(args))
+    except (CliError, DiceError, ValueError, OSError) as err:
+        print(f"dice-rl: error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

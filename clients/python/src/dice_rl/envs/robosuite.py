@@ -1,0 +1,304 @@
+"""robosuite 1.5.2 Lift, Can and Square as Gymnasium envs (state observations, sparse reward).
+
+Every task runs the Panda arm under OSC_POSE (7-D action: a delta position and a delta
+axis-angle in the robot base frame, each in [-1, 1] and scaled by the controller to 5 cm and
+0.5 rad per step, then the gripper: -1 opens, +1 closes), at 20 Hz, with `reward_shaping=False`,
+`hard_reset=False` and no rendering.
+
+Observation: one flat float32 vector, in the robomimic low-dim key order
+(`robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, object`):
+
+===========  ===============  ======================================================
+slice        key              meaning
+===========  ===============  ======================================================
+``0:3``      eef_pos          end-effector position, world frame (m)
+``3:7``      eef_quat         end-effector orientation, world frame, quaternion xyzw
+``7:9``      gripper_qpos     the two finger joints (m; about +-0.04 open, 0 shut)
+``9:12``     obj_pos          object position, world frame (cube / Can / SquareNut)
+``12:16``    obj_quat         object orientation, world frame, quaternion xyzw
+``16:19``    (lift)           ``obj_pos - eef_pos`` (robosuite's ``gripper_to_cube_pos``)
+``16:19``    (can, square)    object position in the end-effector frame
+``19:23``    (can, square)    object orientation in the end-effector frame, xyzw
+===========  ===============  ======================================================
+
+So `obs_dim` is 19 for lift and 23 for can and square, the robomimic dimensions. Experts
+read the object pose at the same offsets for every task (`OBJ_POS`, `OBJ_QUAT`). The
+relative terms are computed here from the same step's poses, with robosuite's formula:
+robosuite 1.5.2's own `*_to_robot0_eef_*` observables read zero right after a reset (they
+run before the object's pose is in the observation cache).
+
+Episodes: reward is 1.0 on the first step at which the task succeeds and 0.0 on every other
+step, so the return is the success indicator. That success step is not terminal; the next
+step is (`terminated=True`), so the success state is seen as a non-terminal observation.
+`info["success"]` is True from the success step on. `truncated` is True on step `horizon`
+(`HORIZONS`) unless the step is terminal.
+
+Seeding: robosuite 1.5.2 draws object placements and the arm's initial-joint noise from one
+`numpy.random.Generator` (`env.rng`) that its placement samplers share by reference.
+`reset(seed=s)` re-seeds that generator in place, so the same seed gives the same initial
+state whatever ran before; `reset()` without a seed continues the generator. The
+constructor's `seed` seeds the first reset. The adapter leaves the global numpy RNG alone
+(robosuite 1.5.2 draws from it only for observation noise and delays, which are off here).
+
+Example:
+    >>> from dice_rl.envs.robosuite import make_robosuite_env
+    >>> env = make_robosuite_env("lift", horizon=5)
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, env.action_space.shape
+    ((19,), (7,))
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "EEF_POS",
+    "EEF_QUAT",
+    "GRIPPER_QPOS",
+    "HORIZONS",
+    "OBJ_POS",
+    "OBJ_QUAT",
+    "TASKS",
+    "RobosuiteEnv",
+    "make_robosuite_env",
+]
+
+# Observation slices shared by every task (see the module docstring).
+EEF_POS = slice(0, 3)
+EEF_QUAT = slice(3, 7)
+GRIPPER_QPOS = slice(7, 9)
+OBJ_POS = slice(9, 12)
+OBJ_QUAT = slice(12, 16)
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """How one task name maps onto robosuite.
+
+    Args:
+        env_name: The robosuite environment.
+        obj: The prefix of the object's observables (`<obj>_pos`, `<obj>_quat`).
+        horizon: Default time limit in env steps (20 Hz).
+        rel_pose: The object part ends with the object's pose in the end-effector frame
+            (7 values); otherwise with `obj_pos - eef_pos` (3 values).
+    """
+
+    env_name: str
+    obj: str
+    horizon: int
+    rel_pose: bool
+
+
+# Default horizons (steps at 20 Hz): 2-3x the clean scripted expert's mean episode length
+# (lift 49, can 148, square 152; with noise 0.1: 55, 167, 245), below robomimic's 400-500
+# for Can / Square to keep CPU cost down.
+TASKS: dict[str, TaskSpec] = {
+    "lift": TaskSpec("Lift", "cube", 150, rel_pose=False),
+    "can": TaskSpec("PickPlaceCan", "Can", 300, rel_pose=True),
+    "square": TaskSpec("NutAssemblySquare", "SquareNut", 400, rel_pose=True),
+}
+HORIZONS: dict[str, int] = {name: spec.horizon for name, spec in TASKS.items()}
+
+# Settings that define the task contract; `make_robosuite_env` refuses to override them.
+_FIXED = {
+    "robots": "Panda",
+    "has_renderer": False,
+    "has_offscreen_renderer": False,
+    "use_camera_obs": False,
+    "use_object_obs": True,
+    "reward_shaping": False,
+    "hard_reset": False,
+    # The adapter owns the time limit; robosuite's own `done` would raise past its horizon.
+    "ignore_done": True,
+}
+
+
+def _osc_pose_config() -> dict[str, Any]:
+    """The BASIC composite controller config of robosuite with its arm part pinned to OSC_POSE."""
+    import robosuite
+
+    config = robosuite.load_composite_controller_config(controller="BASIC")
+    arm = config["body_parts"]["right"]
+    if arm["type"] != "OSC_POSE":  # BASIC's arm is OSC_POSE in 1.5.2; pin it regardless.
+        arm["type"] = "OSC_POSE"
+    return config
+
+
+def _quat_mul(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Hamilton product of two xyzw quaternions."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
+
+
+def _conj(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """The conjugate of an xyzw quaternion."""
+    return np.array([-q[0], -q[1], -q[2], q[3]])
+
+
+def _quat_rotate_inv(q: npt.NDArray[np.float64], v: npt.NDArray[np.float64]) -> np.ndarray:
+    """Rotates `v` by the inverse of the unit xyzw quaternion `q`."""
+    return _quat_mul(_quat_mul(_conj(q), np.array([*v, 0.0])), q)[:3]
+
+
+class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
+    """One robosuite task (`lift`, `can` or `square`) behind the Gymnasium API.
+
+    See the module docstring for the observation layout, reward, termination and seeding.
+
+    Args:
+        name: The task: `lift`, `can` or `square`.
+        horizon: Time limit in steps (`truncated` on that step); default `HORIZONS[name]`.
+        seed: Seeds the first `reset` that is given no seed.
+        **kwargs: More `robosuite.make` arguments (e.g. `control_freq`); the contract's
+            settings (robot, controller, rendering, reward, reset) cannot be overridden.
+
+    Example:
+        >>> env = RobosuiteEnv("can", horizon=3)
+        >>> obs, _ = env.reset(seed=1)
+        >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        >>> obs.dtype, reward, info["success"]
+        (dtype('float32'), 0.0, False)
+        >>> env.close()
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Gymnasium's attribute)
+
+    def __init__(
+        self, name: str, *, horizon: int | None = None, seed: int | None = None, **kwargs: Any
+    ) -> None:
+        if name not in TASKS:
+            raise ValueError(f"name: expected one of {sorted(TASKS)}, got {name!r}")
+        fixed = sorted(set(kwargs) & {*_FIXED, "controller_configs", "horizon", "seed"})
+        if fixed:
+            raise ValueError(f"kwargs: {fixed} are fixed by the robosuite/{name} task")
+        if horizon is not None and horizon < 1:
+            raise ValueError(f"horizon: expected >= 1, got {horizon}")
+        import robosuite
+
+        self.task = name
+        self.task_spec = TASKS[name]
+        self.horizon = self.task_spec.horizon if horizon is None else int(horizon)
+        self._sim: Any = robosuite.make(
+            self.task_spec.env_name,
+            controller_configs=_osc_pose_config(),
+            horizon=self.horizon,
+            seed=seed,
+            **_FIXED,
+            **kwargs,
+        )
+        arm = self._sim.robots[0].composite_controller.part_controllers["right"]
+        assert arm.name == "OSC_POSE", f"expected the OSC_POSE arm controller, got {arm.name}"
+        low, high = self._sim.action_spec
+        self.action_space = gym.spaces.Box(
+            low.astype(np.float32), high.astype(np.float32), dtype=np.float32
+        )
+        obs_dim = 23 if self.task_spec.rel_pose else 19
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
+        self._first_seed = seed
+        self._t = 0
+        self._success_t: int | None = None
+        self._needs_reset = True
+
+    def _obs(self, d: dict[str, npt.NDArray[np.float64]]) -> npt.NDArray[np.float32]:
+        """The flat observation (module docstring) from robosuite's observation dict."""
+        eef_pos, eef_quat = d["robot0_eef_pos"], d["robot0_eef_quat"]
+        obj_pos, obj_quat = d[f"{self.task_spec.obj}_pos"], d[f"{self.task_spec.obj}_quat"]
+        if self.task_spec.rel_pose:
+            eef_q = eef_quat / np.linalg.norm(eef_quat)
+            rel = [_quat_rotate_inv(eef_q, obj_pos - eef_pos), _quat_mul(_conj(eef_q), obj_quat)]
+        else:
+            rel = [obj_pos - eef_pos]
+        parts = [eef_pos, eef_quat, d["robot0_gripper_qpos"], obj_pos, obj_quat, *rel]
+        return np.concatenate(parts).astype(np.float32)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+        """Starts an episode; the same `seed` gives the same initial state.
+
+        Args:
+            seed: Re-seeds robosuite's placement / initial-noise generator in place.
+            options: Unused.
+
+        Returns:
+            The first observation and `{"success": False}`.
+        """
+        if seed is None and self._first_seed is not None:
+            seed, self._first_seed = self._first_seed, None
+        super().reset(seed=seed)
+        if seed is not None:
+            # In place: the placement samplers hold a reference to this very generator.
+            fresh = np.random.default_rng(seed).bit_generator.state
+            self._sim.rng.bit_generator.state = fresh
+        obs = self._obs(self._sim.reset())
+        self._t, self._success_t, self._needs_reset = 0, None, False
+        return obs, {"success": False}
+
+    def step(
+        self, action: npt.ArrayLike
+    ) -> tuple[npt.NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """Applies one 7-D action for one control step (50 ms).
+
+        Args:
+            action: OSC_POSE delta pose and gripper, shape (7,), within `action_space`.
+
+        Returns:
+            `(obs, reward, terminated, truncated, info)`: reward 1.0 on the first success
+            step, `terminated` on the step after it, `truncated` on step `horizon`.
+        """
+        if self._needs_reset:
+            raise RuntimeError("step: the episode is over (or never started); call reset()")
+        act = np.asarray(action, dtype=np.float64)
+        if act.shape != self.action_space.shape:
+            raise ValueError(f"action: expected shape {self.action_space.shape}, got {act.shape}")
+        d, _, _, _ = self._sim.step(act)
+        self._t += 1
+        terminated = self._success_t is not None
+        reward = 0.0
+        if not terminated and self._sim._check_success():
+            self._success_t, reward = self._t, 1.0
+        truncated = not terminated and self._t >= self.horizon
+        self._needs_reset = terminated or truncated
+        return self._obs(d), reward, terminated, truncated, {"success": self._success_t is not None}
+
+    def close(self) -> None:
+        """Frees the simulator; calling it again does nothing."""
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+            self._needs_reset = True
+
+    def __repr__(self) -> str:
+        return f"RobosuiteEnv({self.task!r}, horizon={self.horizon})"
+
+
+def make_robosuite_env(
+    name: str, *, horizon: int | None = None, seed: int | None = None, **kwargs: Any
+) -> RobosuiteEnv:
+    """The robosuite task `name` (`lift`, `can` or `square`) as a Gymnasium env.
+
+    Args:
+        name: The task name.
+        horizon: Time limit in steps; default `HORIZONS[name]`.
+        seed: Seeds the first `reset` that is given no seed.
+        **kwargs: More `robosuite.make` arguments (not the contract's fixed settings).
+
+    Returns:
+        A `RobosuiteEnv`.
+    """
+    return RobosuiteEnv(name, horizon=horizon, seed=seed, **kwargs)
