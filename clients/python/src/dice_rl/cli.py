@@ -11,6 +11,9 @@ Subcommands (run `dice-rl demos SUBCOMMAND --help` for every option):
   come from the file).
 - `dice-rl demos convert IN OUT`: between `.hdf5` (robomimic) and `.pb` (`dice demos`).
 - `dice-rl demos info FILE`: episodes, steps, dims, successes, env_args (JSON).
+- `dice-rl finetune --task robosuite/lift [--num-envs 4 --env-steps 20000 ...]`: demos ->
+  pretrain -> online finetuning with evaluations, metrics, checkpoints, a learning curve
+  (`dice_rl.finetune`; `--resume` continues a run).
 
 Example:
     .. code-block:: console
@@ -40,7 +43,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from dice_rl import tasks
+from dice_rl import finetune, tasks
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.errors import DiceError
 from dice_rl.robomimic import (
@@ -337,6 +340,13 @@ def build_parser() -> argparse.ArgumentParser:
     i = demos.add_parser("info", help="summarise a demo file")
     i.add_argument("file")
     i.set_defaults(run=_info)
+
+    f = top.add_parser(
+        "finetune", help="pretrain on demos, finetune online, evaluate, plot",
+        description=finetune.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    finetune.add_arguments(f)
+    f.set_defaults(run=finetune.run)
     return parser
 
 

@@ -1,0 +1,422 @@
+"""`dice-rl finetune`: pretrain a prior on demos, finetune it online, evaluate, plot.
+
+Flow: demos (a file, or generated with the task's scripted expert, successes only) ->
+a local `dice serve` (or `--server`) -> an agent with the env's dims -> upload ->
+pretrain -> the prior's success on fixed seeds -> background training on, then until
+`--env-steps`: `VectorRunner` chunks on a subprocess vector env up to the next evaluation
+point; training paused, the policy (best-of-N) evaluated on the same seeds as the prior,
+a record appended to `OUT/metrics.jsonl`, a checkpoint saved, `OUT/state.json` and
+`OUT/curve.png` rewritten. The last line on stdout is one JSON summary.
+
+Files under OUT: `metrics.jsonl` (one record per evaluation: env_steps, grad_steps,
+success, prior_success, train_success, wall_s, policy_version, checkpoint), `state.json`
+(what `--resume` needs), `curve.png`, `demos.pb`, `log.txt`, `server/` (the local
+server's data dir; checkpoints under `server/checkpoints/`), `server.log`.
+
+Evaluation episode i starts from seed 1_000_000 + i; only each env's first episode after
+a seeded reset counts, so every evaluation sees the same initial states.
+
+With the `cpu-small` preset, `QUICK_OVERRIDES` go before the `-s` overrides (which win):
+sized for 2 CPU cores, `robosuite/lift` at the defaults takes about 20 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from dice_rl import tasks
+from dice_rl._proto.dice.v1 import agent_pb2
+from dice_rl.client import ActMode, Agent, format_overrides
+from dice_rl.demos import Episode, load_episodes, save_episodes
+from dice_rl.gym import VectorRunner
+from dice_rl.server import Server, launch_server
+
+__all__ = ["EVAL_SEED", "QUICK_OVERRIDES", "add_arguments", "evaluate", "run"]
+
+EVAL_SEED = 1_000_000
+"""Evaluation episode i starts from seed EVAL_SEED + i."""
+QUICK_OVERRIDES: dict[str, Any] = {
+    "pretrain.steps": 3000,
+    "pretrain.lr": 1e-3,
+    "pretrain.checkpoint_every": 500,
+    "actor.zero_init": True,
+    "learner.batch_size": 128,
+    "learner.k_actor": 8,
+    "learner.k_target": 2,
+    "learner.ratio_steps": 20000,
+    "finetune.utd": 4,
+    "finetune.learning_starts": 1000,
+    "act.warmup_env_steps": 1000,
+    "replay.capacity": 200000,
+}
+"""Applied under the `-s` overrides with the `cpu-small` preset (fast on 2 CPU cores)."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Adds the `finetune` options to `p`.
+
+    Args:
+        p: The subcommand's parser.
+    """
+    quick = ", ".join(f"{k}={v}" for k, v in QUICK_OVERRIDES.items())
+    p.add_argument("--task", required=True, help="task id, e.g. robosuite/lift")
+    p.add_argument(
+        "--preset", default="cpu-small",
+        help=f"config preset (default cpu-small; with it, before -s: {quick})",
+    )  # fmt: skip
+    p.add_argument(
+        "-s", "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="config override (repeatable; wins over the preset's defaults)",
+    )  # fmt: skip
+    p.add_argument("--pretrain-steps", type=int, default=None, help="= -s pretrain.steps=N")
+    p.add_argument("--demos", default=None, help="demo file (.hdf5 or .pb) instead of --demo-*")
+    p.add_argument("--demo-episodes", type=int, default=25, help="expert demos (default 25)")
+    p.add_argument("--demo-noise", type=float, default=0.3, help="expert noise (default 0.3)")
+    p.add_argument("--num-envs", type=int, default=4, help="parallel train envs (default 4)")
+    p.add_argument("--env-steps", type=int, default=20000, help="online env steps (20000)")
+    p.add_argument("--eval-every", type=int, default=4000, help="env steps between evals")
+    p.add_argument("--eval-episodes", type=int, default=20, help="episodes per eval (20)")
+    p.add_argument("--seed", type=int, default=0, help="agent, demo and train-env seed")
+    p.add_argument("--out", default=None, help="output dir (default runs/<task-name>-<seed>)")
+    p.add_argument("--server", default=None, help="host:port of a running `dice serve`")
+    p.add_argument("--server-threads", type=int, default=2, help="local server's --threads")
+    p.add_argument(
+        "--resume", action="store_true",
+        help="continue OUT from its state.json (same --task; seed, eval episodes from it)",
+    )  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no progress bars or eval lines")
+
+
+class _Log:
+    """Lines to OUT/log.txt and (unless quiet) to stderr, clear of tqdm bars."""
+
+    def __init__(self, path: Path, quiet: bool) -> None:
+        self.path, self.quiet = path, quiet
+
+    def __call__(self, msg: str) -> None:
+        with self.path.open("a") as f:
+            f.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
+        if not self.quiet:
+            tqdm.write(msg, file=sys.stderr)
+
+
+def _quiet_env(task: str) -> gym.Env[Any, Any]:
+    """`make_env(task)` with robosuite's console log at ERROR (not repeated per process)."""
+    if tasks.parse_task(task)[0] == "robosuite":
+        from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER
+
+        ROBOSUITE_DEFAULT_LOGGER.setLevel(logging.ERROR)
+        for handler in ROBOSUITE_DEFAULT_LOGGER.handlers:
+            handler.setLevel(logging.ERROR)
+    return tasks.make_env(task)
+
+
+def _make_envs(task: str, n: int, asynchronous: bool) -> gym.vector.VectorEnv:
+    """`n` copies of the task's env, autoreset in the same step."""
+    fns = [functools.partial(_quiet_env, task) for _ in range(n)]
+    mode = gym.vector.AutoresetMode.SAME_STEP
+    if asynchronous:
+        return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode)
+    return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+
+
+def _load_demos(args: argparse.Namespace, log: _Log) -> list[Episode]:
+    """The demos of `--demos`, or `--demo-episodes` successful scripted-expert episodes."""
+    if args.demos:
+        if not Path(args.demos).is_file():
+            raise ValueError(f"--demos {args.demos}: no such file")
+        from dice_rl.robomimic import is_hdf5, read_hdf5
+
+        episodes = read_hdf5(args.demos)[0] if is_hdf5(args.demos) else load_episodes(args.demos)
+        log(f"demos: {len(episodes)} episodes from {args.demos}")
+        return list(episodes)
+    from dice_rl.cli import rollout
+
+    env, expert = _quiet_env(args.task), tasks.make_expert(args.task, args.demo_noise)
+    kept: list[Episode] = []
+    attempts, max_attempts = 0, 4 * args.demo_episodes + 10
+    try:
+        bar = tqdm(total=args.demo_episodes, desc="demos", unit="ep", disable=args.quiet)
+        with bar:
+            while len(kept) < args.demo_episodes and attempts < max_attempts:
+                episode, success, _ = rollout(env, expert, args.seed + attempts)
+                attempts += 1
+                if success:
+                    kept.append(episode)
+                    bar.update(1)
+    finally:
+        env.close()
+    if len(kept) < args.demo_episodes:
+        raise ValueError(f"{args.task}: {len(kept)} demos after {attempts} attempts")
+    log(f"demos: {len(kept)} of {attempts} expert episodes at noise {args.demo_noise}")
+    return kept
+
+
+def evaluate(
+    agent: Agent, envs: gym.vector.VectorEnv, mode: ActMode, episodes: int, seed: int = EVAL_SEED
+) -> float:
+    """Success rate over episodes starting from seeds `seed + i`, i < `episodes`, no push.
+
+    Rounds of `envs.num_envs` episodes: a seeded reset, then chunks until every env has
+    finished its first episode (later episodes of an env are ignored).
+
+    Args:
+        agent: The agent to act with.
+        envs: Evaluation envs (a SAME_STEP autoreset vector env).
+        mode: Act mode, e.g. "prior_only" or "best_of_n".
+        episodes: Number of episodes.
+        seed: Seed of episode 0.
+    """
+    runner = VectorRunner(envs, agent, mode=mode, push=False, act_seed=0)
+    n, wins = envs.num_envs, 0
+    for start in range(0, episodes, n):
+        want = min(n, episodes - start)
+        runner.reset(seed=[seed + start + j for j in range(n)])
+        result = np.full(want, -1)
+        while (result < 0).any():
+            _, _, _, _, infos = runner.step()
+            for i in np.flatnonzero(infos["_episode"][:want] & (result < 0)):
+                result[i] = int(infos["episode"]["success"][i])
+        wins += int(result.sum())
+    return wins / episodes
+
+
+def _plot(out: Path, records: Sequence[dict[str, Any]], prior: float, title: str) -> None:
+    """Writes `out/curve.png`: success vs env steps, the prior dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    steps = [r["env_steps"] for r in records]
+    ax.plot(steps, [r["success"] for r in records], "o-", label="policy (best-of-N)")
+    train = [(r["env_steps"], r["train_success"]) for r in records]
+    train = [t for t in train if t[1] is not None]
+    if train:
+        ax.plot(*zip(*train, strict=True), ".:", alpha=0.6, label="training episodes")
+    ax.axhline(prior, linestyle="--", color="gray", label=f"prior ({prior:.0%})")
+    ax.set(xlabel="env steps", ylabel="success rate", title=title, ylim=(-0.02, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    tmp = out / ".curve.png.tmp"
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    os.replace(tmp, out / "curve.png")
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
+def _write_json(path: Path, value: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(value, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def _overrides(args: argparse.Namespace, env: gym.Env[Any, Any]) -> list[str]:
+    """Preset defaults, the env's dims, num_envs and seed, then `-s` and `--pretrain-steps`."""
+    base = dict(QUICK_OVERRIDES) if args.preset == "cpu-small" else {}
+    base.update({
+        "task.obs_dim": int(env.observation_space.shape[-1]),  # type: ignore[index]
+        "task.act_dim": int(env.action_space.shape[-1]),  # type: ignore[index]
+        "finetune.num_envs": args.num_envs,
+        "seed": args.seed,
+    })  # fmt: skip
+    out = [*format_overrides(base), *args.set]
+    if args.pretrain_steps is not None:
+        out.append(f"pretrain.steps={args.pretrain_steps}")
+    return out
+
+
+def _checkpoint(
+    agent: Agent, state: dict[str, Any], out: Path, args: argparse.Namespace, t0: float,
+    wall0: float,
+) -> agent_pb2.Counters:  # fmt: skip
+    """Saves checkpoint `<task>-s<seed>-<env_steps>`, rewrites `state.json`; the counters."""
+    counters = agent.stats().counters
+    name = f"{args.task.replace('/', '-')}-s{args.seed}-{int(state['env_steps']):08d}"
+    info = agent.save(name)
+    state.update(
+        checkpoint=name, checkpoint_path=info.path, grad_steps=int(counters.grad_steps),
+        wall_s=round(wall0 + time.perf_counter() - t0, 3),
+    )  # fmt: skip
+    _write_json(out / "state.json", state)
+    return counters
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs `dice-rl finetune` (see the module docstring); returns the exit status.
+
+    Args:
+        args: Parsed options of `add_arguments`.
+    """
+    tasks.parse_task(args.task)
+    if min(args.num_envs, args.eval_every, args.eval_episodes) < 1 or args.env_steps < 0:
+        raise ValueError("--num-envs, --eval-every, --eval-episodes >= 1; --env-steps >= 0")
+    out = Path(args.out or Path("runs") / f"{tasks.parse_task(args.task)[1]}-{args.seed}")
+    out.mkdir(parents=True, exist_ok=True)
+    log, t0 = _Log(out / "log.txt", args.quiet), time.perf_counter()
+    state: dict[str, Any] = {}
+    if args.resume:
+        if not (out / "state.json").is_file():
+            raise ValueError(f"--resume: {out / 'state.json'} not found")
+        state = json.loads((out / "state.json").read_text())
+        if state["task"] != args.task:
+            raise ValueError(f"--resume: {out} holds task {state['task']!r}, not {args.task!r}")
+        args.eval_episodes, args.seed = int(state["eval_episodes"]), int(state["seed"])
+    elif (out / "state.json").exists():
+        raise ValueError(f"{out} holds a run: pass --resume, or another --out")
+    else:
+        (out / "metrics.jsonl").unlink(missing_ok=True)
+    wall0 = float(state.get("wall_s", 0.0))
+    server: Server | None = None
+    agent: Agent | None = None
+    train_envs = eval_envs = None
+    try:
+        probe = _quiet_env(args.task)
+        overrides = _overrides(args, probe)
+        probe.close()
+        demos = [] if state else _load_demos(args, log)
+        if demos:
+            save_episodes(out / "demos.pb", demos)
+        address = args.server
+        if address is None:
+            log_file = (out / "server.log").open("a")
+            server = launch_server(
+                out / "server", global_args=["--threads", str(args.server_threads)],
+                stderr=log_file,
+            )  # fmt: skip
+            log_file.close()
+            address = server.address
+        n_eval = min(args.num_envs, args.eval_episodes)
+        train_envs = _make_envs(args.task, args.num_envs, asynchronous=args.num_envs > 1)
+        eval_envs = _make_envs(args.task, n_eval, asynchronous=n_eval > 1)
+        if state:
+            agent = Agent.create(address, checkpoint=state["checkpoint"])
+            log(f"resumed {state['checkpoint']} at {state['env_steps']} env steps")
+        else:
+            agent = Agent.create(address, args.preset, overrides)
+            log(f"agent {agent.agent_id}: {args.preset} {' '.join(overrides)}")
+            up = agent.upload_demos(demos)
+            log(f"uploaded {up.episodes} episodes, {up.steps} steps")
+            p = agent.pretrain(progress=not args.quiet)
+            log(f"pretrained {p.total} steps: train loss {p.train_loss:.4f}, val {p.val_loss:.4f}")
+            prior = evaluate(agent, eval_envs, "prior_only", args.eval_episodes)
+            log(f"prior success {prior:.3f} over {args.eval_episodes} episodes")
+            state = {
+                "task": args.task, "seed": args.seed, "eval_episodes": args.eval_episodes,
+                "prior_success": prior, "env_steps": 0, "grad_steps": 0,
+                "finetuned_success": None,
+            }  # fmt: skip
+            _checkpoint(agent, state, out, args, t0, wall0)
+        _finetune(args, agent, train_envs, eval_envs, state, out, log, t0, wall0)
+    finally:
+        for envs in (train_envs, eval_envs):
+            if envs is not None:
+                envs.close()
+        if agent is not None:
+            agent.close()
+        if server is not None:
+            server.close()
+    summary = {
+        "task": args.task,
+        "prior_success": state["prior_success"],
+        "finetuned_success": state["finetuned_success"],
+        "env_steps": state["env_steps"],
+        "grad_steps": state["grad_steps"],
+        "wall_s": state["wall_s"],
+        "out": os.fspath(out),
+        "checkpoint": state["checkpoint"],
+    }
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+def _finetune(
+    args: argparse.Namespace,
+    agent: Agent,
+    train_envs: gym.vector.VectorEnv,
+    eval_envs: gym.vector.VectorEnv,
+    state: dict[str, Any],
+    out: Path,
+    log: _Log,
+    t0: float,
+    wall0: float,
+) -> None:
+    """The online loop: train chunks up to each eval point, then evaluate and checkpoint.
+
+    Args:
+        args: Parsed options.
+        agent: A pretrained (or resumed) agent.
+        train_envs: Training envs (pushed).
+        eval_envs: Evaluation envs (never pushed).
+        state: `state.json`'s content; updated in place at every evaluation.
+        out: Output directory.
+        log: Where eval lines go.
+        t0: `perf_counter()` at the start of this invocation.
+        wall0: Wall seconds of the earlier invocations (resume).
+    """
+    records = []
+    if (out / "metrics.jsonl").is_file():
+        records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x]
+    runner = VectorRunner(train_envs, agent)
+    done = int(state["env_steps"])
+    chunk = args.num_envs * agent.horizon
+    train_seed = 10_000 * (args.seed + 1) + done
+    title = f"{args.task} (seed {args.seed})"
+    if done >= args.env_steps:
+        log(f"{done} env steps already done (--env-steps {args.env_steps})")
+        return
+    agent.set_background_training(True)
+    bar = tqdm(total=args.env_steps, initial=done, desc="finetune", unit="step", disable=args.quiet)
+    with bar:
+        while done < args.env_steps:
+            target = min((done // args.eval_every + 1) * args.eval_every, args.env_steps)
+            first = len(runner.episodes)
+            before = runner.env_steps
+            for _ in range(math.ceil((target - done) / chunk)):
+                steps = runner.env_steps
+                runner.run(1, seed=train_seed if runner.act_calls == 0 else None)
+                bar.update(runner.env_steps - steps)
+            done += runner.env_steps - before
+            ended = runner.episodes[first:]
+            train_success = float(np.mean([e["success"] for e in ended])) if ended else None
+            agent.set_background_training(False)
+            success = evaluate(agent, eval_envs, "best_of_n", args.eval_episodes)
+            state.update(env_steps=done, finetuned_success=success)
+            counters = _checkpoint(agent, state, out, args, t0, wall0)
+            record = {
+                "env_steps": done, "grad_steps": int(counters.grad_steps), "success": success,
+                "prior_success": state["prior_success"], "train_success": train_success,
+                "wall_s": state["wall_s"], "policy_version": int(counters.policy_version),
+                "checkpoint": state["checkpoint"],
+            }  # fmt: skip
+            records.append(record)
+            with (out / "metrics.jsonl").open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            _plot(out, records, state["prior_success"], title)
+            log(
+                f"eval @ {done} env steps: success {success:.3f} (prior "
+                f"{state['prior_success']:.3f}, train {_fmt(train_success)}), "
+                f"{record['grad_steps']} grad steps, {state['wall_s']:.0f} s, "
+                f"checkpoint {state['checkpoint']}"
+            )
+            if done < args.env_steps:
+                agent.set_background_training(True)

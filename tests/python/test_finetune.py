@@ -1,0 +1,89 @@
+"""`dice-rl finetune` end to end on robosuite/lift through the real server, then `--resume`.
+
+Tiny budgets (3 clean demos, 30 pretrain steps, 2 envs, 160 + 80 env steps): this checks
+the plumbing (metrics, checkpoints, curve, summary, resume), not learning.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from dice_rl.cli import build_parser, main
+
+from conftest import dice_binary
+
+FIELDS = {"env_steps", "grad_steps", "success", "prior_success", "train_success", "wall_s"}
+SUMMARY = {"task", "prior_success", "finetuned_success", "env_steps", "grad_steps", "wall_s"}
+
+
+def finetune(out: Path, env_steps: int, *extra: str) -> list[str]:
+    return [
+        "finetune", "--task", "robosuite/lift", "--out", str(out), "--seed", "0",
+        "--demo-episodes", "3", "--demo-noise", "0", "--num-envs", "2",
+        "--env-steps", str(env_steps), "--eval-every", "80", "--eval-episodes", "2",
+        "-s", "pretrain.steps=30", "-s", "learner.batch_size=32",
+        "-s", "finetune.learning_starts=50", "--server-threads", "1", "--quiet", *extra,
+    ]  # fmt: skip
+
+
+def run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> dict:
+    assert main(argv) == 0, capsys.readouterr().err[-4000:]
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1, lines  # stdout is the summary line only
+    return json.loads(lines[0])
+
+
+def records(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_parser_defaults() -> None:
+    args = build_parser().parse_args(["finetune", "--task", "robosuite/can"])
+    assert (args.preset, args.num_envs, args.out, args.resume) == ("cpu-small", 4, None, False)
+
+
+def test_finetune_then_resume(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("DICE_BIN", str(dice_binary()))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    out = tmp_path / "run"
+
+    summary = run_cli(finetune(out, 160), capsys)
+    assert SUMMARY | {"out", "checkpoint"} <= set(summary)
+    assert summary["env_steps"] == 160 and summary["out"] == str(out)
+    first = records(out)
+    assert [r["env_steps"] for r in first] == [80, 160]
+    assert all(set(r) >= FIELDS for r in first)
+    assert len({r["prior_success"] for r in first}) == 1
+    assert first[-1]["prior_success"] == summary["prior_success"]
+    assert first[-1]["success"] == summary["finetuned_success"]
+    assert first[-1]["grad_steps"] == summary["grad_steps"] > 0
+    assert summary["checkpoint"] == first[-1]["checkpoint"]
+    assert (out / "server" / "checkpoints" / summary["checkpoint"]).is_dir()
+    png = (out / "curve.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+    state = json.loads((out / "state.json").read_text())
+    assert (state["checkpoint"], state["env_steps"]) == (summary["checkpoint"], 160)
+    assert "pretrained 30 steps" in (out / "log.txt").read_text()
+
+    # A second run into the same dir without --resume is refused.
+    assert main(finetune(out, 160)) == 1
+    assert "--resume" in capsys.readouterr().err
+
+    resumed = run_cli(finetune(out, 240, "--resume"), capsys)
+    assert resumed["env_steps"] == 240
+    assert resumed["prior_success"] == summary["prior_success"]
+    assert resumed["grad_steps"] >= summary["grad_steps"]
+    assert resumed["wall_s"] > summary["wall_s"]
+    later = records(out)
+    assert later[:2] == first
+    assert [r["env_steps"] for r in later] == [80, 160, 240]
+    assert len({r["prior_success"] for r in later}) == 1
+    log = (out / "log.txt").read_text()
+    assert log.count("pretrained") == 1 and log.count("demos:") == 1  # nothing redone
+    assert f"resumed {summary['checkpoint']} at 160 env steps" in log
+    assert (out / "server" / "checkpoints" / resumed["checkpoint"]).is_dir()
