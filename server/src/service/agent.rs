@@ -167,8 +167,8 @@ fn counters(c: &Counters) -> pb::Counters {
 }
 
 fn info(handle: &AgentHandle) -> pb::AgentInfo {
+    let cfg = handle.config();
     let eng = handle.engine();
-    let cfg = &eng.cfg;
     let (o, h, a) = (cfg.task.obs_dim, cfg.task.horizon, cfg.task.act_dim);
     let bounds = eng
         .bounds

@@ -69,8 +69,6 @@ pub struct TrainOutcome {
 pub struct Engine {
     /// The agent; `None` while it is out for pretraining.
     agent: Option<Agent>,
-    /// Config (kept while the agent is out).
-    pub cfg: Config,
     /// Counters as of the last operation (kept while the agent is out).
     pub counters: Counters,
     /// Demonstrations uploaded before pretraining.
@@ -134,7 +132,6 @@ impl AgentHandle {
         let handle = Arc::new(Self {
             id,
             engine: FairMutex::new(Engine {
-                cfg: agent.cfg.clone(),
                 counters: agent.counters.clone(),
                 agent: None,
                 pending_demos: Vec::new(),
@@ -175,7 +172,6 @@ impl AgentHandle {
     /// Puts `agent` in place (new, pretrained or loaded) and rebuilds the acting snapshot.
     pub(super) fn install(&self, agent: Agent, ready: bool) {
         let mut eng = self.engine();
-        eng.cfg = agent.cfg.clone();
         *self.cfg.write().unwrap_or_else(|e| e.into_inner()) = Arc::new(agent.cfg.clone());
         if ready {
             eng.bounds = Some((agent.norm.act.lo.clone(), agent.norm.act.hi.clone()));
