@@ -168,11 +168,14 @@ impl Policy<'_> {
         let first = reqs
             .first()
             .ok_or_else(|| DiceError::invalid("requests", "at least one act request", 0))?;
-        let (_, k) = self.shape_of(first)?;
+        let mut k = 0;
         let mut sizes = Vec::with_capacity(reqs.len());
         let (mut obs, mut z, mut base) = (Vec::new(), Vec::new(), Vec::new());
         for (req, seed) in reqs.iter().zip(seeds) {
             let (s, k_req) = self.shape_of(req)?;
+            if sizes.is_empty() {
+                k = k_req;
+            }
             if k_req != k
                 || req.mode != first.mode
                 || req.external.is_some() != first.external.is_some()

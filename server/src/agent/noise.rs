@@ -24,11 +24,6 @@ pub fn gaussian_values(seed: u64, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.sample(StandardNormal)).collect()
 }
 
-/// [`gaussian_values`] as a 1-D CPU tensor.
-pub fn gaussian_seeded(seed: u64, n: usize) -> Tensor {
-    Tensor::from_slice(&gaussian_values(seed, n))
-}
-
 /// `n` values uniform in [0, 1) as a 1-D CPU tensor.
 pub fn uniform(rng: &mut impl Rng, n: usize) -> Tensor {
     let v: Vec<f32> = (0..n).map(|_| rng.random::<f32>()).collect();

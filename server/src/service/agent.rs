@@ -2,7 +2,7 @@
 //! (on a blocking thread when it computes) and maps errors through `status_of`.
 
 use super::batcher::ActJob;
-use super::convert::{self, f32_rows, f32_tensor, i64_tensor, spec, Dims};
+use super::convert::{self, f32_rows, spec, Dims};
 use super::handle::AgentHandle;
 use super::registry::{check_name, dir_bytes, AgentSource, Registry};
 use super::{deadline_of, status_of, ServeOptions};
@@ -11,6 +11,7 @@ use crate::agent::Counters;
 use crate::config::{Config, PriorKind, PRESETS};
 use crate::error::DiceError;
 use dice_client::pb::{self, agent_server};
+use dice_client::tensor::{f32_tensor, i64_tensor};
 use futures::StreamExt;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -59,8 +60,12 @@ impl AgentService {
         })?;
         let (out, t) = reply.map_err(status_of)?;
         let cfg = handle.config();
-        let (h, a, s, k) = (cfg.task.horizon, cfg.task.act_dim, out.states, out.k);
-        let e = out.q_heads.as_ref().map_or(0, |q| q.len() / (s * k).max(1));
+        let (h, a) = (cfg.task.horizon as i64, cfg.task.act_dim as i64);
+        let (s, k) = (out.states as i64, out.k as i64);
+        let e = out
+            .q_heads
+            .as_ref()
+            .map_or(0, |q| q.len() as i64 / (s * k).max(1));
         Ok(pb::ActResponse {
             request_id: req.request_id,
             chunks: Some(f32_tensor(&out.chunks, &[s, h, a])),

@@ -6,6 +6,8 @@ use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
 use crate::replay::Episode;
 use dice_client::pb::{self, DType};
+#[cfg(test)]
+use dice_client::tensor::{f32_tensor, i64_tensor};
 
 /// A tensor's element type, shape and element count, checked against its byte length.
 fn header<'a>(
@@ -156,24 +158,6 @@ pub fn expect_rows(field: &str, rows: usize, n: usize) -> Result<()> {
         ));
     }
     Ok(())
-}
-
-/// A float32 tensor of `shape` from `values`.
-pub fn f32_tensor(values: &[f32], shape: &[usize]) -> pb::Tensor {
-    pb::Tensor {
-        dtype: DType::DtypeFloat32 as i32,
-        shape: shape.iter().map(|&d| d as i64).collect(),
-        data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-    }
-}
-
-/// An int64 tensor of `shape` from `values`.
-pub fn i64_tensor(values: &[i64], shape: &[usize]) -> pb::Tensor {
-    pb::Tensor {
-        dtype: DType::DtypeInt64 as i32,
-        shape: shape.iter().map(|&d| d as i64).collect(),
-        data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-    }
 }
 
 /// A spec `[-1, dims...]` of float32 with optional per-element bounds.

@@ -1,10 +1,11 @@
 //! The `dice.v1.Env` service over a built-in task (`dice serve-env --task builtin`), so
 //! the training driver and the Python `RemoteEnv` can be exercised without a simulator.
 
-use super::convert::{f32_rows, f32_tensor, spec};
+use super::convert::{f32_rows, spec};
 use super::status_of;
 use crate::envs::{make_env, Env};
 use dice_client::pb::{self, env_server};
+use dice_client::tensor::f32_tensor;
 use std::sync::Mutex;
 use tonic::{Request, Response, Status};
 
@@ -63,7 +64,7 @@ impl env_server::Env for EnvService {
         };
         let obs = self.env().reset(seed);
         Ok(Response::new(pb::ResetResponse {
-            obs: Some(f32_tensor(&obs, &[obs.len()])),
+            obs: Some(f32_tensor(&obs, &[obs.len() as i64])),
             info: Default::default(),
         }))
     }
@@ -102,8 +103,9 @@ impl env_server::Env for EnvService {
         reply
             .info
             .insert("success".into(), reply.success as u8 as f64);
-        reply.observations = Some(f32_tensor(&obs, &[rewards.len(), env.obs_dim()]));
-        reply.rewards = Some(f32_tensor(&rewards, &[rewards.len()]));
+        let n = rewards.len() as i64;
+        reply.observations = Some(f32_tensor(&obs, &[n, env.obs_dim() as i64]));
+        reply.rewards = Some(f32_tensor(&rewards, &[n]));
         Ok(Response::new(reply))
     }
 
