@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Set-up on a fresh machine: the project venv with libtorch (PyPI torch==2.15.0) and the
 # Python package `dice_rl` (editable, with its test extras: grpcio, gymnasium, mujoco==3.3.7,
-# pytest), then a release build of `dice` linked against libtorch (rpath baked in: nothing
-# to export at run time).
+# pytest) plus metaworld 3.1.1 (without its dependencies), then a release build of `dice`
+# linked against libtorch (rpath baked in: nothing to export at run time).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -16,6 +16,14 @@ if ! .venv/bin/python -c "import torch, sys; sys.exit(torch.__version__.split('+
 fi
 # mujoco 4.x breaks robosuite 1.5.2: the pin rides along as a constraint.
 .venv/bin/pip install --quiet -e "clients/python[test]" "mujoco==3.3.7"
+# Meta-World v3 (`dice_rl.envs.metaworld`), without its dependencies: metaworld 3.1.1 pins
+# mujoco==3.3.0 (3.0.0 asks mujoco>=3.0.0, which resolves to 4.x), either of which would
+# replace the 3.3.7 that robosuite 1.5.2 needs; it runs on 3.3.7. Its other requirements
+# come with the install above: gymnasium>=1.1, numpy, imageio (gymnasium[mujoco]) and scipy
+# (robosuite).
+if ! .venv/bin/python -c "import importlib.metadata as m, sys; sys.exit(m.version('metaworld') != '3.1.1')" 2>/dev/null; then
+  .venv/bin/pip install --quiet --no-deps "metaworld==3.1.1"
+fi
 
 export PATH="$PWD/.venv/bin:$PATH"
 export LIBTORCH_USE_PYTORCH=1

@@ -102,7 +102,8 @@ def env_args_for(task: str, env: Any) -> dict[str, Any]:
 
     robosuite tasks get type 1 with the adapter's `robosuite.make` settings (Panda,
     BASIC composite controller with the OSC_POSE arm, state observations, sparse reward);
-    Gymnasium tasks type 2 with the Gymnasium id as `env_name`.
+    Meta-World and Gymnasium tasks type 2 with the env name as `env_name` (Meta-World's with
+    the adapter's `horizon` in `env_kwargs`).
 
     Args:
         task: Task id, `family/name`.
@@ -110,7 +111,8 @@ def env_args_for(task: str, env: Any) -> dict[str, Any]:
     """
     family, name = tasks.parse_task(task)
     if family != "robosuite":
-        return {"env_name": name, "type": ENV_TYPE_GYM, "env_kwargs": {}, "dice_task": task}
+        kwargs = {"horizon": int(env.unwrapped.horizon)} if family == "metaworld" else {}
+        return {"env_name": name, "type": ENV_TYPE_GYM, "env_kwargs": kwargs, "dice_task": task}
     import robosuite
 
     unwrapped = env.unwrapped

@@ -32,8 +32,8 @@ _LISTENING = "listening on "
 def find_binary(binary: str | os.PathLike[str] | None = None) -> Path:
     """The `dice` binary.
 
-    Looks at `binary`, else `$DICE_BIN`, else `target/release/dice` of this checkout, else
-    `dice` on PATH.
+    Looks at `binary`, else `$DICE_BIN`, else `$CARGO_TARGET_DIR/release/dice`, else
+    `target/release/dice` of this checkout, else `dice` on PATH.
 
     Raises:
         FileNotFoundError: None of them exists; the message lists where it looked.
@@ -45,6 +45,8 @@ def find_binary(binary: str | os.PathLike[str] | None = None) -> Path:
     elif os.environ.get("DICE_BIN"):
         candidates.append(os.environ["DICE_BIN"])
     else:
+        if os.environ.get("CARGO_TARGET_DIR"):
+            candidates.append(Path(os.environ["CARGO_TARGET_DIR"]) / "release" / "dice")
         # clients/python/src/dice_rl/server.py -> repository root.
         candidates.append(Path(__file__).resolve().parents[4] / "target" / "release" / "dice")
         on_path = shutil.which("dice")

@@ -4,6 +4,9 @@ Ids are `family/name`:
 
 - `robosuite/lift`, `robosuite/can`, `robosuite/square`: robosuite 1.5.2 with the Panda arm,
   OSC_POSE, state observations, sparse reward (`dice_rl.envs.robosuite`);
+- `metaworld/pick-place-v3`, `metaworld/assembly-v3`, `metaworld/peg-insert-side-v3` (or any
+  Meta-World v3 env name): Meta-World v3 with the goal observable, `info["success"]` as the
+  sparse reward (`dice_rl.envs.metaworld`), experts from Meta-World's shipped policies;
 - `gym/<id>`: any registered Gymnasium env that reports success in `info`.
 
 Example:
@@ -22,7 +25,7 @@ import numpy.typing as npt
 
 __all__ = ["Expert", "make_env", "make_expert", "parse_task"]
 
-FAMILIES = ("robosuite", "gym")
+FAMILIES = ("robosuite", "metaworld", "gym")
 
 
 class Expert(Protocol):
@@ -50,6 +53,10 @@ def make_env(task: str, **kwargs: Any) -> gym.Env[Any, Any]:
         from dice_rl.envs.robosuite import make_robosuite_env
 
         return make_robosuite_env(name, **kwargs)
+    if family == "metaworld":
+        from dice_rl.envs.metaworld import make_metaworld_env
+
+        return make_metaworld_env(name, **kwargs)
     return gym.make(name, **kwargs)
 
 
@@ -57,7 +64,7 @@ def make_expert(task: str, noise_std: float = 0.0) -> Expert:
     """The scripted expert of `task`.
 
     Args:
-        task: Task id, e.g. `robosuite/can`.
+        task: Task id, e.g. `robosuite/can` or `metaworld/assembly-v3`.
         noise_std: Std of the Gaussian noise on the arm dimensions (the gripper stays clean).
     """
     family, name = parse_task(task)
@@ -65,4 +72,10 @@ def make_expert(task: str, noise_std: float = 0.0) -> Expert:
         from dice_rl.experts.robosuite import make_robosuite_expert
 
         return make_robosuite_expert(name, noise_std)
-    raise ValueError(f"task: no scripted expert for {task!r} (experts exist for robosuite/*)")
+    if family == "metaworld":
+        from dice_rl.experts.metaworld import make_metaworld_expert
+
+        return make_metaworld_expert(name, noise_std)
+    raise ValueError(
+        f"task: no scripted expert for {task!r} (experts exist for robosuite/*, metaworld/*)"
+    )

@@ -1,6 +1,7 @@
-"""Gymnasium adapters for real simulators (`dice_rl.envs.robosuite`).
+"""Gymnasium adapters for real simulators: robosuite and Meta-World.
 
-The adapters import their simulator lazily: `import dice_rl.envs` needs only Gymnasium.
+`dice_rl.envs.robosuite` and `dice_rl.envs.metaworld` import their simulator lazily:
+`import dice_rl.envs` needs only Gymnasium.
 """
 
 from __future__ import annotations
