@@ -7,6 +7,11 @@ the plumbing (metrics, checkpoints, curve, summary, resume), not learning.
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -43,6 +48,7 @@ def records(out: Path) -> list[dict]:
 def test_parser_defaults() -> None:
     args = build_parser().parse_args(["finetune", "--task", "robosuite/can"])
     assert (args.preset, args.num_envs, args.out, args.resume) == ("cpu-small", 4, None, False)
+    assert (args.eval_episodes, args.eval_every, args.env_steps) == (100, 5000, 20000)
 
 
 def test_finetune_then_resume(
@@ -87,3 +93,37 @@ def test_finetune_then_resume(
     assert log.count("pretrained") == 1 and log.count("demos:") == 1  # nothing redone
     assert f"resumed {summary['checkpoint']} at 160 env steps" in log
     assert (out / "server" / "checkpoints" / resumed["checkpoint"]).is_dir()
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Pids whose command line contains `text`."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and text in (proc / "cmdline").read_bytes().decode():
+                pids.append(int(proc.name))
+        except OSError:
+            continue
+    return pids
+
+
+def test_sigterm_stops_the_local_server(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    env = {**os.environ, "DICE_BIN": str(dice_binary()), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "dice_rl.cli", *finetune(out, 100_000)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 240
+        log = out / "log.txt"
+        while not (log.is_file() and "prior success" in log.read_text()):
+            assert proc.poll() is None, proc.communicate()[1][-4000:]
+            assert time.monotonic() < deadline, "finetune never got past the prior evaluation"
+            time.sleep(0.5)
+        assert processes_mentioning(str(out / "server")), "no local server found"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    time.sleep(1)
+    assert processes_mentioning(str(out / "server")) == []

@@ -323,3 +323,18 @@ def test_docstring_examples_run(module):
     result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
     assert result.failed == 0
     assert result.attempted > 0 or module in ("errors",)
+
+
+def test_find_binary_prefers_dice_bin_then_cargo_target_dir(tmp_path, monkeypatch):
+    from dice_rl.server import find_binary
+
+    fake = tmp_path / "target" / "release" / "dice"
+    fake.parent.mkdir(parents=True)
+    fake.write_text("#!/bin/sh\n")
+    fake.chmod(0o755)
+    monkeypatch.delenv("DICE_BIN", raising=False)
+    monkeypatch.setenv("CARGO_TARGET_DIR", str(tmp_path / "target"))
+    assert find_binary() == fake
+    monkeypatch.setenv("DICE_BIN", str(tmp_path / "missing"))
+    with pytest.raises(FileNotFoundError, match="missing"):
+        find_binary()

@@ -34,7 +34,9 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -362,11 +364,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.run is _upload and args.agent is None and args.create is None:
         parser.error("demos upload: give --agent ID or --create PRESET")
+    # SIGTERM unwinds like Ctrl-C, so `finally` blocks stop the local server and the envs.
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _raise_exit)
     try:
         return int(args.run(args))
     except (CliError, DiceError, ValueError, OSError) as err:
         print(f"dice-rl: error: {err}", file=sys.stderr)
         return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_exit(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
 
 
 if __name__ == "__main__":

@@ -62,6 +62,9 @@ QUICK_OVERRIDES: dict[str, Any] = {
     "finetune.learning_starts": 1000,
     "act.warmup_env_steps": 1000,
     "replay.capacity": 200000,
+    # Each stored state keeps 32 prior proposals, so gradient steps never run the prior's
+    # ODE (about 10x fewer prior samples per env step at these settings).
+    "replay.proposal_cache": 32,
 }
 """Applied under the `-s` overrides with the `cpu-small` preset (fast on 2 CPU cores)."""
 
@@ -88,8 +91,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--demo-noise", type=float, default=0.3, help="expert noise (default 0.3)")
     p.add_argument("--num-envs", type=int, default=4, help="parallel train envs (default 4)")
     p.add_argument("--env-steps", type=int, default=20000, help="online env steps (20000)")
-    p.add_argument("--eval-every", type=int, default=4000, help="env steps between evals")
-    p.add_argument("--eval-episodes", type=int, default=20, help="episodes per eval (20)")
+    p.add_argument("--eval-every", type=int, default=5000, help="env steps between evals")
+    p.add_argument("--eval-episodes", type=int, default=100, help="episodes per eval (100)")
     p.add_argument("--seed", type=int, default=0, help="agent, demo and train-env seed")
     p.add_argument("--out", default=None, help="output dir (default runs/<task-name>-<seed>)")
     p.add_argument("--server", default=None, help="host:port of a running `dice serve`")
