@@ -13,7 +13,9 @@ os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
 
 import subprocess
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -185,3 +187,30 @@ def external_agent(server: dice_rl.Server, demos: list[dice_rl.Episode]) -> dice
     a.upload_demos(with_proposals(demos))
     a.pretrain(progress=False)
     return a
+
+
+@dataclass
+class ExpertEpisode:
+    """Per-step rewards, terminated, truncated and `info["success"]` of one episode."""
+
+    rewards: list[float]
+    terminated: list[bool]
+    truncated: list[bool]
+    success: list[bool]
+
+
+def run_expert(env: Any, expert: Any, seed: int) -> ExpertEpisode:
+    """One episode of `expert` on `env` from `reset(seed=seed)` (the noise seeded too)."""
+    obs, info = env.reset(seed=seed)
+    assert info == {"success": False}
+    expert.reset(obs, seed=seed)
+    ep = ExpertEpisode([], [], [], [])
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(expert.act(obs))
+        ep.rewards.append(reward)
+        ep.terminated.append(terminated)
+        ep.truncated.append(truncated)
+        ep.success.append(info["success"])
+        done = terminated or truncated
+    return ep

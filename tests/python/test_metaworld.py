@@ -12,7 +12,6 @@ import doctest
 import importlib
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -34,6 +33,8 @@ from dice_rl.envs.metaworld import (
 from dice_rl.experts.metaworld import MetaworldExpert, make_metaworld_expert
 from dice_rl.tasks import make_env, make_expert
 
+from conftest import ExpertEpisode, run_expert
+
 TASKS = ("pick-place-v3", "assembly-v3", "peg-insert-side-v3")
 # Fixed seeds for the expert success rates, and the clean rate each task must reach on them.
 # Measured clean at the default horizons: 10/10 on seeds 0-9 for every task; on seeds 0-99
@@ -50,32 +51,8 @@ def envs() -> Iterator[dict[str, MetaworldEnv]]:
         env.close()
 
 
-@dataclass
-class Episode:
-    rewards: list[float]
-    terminated: list[bool]
-    truncated: list[bool]
-    success: list[bool]
-
-
-def run_expert(env: MetaworldEnv, expert: object, seed: int) -> Episode:
-    obs, info = env.reset(seed=seed)
-    assert info == {"success": False}
-    expert.reset(obs, seed=seed)
-    ep = Episode([], [], [], [])
-    done = False
-    while not done:
-        obs, reward, terminated, truncated, info = env.step(expert.act(obs))
-        ep.rewards.append(reward)
-        ep.terminated.append(terminated)
-        ep.truncated.append(truncated)
-        ep.success.append(info["success"])
-        done = terminated or truncated
-    return ep
-
-
 @pytest.fixture(scope="module")
-def clean_episodes(envs: dict[str, MetaworldEnv]) -> dict[str, list[Episode]]:
+def clean_episodes(envs: dict[str, MetaworldEnv]) -> dict[str, list[ExpertEpisode]]:
     """The clean expert on every rate seed of every task, run once."""
     out = {}
     for name in TASKS:
@@ -143,7 +120,7 @@ def test_constructor_seed_seeds_the_first_reset_and_global_rng_is_untouched() ->
 
 @pytest.mark.parametrize("name", TASKS)
 def test_reward_is_one_on_the_success_step_and_the_next_step_terminates(
-    clean_episodes: dict[str, list[Episode]], name: str
+    clean_episodes: dict[str, list[ExpertEpisode]], name: str
 ) -> None:
     for ep in clean_episodes[name]:
         if not ep.success[-1]:
@@ -159,7 +136,7 @@ def test_reward_is_one_on_the_success_step_and_the_next_step_terminates(
 
 @pytest.mark.parametrize("name", TASKS)
 def test_clean_expert_reaches_its_success_rate(
-    clean_episodes: dict[str, list[Episode]], name: str
+    clean_episodes: dict[str, list[ExpertEpisode]], name: str
 ) -> None:
     successes = sum(ep.success[-1] for ep in clean_episodes[name])
     assert successes >= MIN_SUCCESSES[name], f"{name}: {successes}/{len(RATE_SEEDS)}"

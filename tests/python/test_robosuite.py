@@ -11,7 +11,6 @@ import doctest
 import importlib
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +21,8 @@ from gymnasium.utils.env_checker import check_env
 from dice_rl.envs.robosuite import OBJ_POS, OBJ_QUAT, RobosuiteEnv, make_robosuite_env
 from dice_rl.experts.robosuite import CanExpert, LiftExpert, SquareExpert, make_robosuite_expert
 from dice_rl.tasks import make_env, make_expert
+
+from conftest import ExpertEpisode, run_expert
 
 TASKS = ("lift", "can", "square")
 OBS_DIM = {"lift": 19, "can": 23, "square": 23}
@@ -39,32 +40,8 @@ def envs() -> Iterator[dict[str, RobosuiteEnv]]:
         env.close()
 
 
-@dataclass
-class Episode:
-    rewards: list[float]
-    terminated: list[bool]
-    truncated: list[bool]
-    success: list[bool]
-
-
-def run_expert(env: RobosuiteEnv, expert: object, seed: int) -> Episode:
-    obs, info = env.reset(seed=seed)
-    assert info == {"success": False}
-    expert.reset(obs, seed=seed)
-    ep = Episode([], [], [], [])
-    done = False
-    while not done:
-        obs, reward, terminated, truncated, info = env.step(expert.act(obs))
-        ep.rewards.append(reward)
-        ep.terminated.append(terminated)
-        ep.truncated.append(truncated)
-        ep.success.append(info["success"])
-        done = terminated or truncated
-    return ep
-
-
 @pytest.fixture(scope="module")
-def clean_episodes(envs: dict[str, RobosuiteEnv]) -> dict[str, list[Episode]]:
+def clean_episodes(envs: dict[str, RobosuiteEnv]) -> dict[str, list[ExpertEpisode]]:
     """The clean expert on every rate seed of every task, run once."""
     out = {}
     for name in TASKS:
@@ -150,7 +127,7 @@ def test_relative_terms_are_the_current_object_pose_in_the_eef_frame(
 
 @pytest.mark.parametrize("name", TASKS)
 def test_reward_is_one_on_the_success_step_and_the_next_step_terminates(
-    clean_episodes: dict[str, list[Episode]], name: str
+    clean_episodes: dict[str, list[ExpertEpisode]], name: str
 ) -> None:
     for ep in clean_episodes[name]:
         if not ep.success[-1]:
@@ -164,7 +141,7 @@ def test_reward_is_one_on_the_success_step_and_the_next_step_terminates(
 
 @pytest.mark.parametrize("name", TASKS)
 def test_clean_expert_reaches_its_success_rate(
-    clean_episodes: dict[str, list[Episode]], name: str
+    clean_episodes: dict[str, list[ExpertEpisode]], name: str
 ) -> None:
     successes = sum(ep.success[-1] for ep in clean_episodes[name])
     assert successes >= MIN_SUCCESSES[name], f"{name}: {successes}/{len(RATE_SEEDS)}"
