@@ -28,7 +28,7 @@ RUNS: dict[str, list[str]] = {
     "can": ["--task", "robosuite/can", "--demo-episodes", "20", "--demo-noise", "0.3",
             "--env-steps", "30000", "--eval-every", "10000"],
     "square": ["--task", "robosuite/square", "--demo-episodes", "50", "--demo-noise", "0.1",
-               "--env-steps", "30000", "--eval-every", "10000"],
+               "--env-steps", "20000", "--eval-every", "10000", "--pretrain-steps", "15000"],
     "pick-place": ["--task", "metaworld/pick-place-v3", "--demo-episodes", "10",
                    "--demo-noise", "0.3", "--env-steps", "20000", "--eval-every", "5000"],
 }  # fmt: skip
