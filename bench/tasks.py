@@ -21,6 +21,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from dice_rl.finetune import plot_curve
+
 COMMON = ["--eval-episodes", "100", "-s", "replay.proposal_cache=32"]
 RUNS: dict[str, list[str]] = {
     "lift": ["--task", "robosuite/lift", "--demo-episodes", "25", "--demo-noise", "0.3",
@@ -83,6 +85,12 @@ def main() -> int:
         print(" ".join(cmd), file=sys.stderr, flush=True)
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         shutil.copyfile(run / "metrics.jsonl", out / f"{name}.jsonl")
+        records = [
+            json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x
+        ]
+        prior = json.loads(state.read_text())["prior_success"]
+        title = f"{RUNS[name][1]} (seed {args.seed}, {RUNS[name][3]} demos)"
+        plot_curve(run, records, prior, title)  # the current plot style, then a copy
         shutil.copyfile(run / "curve.png", out / f"{name}.png")
         rows.append(row(name, RUNS[name], run))
     print(

@@ -45,7 +45,7 @@ from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.gym import VectorRunner
 from dice_rl.server import Server, launch_server
 
-__all__ = ["EVAL_SEED", "QUICK_OVERRIDES", "add_arguments", "evaluate", "run"]
+__all__ = ["EVAL_SEED", "QUICK_OVERRIDES", "add_arguments", "evaluate", "plot_curve", "run"]
 
 EVAL_SEED = 1_000_000
 """Evaluation episode i starts from seed EVAL_SEED + i."""
@@ -198,16 +198,24 @@ def evaluate(
     return wins / episodes
 
 
-def _plot(out: Path, records: Sequence[dict[str, Any]], prior: float, title: str) -> None:
-    """Writes `out/curve.png`: success vs env steps, the prior dashed."""
+def plot_curve(out: Path, records: Sequence[dict[str, Any]], prior: float, title: str) -> None:
+    """Writes `out/curve.png`: success vs env steps from (0, prior), the prior dashed.
+
+    Args:
+        out: Directory of the PNG.
+        records: `metrics.jsonl` records (`env_steps`, `success`, `train_success`).
+        prior: The prior's success on the same evaluation seeds.
+        title: Plot title.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    steps = [r["env_steps"] for r in records]
-    ax.plot(steps, [r["success"] for r in records], "o-", label="policy (best-of-N)")
+    steps = [0] + [r["env_steps"] for r in records]
+    success = [prior] + [r["success"] for r in records]
+    ax.plot(steps, success, "o-", label="policy (best-of-N; 0 steps: the prior)")
     train = [(r["env_steps"], r["train_success"]) for r in records]
     train = [t for t in train if t[1] is not None]
     if train:
@@ -414,7 +422,7 @@ def _finetune(
             records.append(record)
             with (out / "metrics.jsonl").open("a") as f:
                 f.write(json.dumps(record) + "\n")
-            _plot(out, records, state["prior_success"], title)
+            plot_curve(out, records, state["prior_success"], title)
             log(
                 f"eval @ {done} env steps: success {success:.3f} (prior "
                 f"{state['prior_success']:.3f}, train {_fmt(train_success)}), "
