@@ -4,7 +4,7 @@
 Each named run is one `dice-rl finetune` invocation with fixed demos, noise, seed, env-step
 budget and 100 fixed evaluation seeds (the same for the prior and every evaluation). Runs go
 to `runs/bench/<name>` (checkpoints included, not committed); their `metrics.jsonl` and
-`curve.png` are copied to `OUT/<name>.jsonl` and `OUT/<name>.png`, and a Markdown table row
+`curve.png` are copied to `OUT/<name>-s<seed>.jsonl` and `.png`, and a Markdown table row
 per run is printed. An existing run is resumed, a finished one only summarised (`--force`
 reruns from scratch).
 
@@ -84,14 +84,14 @@ def main() -> int:
             cmd.append("--resume")  # returns at once when the run is complete
         print(" ".join(cmd), file=sys.stderr, flush=True)
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-        shutil.copyfile(run / "metrics.jsonl", out / f"{name}.jsonl")
+        shutil.copyfile(run / "metrics.jsonl", out / f"{name}-s{args.seed}.jsonl")
         records = [
             json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x
         ]
         prior = json.loads(state.read_text())["prior_success"]
         title = f"{RUNS[name][1]} (seed {args.seed}, {RUNS[name][3]} demos)"
         plot_curve(run, records, prior, title)  # the current plot style, then a copy
-        shutil.copyfile(run / "curve.png", out / f"{name}.png")
+        shutil.copyfile(run / "curve.png", out / f"{name}-s{args.seed}.png")
         rows.append(row(name, RUNS[name], run))
     print(
         "| task | demos | noise | seed | prior | finetuned | best eval | eval eps "
