@@ -8,6 +8,10 @@ bash scripts/setup.sh
 
 export PATH="$PWD/.venv/bin:$PATH"
 export LIBTORCH_USE_PYTORCH=1
+# The integration tests (Rust and Python) drive this binary, wherever cargo put it.
+target_dir=${CARGO_TARGET_DIR:-target}
+[[ $target_dir = /* ]] || target_dir="$PWD/$target_dir"
+export DICE_BIN="${DICE_BIN:-$target_dir/release/dice}"
 cargo fmt --all -- --check
 cargo clippy --release --locked --all-targets -- -D warnings
 # Two test threads on two cores; each test pins libtorch to one intra-op thread, so the

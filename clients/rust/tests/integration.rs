@@ -1,6 +1,6 @@
 //! End-to-end tests of the client against the real `dice` binary (`DICE_BIN`, else
-//! `<workspace>/target/release/dice`): an Agent service, Env services over the built-in task
-//! and demos written by `dice demos`.
+//! `$CARGO_TARGET_DIR/release/dice`, else `<workspace>/target/release/dice`): an Agent
+//! service, Env services over the built-in task and demos written by `dice demos`.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -15,9 +15,16 @@ use dice_client::{
 
 /// The `dice` binary, or a panic that says how to build it.
 fn dice_bin() -> PathBuf {
+    let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let bin = std::env::var_os("DICE_BIN")
         .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/release/dice"));
+        .unwrap_or_else(|| {
+            // A relative CARGO_TARGET_DIR is relative to the workspace root, where cargo ran.
+            let target = std::env::var_os("CARGO_TARGET_DIR")
+                .map(|d| workspace.join(d))
+                .unwrap_or_else(|| workspace.join("target"));
+            target.join("release/dice")
+        });
     assert!(
         bin.is_file(),
         "the dice binary is missing at {}: build it with `cargo build --release -p dice-server` \
