@@ -214,3 +214,26 @@ def run_expert(env: Any, expert: Any, seed: int) -> ExpertEpisode:
         ep.success.append(info["success"])
         done = terminated or truncated
     return ep
+
+
+def assert_success_timing(ep: ExpertEpisode) -> None:
+    """Reward 1 only on the success step, which is not terminal; `terminated` one step later."""
+    k = ep.success.index(True)  # the success step
+    assert ep.rewards[k] == 1.0 and sum(ep.rewards) == 1.0
+    assert not ep.terminated[k] and not ep.truncated[k]
+    assert len(ep.rewards) == k + 2 and ep.terminated[k + 1] and ep.success[k + 1]
+    assert not any(ep.terminated[:k]) and not any(ep.truncated)
+
+
+def assert_truncates_at_the_horizon(env: Any, act_dim: int) -> None:
+    """A zero policy on `env` (horizon 5) is truncated on step 5, then refuses to step."""
+    try:
+        env.reset(seed=0)
+        steps = [env.step(np.zeros(act_dim)) for _ in range(5)]
+        assert [s[3] for s in steps] == [False] * 4 + [True]
+        assert not any(s[2] for s in steps) and all(s[1] == 0.0 for s in steps)
+        with pytest.raises(RuntimeError, match="reset"):
+            env.step(np.zeros(act_dim))
+    finally:
+        env.close()
+    env.close()  # idempotent

@@ -33,7 +33,12 @@ from dice_rl.envs.metaworld import (
 from dice_rl.experts.metaworld import MetaworldExpert, make_metaworld_expert
 from dice_rl.tasks import make_env, make_expert
 
-from conftest import ExpertEpisode, run_expert
+from conftest import (
+    ExpertEpisode,
+    assert_success_timing,
+    assert_truncates_at_the_horizon,
+    run_expert,
+)
 
 TASKS = ("pick-place-v3", "assembly-v3", "peg-insert-side-v3")
 # Fixed seeds for the expert success rates, and the clean rate each task must reach on them.
@@ -127,11 +132,7 @@ def test_reward_is_one_on_the_success_step_and_the_next_step_terminates(
             assert sum(ep.rewards) == 0.0 and ep.truncated[-1] and not any(ep.terminated)
             assert len(ep.rewards) == HORIZONS[name]
             continue
-        k = ep.success.index(True)  # the success step
-        assert ep.rewards[k] == 1.0 and sum(ep.rewards) == 1.0
-        assert not ep.terminated[k] and not ep.truncated[k]
-        assert len(ep.rewards) == k + 2 and ep.terminated[k + 1] and ep.success[k + 1]
-        assert not any(ep.terminated[:k]) and not any(ep.truncated)
+        assert_success_timing(ep)
 
 
 @pytest.mark.parametrize("name", TASKS)
@@ -144,17 +145,8 @@ def test_clean_expert_reaches_its_success_rate(
 
 def test_zero_policy_is_truncated_at_the_horizon() -> None:
     env = make_env("metaworld/pick-place-v3", horizon=5)
-    try:
-        assert isinstance(env, MetaworldEnv) and env.horizon == 5
-        env.reset(seed=0)
-        steps = [env.step(np.zeros(4)) for _ in range(5)]
-        assert [s[3] for s in steps] == [False] * 4 + [True]
-        assert not any(s[2] for s in steps) and all(s[1] == 0.0 for s in steps)
-        with pytest.raises(RuntimeError, match="reset"):
-            env.step(np.zeros(4))
-    finally:
-        env.close()
-    env.close()  # idempotent
+    assert isinstance(env, MetaworldEnv) and env.horizon == 5
+    assert_truncates_at_the_horizon(env, 4)
 
 
 def test_any_v3_task_and_horizons_past_metaworlds_own_limit() -> None:

@@ -22,7 +22,12 @@ from dice_rl.envs.robosuite import OBJ_POS, OBJ_QUAT, RobosuiteEnv, make_robosui
 from dice_rl.experts.robosuite import CanExpert, LiftExpert, SquareExpert, make_robosuite_expert
 from dice_rl.tasks import make_env, make_expert
 
-from conftest import ExpertEpisode, run_expert
+from conftest import (
+    ExpertEpisode,
+    assert_success_timing,
+    assert_truncates_at_the_horizon,
+    run_expert,
+)
 
 TASKS = ("lift", "can", "square")
 OBS_DIM = {"lift": 19, "can": 23, "square": 23}
@@ -132,11 +137,7 @@ def test_reward_is_one_on_the_success_step_and_the_next_step_terminates(
     for ep in clean_episodes[name]:
         if not ep.success[-1]:
             continue
-        k = ep.success.index(True)  # the success step
-        assert ep.rewards[k] == 1.0 and sum(ep.rewards) == 1.0
-        assert not ep.terminated[k] and not ep.truncated[k]
-        assert len(ep.rewards) == k + 2 and ep.terminated[k + 1] and ep.success[k + 1]
-        assert not any(ep.terminated[:k]) and not any(ep.truncated)
+        assert_success_timing(ep)
 
 
 @pytest.mark.parametrize("name", TASKS)
@@ -149,17 +150,8 @@ def test_clean_expert_reaches_its_success_rate(
 
 def test_zero_policy_is_truncated_at_the_horizon() -> None:
     env = make_env("robosuite/lift", horizon=5)
-    try:
-        assert isinstance(env, RobosuiteEnv) and env.horizon == 5
-        env.reset(seed=0)
-        steps = [env.step(np.zeros(7)) for _ in range(5)]
-        assert [s[3] for s in steps] == [False] * 4 + [True]
-        assert not any(s[2] for s in steps) and all(s[1] == 0.0 for s in steps)
-        with pytest.raises(RuntimeError, match="reset"):
-            env.step(np.zeros(7))
-    finally:
-        env.close()
-    env.close()  # idempotent
+    assert isinstance(env, RobosuiteEnv) and env.horizon == 5
+    assert_truncates_at_the_horizon(env, 7)
 
 
 def test_make_robosuite_env_rejects_bad_arguments(envs: dict[str, RobosuiteEnv]) -> None:
