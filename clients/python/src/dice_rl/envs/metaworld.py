@@ -61,6 +61,8 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
+from dice_rl.envs._episode import SparseEpisode
+
 __all__ = [
     "DEFAULT_HORIZON",
     "GOAL_POS",
@@ -161,9 +163,7 @@ class MetaworldEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), dtype=np.float32)
         self._first_seed = seed
-        self._t = 0
-        self._success_t: int | None = None
-        self._needs_reset = True
+        self._episode = SparseEpisode(self.horizon)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -183,7 +183,7 @@ class MetaworldEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         if seed is not None:
             self._sim.seed(seed)
         obs, _ = self._sim.reset()
-        self._t, self._success_t, self._needs_reset = 0, None, False
+        self._episode.start()
         return obs.astype(np.float32), {"success": False}
 
     def step(
@@ -198,20 +198,14 @@ class MetaworldEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             `(obs, reward, terminated, truncated, info)`: reward 1.0 on the first success
             step, `terminated` on the step after it, `truncated` on step `horizon`.
         """
-        if self._needs_reset:
-            raise RuntimeError("step: the episode is over (or never started); call reset()")
+        self._episode.check_can_step()
         act = np.asarray(action, dtype=np.float64)
         if act.shape != self.action_space.shape:
             raise ValueError(f"action: expected shape {self.action_space.shape}, got {act.shape}")
         obs, _, _, _, sim_info = self._sim.step(np.clip(act, -1.0, 1.0))
-        self._t += 1
-        terminated = self._success_t is not None
-        reward = 0.0
-        if not terminated and sim_info["success"]:
-            self._success_t, reward = self._t, 1.0
-        truncated = not terminated and self._t >= self.horizon
-        self._needs_reset = terminated or truncated
-        info = {"success": self._success_t is not None}
+        reward, terminated, truncated, info = self._episode.record(
+            lambda: bool(sim_info["success"])
+        )
         return obs.astype(np.float32), reward, terminated, truncated, info
 
     def close(self) -> None:
@@ -219,7 +213,7 @@ class MetaworldEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         if self._sim is not None:
             self._sim.close()
             self._sim = None
-            self._needs_reset = True
+            self._episode.over = True
 
     def __repr__(self) -> str:
         return f"MetaworldEnv({self.task!r}, horizon={self.horizon})"

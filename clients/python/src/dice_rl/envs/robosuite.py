@@ -58,6 +58,8 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
+from dice_rl.envs._episode import SparseEpisode
+
 __all__ = [
     "EEF_POS",
     "EEF_QUAT",
@@ -210,9 +212,7 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         obs_dim = 23 if self.task_spec.rel_pose else 19
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
         self._first_seed = seed
-        self._t = 0
-        self._success_t: int | None = None
-        self._needs_reset = True
+        self._episode = SparseEpisode(self.horizon)
 
     def _obs(self, d: dict[str, npt.NDArray[np.float64]]) -> npt.NDArray[np.float32]:
         """The flat observation (module docstring) from robosuite's observation dict."""
@@ -246,7 +246,7 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             fresh = np.random.default_rng(seed).bit_generator.state
             self._sim.rng.bit_generator.state = fresh
         obs = self._obs(self._sim.reset())
-        self._t, self._success_t, self._needs_reset = 0, None, False
+        self._episode.start()
         return obs, {"success": False}
 
     def step(
@@ -261,27 +261,20 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             `(obs, reward, terminated, truncated, info)`: reward 1.0 on the first success
             step, `terminated` on the step after it, `truncated` on step `horizon`.
         """
-        if self._needs_reset:
-            raise RuntimeError("step: the episode is over (or never started); call reset()")
+        self._episode.check_can_step()
         act = np.asarray(action, dtype=np.float64)
         if act.shape != self.action_space.shape:
             raise ValueError(f"action: expected shape {self.action_space.shape}, got {act.shape}")
         d, _, _, _ = self._sim.step(act)
-        self._t += 1
-        terminated = self._success_t is not None
-        reward = 0.0
-        if not terminated and self._sim._check_success():
-            self._success_t, reward = self._t, 1.0
-        truncated = not terminated and self._t >= self.horizon
-        self._needs_reset = terminated or truncated
-        return self._obs(d), reward, terminated, truncated, {"success": self._success_t is not None}
+        reward, terminated, truncated, info = self._episode.record(self._sim._check_success)
+        return self._obs(d), reward, terminated, truncated, info
 
     def close(self) -> None:
         """Frees the simulator; calling it again does nothing."""
         if self._sim is not None:
             self._sim.close()
             self._sim = None
-            self._needs_reset = True
+            self._episode.over = True
 
     def __repr__(self) -> str:
         return f"RobosuiteEnv({self.task!r}, horizon={self.horizon})"
