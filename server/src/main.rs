@@ -4,13 +4,14 @@
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use dice_client::{run_finetune, FinetuneOptions};
+use dice_server::bench::load::{bench_load, LoadOptions};
 use dice_server::bench::serve::{bench_serve, ServeBenchOptions};
 use dice_server::bench::{bench_learner_case, CASES};
 use dice_server::config::Config;
 use dice_server::device::{describe, DeviceChoice};
 use dice_server::service::batcher::BatchLimits;
 use dice_server::service::{
-    serve_agents, serve_env, shutdown_signal, ServeOptions, DEFAULT_MAX_MESSAGE_BYTES,
+    serve_agents, serve_env, settings::ServerSettings, shutdown_signal, ServeOptions,
 };
 use dice_server::train::{run_demo, DemoOptions};
 use std::path::PathBuf;
@@ -55,14 +56,27 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
-    /// Serve the Agent service (plus grpc.health.v1 and reflection) until SIGINT/SIGTERM.
+    /// Serve the Agent service (plus grpc.health.v1 and reflection) until SIGINT/SIGTERM,
+    /// then drain in-flight calls, snapshot durable agents and exit 0.
     Serve {
         /// Address to listen on (port 0 picks a free one; the bound address is printed).
         #[arg(long, default_value = "127.0.0.1:50051")]
         addr: String,
-        /// Data folder: checkpoints go to DATA_DIR/checkpoints.
+        /// Data folder: checkpoints go to DATA_DIR/checkpoints, durable agents to
+        /// DATA_DIR/durable.
         #[arg(long, default_value = "dice-data")]
         data_dir: PathBuf,
+        /// Server settings TOML: [auth] tokens and roles, [tls], [limits], [durability],
+        /// [shutdown] (see `dice_server::service::settings`).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Rebuild the durable agents of this data folder (snapshot + log) before serving;
+        /// implies `--data-dir DIR` and durability on.
+        #[arg(long, value_name = "DIR", conflicts_with = "data_dir")]
+        resume: Option<PathBuf>,
+        /// Durability on (the same as `[durability] enabled = true`).
+        #[arg(long)]
+        durable: bool,
         #[command(flatten)]
         limits: ServeLimits,
     },
@@ -152,9 +166,9 @@ enum Cmd {
 /// Message and batching limits of `dice serve`.
 #[derive(clap::Args, Clone, Copy)]
 struct ServeLimits {
-    /// Largest message accepted and sent, bytes.
-    #[arg(long, default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]
-    max_message_bytes: usize,
+    /// Largest message accepted and sent, bytes (overrides `[limits] max_message_bytes`).
+    #[arg(long)]
+    max_message_bytes: Option<usize>,
     /// Most observation rows per batched forward pass (1 turns batching off).
     #[arg(long, default_value_t = 64)]
     max_batch_rows: usize,
@@ -165,15 +179,18 @@ struct ServeLimits {
 
 impl ServeLimits {
     fn options(self, data_dir: PathBuf, device: tch::Device) -> ServeOptions {
-        ServeOptions {
+        let mut opts = ServeOptions::new(
             data_dir,
-            max_message_bytes: self.max_message_bytes,
-            limits: BatchLimits {
+            BatchLimits {
                 max_rows: self.max_batch_rows.max(1),
                 max_wait_us: self.max_wait_us,
             },
             device,
+        );
+        if let Some(m) = self.max_message_bytes {
+            opts.settings.limits.max_message_bytes = m;
         }
+        opts
     }
 }
 
@@ -238,6 +255,31 @@ enum BenchCmd {
         data_dir: PathBuf,
         #[command(flatten)]
         limits: ServeLimits,
+    },
+    /// Mixed load against a running server: concurrent clients sending Act, push and
+    /// Train for a set time; errors by code, latency percentiles, server RSS.
+    Load {
+        /// Server address.
+        #[arg(long)]
+        server: String,
+        /// Concurrent clients.
+        #[arg(long, default_value_t = 64)]
+        clients: usize,
+        /// Timed seconds.
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Server process id, for its RSS (0: not measured).
+        #[arg(long, default_value_t = 0)]
+        server_pid: u32,
+        /// Replay capacity of the load agent (small so the run fills it).
+        #[arg(long, default_value_t = 20_000)]
+        replay_capacity: usize,
+        /// Bearer token (default: $DICE_TOKEN).
+        #[arg(long, env = "DICE_TOKEN", hide_env_values = true)]
+        token: Option<String>,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
     /// Built-in env steps per second.
     Env {
@@ -369,12 +411,50 @@ fn main() -> Result<()> {
                 serde_json::json!({ "task": "builtin", "steps_per_s": sps })
             );
         }
+        Cmd::Bench {
+            what:
+                BenchCmd::Load {
+                    server,
+                    clients,
+                    seconds,
+                    server_pid,
+                    replay_capacity,
+                    token,
+                    seed,
+                },
+        } => {
+            let opts = LoadOptions {
+                server,
+                connect: dice_client::ConnectOptions { token, tls: None },
+                clients,
+                seconds,
+                server_pid,
+                replay_capacity,
+                seed,
+            };
+            let report = runtime()?.block_on(bench_load(&opts))?;
+            println!("{}", serde_json::to_string(&report)?);
+        }
         Cmd::Serve {
             addr,
             data_dir,
+            config,
+            resume,
+            durable,
             limits,
         } => {
-            let opts = limits.options(data_dir, device);
+            let mut settings = match &config {
+                Some(path) => ServerSettings::from_file(path)
+                    .with_context(|| format!("--config {}", path.display()))?,
+                None => ServerSettings::default(),
+            };
+            if let Some(m) = limits.max_message_bytes {
+                settings.limits.max_message_bytes = m;
+            }
+            settings.durability.enabled |= durable;
+            let mut opts = limits.options(resume.clone().unwrap_or(data_dir), device);
+            opts.settings = settings;
+            opts.resume = resume.is_some();
             tracing::info!(device = %describe(device), ?opts, "serving");
             runtime()?.block_on(async {
                 let shutdown = shutdown_signal()?;
@@ -434,7 +514,7 @@ fn main() -> Result<()> {
                         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
                         let addr = listener.local_addr()?.to_string();
                         let opts = ServeLimits {
-                            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+                            max_message_bytes: None,
                             max_batch_rows: 64,
                             max_wait_us: 2000,
                         }

@@ -57,6 +57,48 @@ fn truncated_checkpoint_file_is_reported_by_name() {
 }
 
 #[test]
+fn a_flipped_byte_fails_its_checksum_and_a_version_1_checkpoint_still_loads() {
+    tch::set_num_threads(1);
+    let cfg = tiny_config(&["pretrain.steps=10"]);
+    let agent = pretrained_agent(&cfg, &demos(3, 2), Device::Cpu, false, None).unwrap();
+    let dir = tempdir("crc");
+    agent.save(&dir).unwrap();
+    let manifest = dir.join("manifest.json");
+    let v2 = std::fs::read_to_string(&manifest).unwrap();
+    let actor = dir.join("actor.safetensors");
+    let clean = std::fs::read(&actor).unwrap();
+    let mut bytes = clean.clone();
+    let at = bytes.len() - 3;
+    bytes[at] ^= 0x5A;
+    std::fs::write(&actor, &bytes).unwrap();
+    let err = Agent::load(&dir, Device::Cpu)
+        .err()
+        .expect("a flipped byte must not load")
+        .to_string();
+    assert!(
+        err.contains("actor.safetensors") && err.contains("CRC-32"),
+        "{err}"
+    );
+    std::fs::write(&actor, &clean).unwrap();
+    // Version 1 had sizes of the safetensors files only, and no checksums.
+    let mut m: serde_json::Value = serde_json::from_str(&v2).unwrap();
+    m["format_version"] = 1.into();
+    m.as_object_mut().unwrap().remove("checksums");
+    let files: Vec<_> = m["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|f| f[0].as_str().unwrap().ends_with(".safetensors"))
+        .cloned()
+        .collect();
+    m["files"] = files.into();
+    std::fs::write(&manifest, serde_json::to_string(&m).unwrap()).unwrap();
+    let old = Agent::load(&dir, Device::Cpu).expect("a version 1 checkpoint loads");
+    assert_eq!(old.counters.grad_steps, agent.counters.grad_steps);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn missing_checkpoint_is_not_found() {
     let err = Agent::load(std::path::Path::new("/nonexistent/dice-ckpt"), Device::Cpu)
         .err()

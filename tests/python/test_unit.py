@@ -338,3 +338,20 @@ def test_find_binary_prefers_dice_bin_then_cargo_target_dir(tmp_path, monkeypatc
     monkeypatch.setenv("DICE_BIN", str(tmp_path / "missing"))
     with pytest.raises(FileNotFoundError, match="missing"):
         find_binary()
+
+
+def test_credentials_never_print_the_token_and_read_pem_files(tmp_path, monkeypatch):
+    ca = tmp_path / "ca.pem"
+    ca.write_bytes(b"-----BEGIN CERTIFICATE-----\n")
+    creds = dice_rl.Credentials.from_files(token="s3cret-0123456789", ca=ca)
+    assert creds.uses_tls and creds.root_certificates == ca.read_bytes()
+    assert "s3cret" not in repr(creds) and "<redacted>" in repr(creds)
+    assert not dice_rl.Credentials(token="t").uses_tls
+    with pytest.raises(ValueError, match="cert and key"):
+        dice_rl.Credentials.from_files(cert=ca)
+    for var in ("DICE_TOKEN", "DICE_TLS_CA", "DICE_TLS_CERT", "DICE_TLS_KEY"):
+        monkeypatch.delenv(var, raising=False)
+    assert dice_rl.Credentials.from_env() is None
+    monkeypatch.setenv("DICE_TOKEN", "from-env-0123456789")
+    env = dice_rl.Credentials.from_env()
+    assert env is not None and env.token == "from-env-0123456789" and not env.uses_tls

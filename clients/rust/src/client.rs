@@ -4,6 +4,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use tokio::sync::Mutex;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
 use crate::act::{parse_act, request_states, ActOutcome};
@@ -37,6 +39,121 @@ fn new_session_id() -> String {
     format!("rs-{}-{n}-{:016x}", std::process::id(), h.finish())
 }
 
+/// TLS settings of a client: the CA that signed the server's certificate and, for servers
+/// that require client certificates, this client's own certificate and key (all PEM).
+#[derive(Clone, Default)]
+pub struct TlsOptions {
+    /// PEM CA certificate(s) to trust; `None` trusts nothing extra (the connection fails
+    /// unless the server's chain is otherwise trusted).
+    pub ca_pem: Option<Vec<u8>>,
+    /// PEM client certificate chain and private key.
+    pub identity_pem: Option<(Vec<u8>, Vec<u8>)>,
+    /// Name to verify the server certificate against (default: the address's host).
+    pub domain: Option<String>,
+}
+
+impl std::fmt::Debug for TlsOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TlsOptions")
+            .field("ca_pem", &self.ca_pem.as_ref().map(|c| c.len()))
+            .field(
+                "identity_pem",
+                &self.identity_pem.as_ref().map(|_| "<redacted>"),
+            )
+            .field("domain", &self.domain)
+            .finish()
+    }
+}
+
+impl TlsOptions {
+    /// TLS trusting the CA in the PEM file `ca`.
+    pub fn with_ca_file(ca: impl AsRef<std::path::Path>) -> std::io::Result<Self> {
+        Ok(Self {
+            ca_pem: Some(std::fs::read(ca)?),
+            ..Self::default()
+        })
+    }
+
+    pub(crate) fn client_config(&self, host: &str) -> tonic::transport::ClientTlsConfig {
+        use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+        let mut cfg = ClientTlsConfig::new().domain_name(self.domain.as_deref().unwrap_or(host));
+        if let Some(ca) = &self.ca_pem {
+            cfg = cfg.ca_certificate(Certificate::from_pem(ca));
+        }
+        if let Some((cert, key)) = &self.identity_pem {
+            cfg = cfg.identity(Identity::from_pem(cert, key));
+        }
+        cfg
+    }
+}
+
+/// How to reach a server: a bearer token for servers with auth on, TLS for servers with it.
+#[derive(Clone, Default)]
+pub struct ConnectOptions {
+    /// Sent as `authorization: Bearer <token>` on every call.
+    pub token: Option<String>,
+    /// TLS; `None` connects in plaintext.
+    pub tls: Option<TlsOptions>,
+}
+
+impl std::fmt::Debug for ConnectOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ConnectOptions")
+            .field("token", &self.token.as_ref().map(|_| "<redacted>"))
+            .field("tls", &self.tls)
+            .finish()
+    }
+}
+
+/// Adds the bearer token to every call.
+#[derive(Clone)]
+pub struct Bearer(Option<MetadataValue<Ascii>>);
+
+impl std::fmt::Debug for Bearer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() {
+            "Bearer(<redacted>)"
+        } else {
+            "Bearer(none)"
+        })
+    }
+}
+
+impl Bearer {
+    /// The interceptor for `token` (`None`: adds nothing).
+    pub fn new(token: Option<&str>) -> Result<Self> {
+        token
+            .map(|t| {
+                let mut v: MetadataValue<Ascii> =
+                    format!("Bearer {t}")
+                        .parse()
+                        .map_err(|_| ClientError::InvalidAddress {
+                            addr: "token".into(),
+                            reason: "a bearer token must be printable ASCII".into(),
+                        })?;
+                v.set_sensitive(true);
+                Ok(v)
+            })
+            .transpose()
+            .map(Self)
+    }
+}
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(
+        &mut self,
+        mut req: tonic::Request<()>,
+    ) -> std::result::Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// The channel every call goes through: the connection plus the bearer token.
+pub type AuthChannel = InterceptedService<Channel, Bearer>;
+
 /// A typed async client of the Agent service.
 ///
 /// Cloning is cheap and shares the connection (HTTP/2 multiplexes concurrent calls), so many
@@ -52,7 +169,7 @@ fn new_session_id() -> String {
 /// ```
 #[derive(Debug)]
 pub struct AgentClient {
-    inner: RawClient<Channel>,
+    inner: RawClient<AuthChannel>,
     info: pb::ServerInfo,
     session: Arc<Mutex<PushSession>>,
 }
@@ -79,8 +196,13 @@ impl AgentClient {
     /// Connects to `addr` (`host:port` or `http://host:port`), reads `GetServerInfo` and raises
     /// the message size limits to the server's `max_message_bytes`.
     pub async fn connect(addr: &str) -> Result<Self> {
-        let channel = connect_channel(addr).await?;
-        let mut inner = RawClient::new(channel);
+        Self::connect_with(addr, &ConnectOptions::default()).await
+    }
+
+    /// [`AgentClient::connect`] with a bearer token and/or TLS.
+    pub async fn connect_with(addr: &str, opts: &ConnectOptions) -> Result<Self> {
+        let channel = connect_channel(addr, opts.tls.as_ref()).await?;
+        let mut inner = RawClient::with_interceptor(channel, Bearer::new(opts.token.as_deref())?);
         let info = inner
             .get_server_info(pb::GetServerInfoRequest {})
             .await
@@ -108,7 +230,7 @@ impl AgentClient {
 
     /// The generated client on the same channel, for calls this wrapper does not cover
     /// (e.g. `ActStream`).
-    pub fn raw(&self) -> RawClient<Channel> {
+    pub fn raw(&self) -> RawClient<AuthChannel> {
         self.inner.clone()
     }
 

@@ -158,7 +158,7 @@ fn parse_step(spec: &EnvSpecInfo, reply: pb::StepResponse, n: usize) -> Result<S
 impl RemoteEnv {
     /// Connects to the Env service at `addr` (`host:port` or a URI) and reads its spec.
     pub async fn connect(addr: &str) -> Result<Self> {
-        let channel = connect_channel(addr).await?;
+        let channel = connect_channel(addr, None).await?;
         let mut inner = EnvClient::new(channel)
             .max_decoding_message_size(MAX_ENV_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_ENV_MESSAGE_BYTES);

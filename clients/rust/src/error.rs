@@ -107,11 +107,37 @@ pub(crate) fn endpoint_uri(addr: &str) -> Result<tonic::transport::Endpoint> {
     })
 }
 
-/// Connects to `addr` (`host:port` or a URI) with the library's transport settings.
-pub(crate) async fn connect_channel(addr: &str) -> Result<tonic::transport::Channel> {
-    let endpoint = endpoint_uri(addr)?
+/// Connects to `addr` (`host:port` or a URI) with the library's transport settings, over
+/// TLS when `tls` is given (the scheme becomes `https`).
+pub(crate) async fn connect_channel(
+    addr: &str,
+    tls: Option<&crate::client::TlsOptions>,
+) -> Result<tonic::transport::Channel> {
+    let mut endpoint = endpoint_uri(addr)?
         .connect_timeout(std::time::Duration::from_secs(10))
         .tcp_nodelay(true);
+    if let Some(tls) = tls {
+        let host = endpoint.uri().host().unwrap_or("localhost").to_string();
+        let uri = format!(
+            "https://{}",
+            endpoint
+                .uri()
+                .authority()
+                .map_or(addr.to_string(), |a| a.to_string())
+        );
+        endpoint = tonic::transport::Endpoint::from_shared(uri)
+            .map_err(|e| ClientError::InvalidAddress {
+                addr: addr.to_string(),
+                reason: e.to_string(),
+            })?
+            .connect_timeout(std::time::Duration::from_secs(10))
+            .tcp_nodelay(true)
+            .tls_config(tls.client_config(&host))
+            .map_err(|e| ClientError::Transport {
+                addr: addr.to_string(),
+                reason: error_chain(&e),
+            })?;
+    }
     endpoint
         .connect()
         .await

@@ -29,7 +29,7 @@ pub mod tensor;
 pub mod transitions;
 
 pub use act::{act_request, ActOutcome};
-pub use client::AgentClient;
+pub use client::{AgentClient, AuthChannel, Bearer, ConnectOptions, TlsOptions};
 pub use driver::{run_finetune, FinetuneOptions, FinetuneReport};
 pub use env::{EnvSpecInfo, RemoteEnv, StepOutcome};
 pub use error::ClientError;

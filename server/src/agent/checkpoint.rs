@@ -14,8 +14,9 @@ use std::path::Path;
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-/// Manifest format version; bump on incompatible layout changes.
-pub const FORMAT_VERSION: u32 = 1;
+/// Manifest format version; bump on layout changes. Version 2 added CRC-32 checksums of
+/// every file; version 1 checkpoints (sizes only) still load.
+pub const FORMAT_VERSION: u32 = 2;
 
 /// `manifest.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -36,6 +37,24 @@ pub struct Manifest {
     pub counters: Counters,
     /// Files of the checkpoint with their sizes in bytes.
     pub files: Vec<(String, u64)>,
+    /// CRC-32 of every file (format version 2; empty in version 1).
+    #[serde(default)]
+    pub checksums: Vec<(String, u32)>,
+}
+
+/// CRC-32 of a file's bytes.
+fn file_crc(path: &Path) -> Result<u32> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| DiceError::io(path, e))?;
+    let mut h = crc32fast::Hasher::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(|e| DiceError::io(path, e))?;
+        if n == 0 {
+            return Ok(h.finalize());
+        }
+        h.update(&buf[..n]);
+    }
 }
 
 const FILES: [&str; 6] = [
@@ -147,16 +166,19 @@ impl Agent {
         ] {
             write_replay(buf, &dir.join(format!("{name}.bin")))?;
         }
-        let files = FILES
-            .iter()
-            .map(|f| {
-                let path = p(f);
-                let len = std::fs::metadata(&path)
-                    .map_err(|e| DiceError::io(&path, e))?
-                    .len();
-                Ok((format!("{f}.safetensors"), len))
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let names = FILES.iter().map(|f| format!("{f}.safetensors")).chain([
+            "replay_demo.bin".to_string(),
+            "replay_online.bin".to_string(),
+        ]);
+        let (mut files, mut checksums) = (Vec::new(), Vec::new());
+        for name in names {
+            let path = dir.join(&name);
+            let len = std::fs::metadata(&path)
+                .map_err(|e| DiceError::io(&path, e))?
+                .len();
+            checksums.push((name.clone(), file_crc(&path)?));
+            files.push((name, len));
+        }
         let manifest = Manifest {
             format: "dice-checkpoint".into(),
             format_version: FORMAT_VERSION,
@@ -166,6 +188,7 @@ impl Agent {
             normalizer: self.norm.clone(),
             counters: self.counters.clone(),
             files,
+            checksums,
         };
         let path = dir.join("manifest.json");
         let tmp = dir.join("manifest.json.tmp");
@@ -207,9 +230,26 @@ impl Agent {
         Ok(m)
     }
 
+    /// Reads a checkpoint's manifest and checks every file's CRC-32 (version 2 and later;
+    /// version 1 has sizes only, checked by [`Agent::read_manifest`]).
+    pub fn verify(dir: &Path) -> Result<Manifest> {
+        let m = Self::read_manifest(dir)?;
+        for (name, want) in &m.checksums {
+            let f = dir.join(name);
+            let got = file_crc(&f)?;
+            if got != *want {
+                return Err(DiceError::Corrupt {
+                    path: f.display().to_string(),
+                    reason: format!("CRC-32 {got:08x} does not match the manifest's {want:08x}"),
+                });
+            }
+        }
+        Ok(m)
+    }
+
     /// Loads an agent saved by [`Agent::save`] onto `device` (replay buffers start empty).
     pub fn load(dir: &Path, device: Device) -> Result<Self> {
-        let m = Self::read_manifest(dir)?;
+        let m = Self::verify(dir)?;
         let cfg = Config::from_toml(&m.config)?;
         let mut agent = Agent::new(cfg, device, m.normalizer)?;
         let p = |name: &str| dir.join(format!("{name}.safetensors"));

@@ -498,6 +498,23 @@ impl Agent {
     pub fn staged_steps(&self) -> usize {
         self.stager.staged_steps()
     }
+
+    /// Checks a raw step the way [`Agent::observe_step`] will, without storing anything.
+    pub fn check_step(&self, step: &Step<'_>) -> Result<()> {
+        Ok(self
+            .stager
+            .validate(step, step.terminated || step.truncated)?)
+    }
+
+    /// Writes the open (unfinished) episodes, so a snapshot can restore them.
+    pub fn write_staging(&self, w: &mut impl std::io::Write) -> Result<()> {
+        Ok(self.stager.write_to(w)?)
+    }
+
+    /// Restores open episodes written by [`Agent::write_staging`].
+    pub fn read_staging(&mut self, r: &mut impl std::io::Read) -> Result<()> {
+        Ok(self.stager.read_from(r)?)
+    }
 }
 
 /// Switches a frozen prior to its configured sampling precision once its weights are final.

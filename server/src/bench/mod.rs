@@ -2,6 +2,7 @@
 //! throughput. Prints one JSON object per config; `bench/learner.sh` compares the numbers
 //! with PyTorch references measured in the same run.
 
+pub mod load;
 pub mod serve;
 
 use crate::agent::act::{ActMode, ActRequest};

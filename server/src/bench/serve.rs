@@ -7,7 +7,7 @@ use crate::agent::Agent;
 use crate::error::DiceError;
 use crate::service::batcher::BatchLimits;
 use crate::service::stats::Window;
-use crate::service::{serve_agents, ServeOptions, DEFAULT_MAX_MESSAGE_BYTES};
+use crate::service::{serve_agents, ServeOptions};
 use anyhow::{Context, Result};
 use dice_client::{act_request, pb, AgentClient};
 use serde::Serialize;
@@ -126,12 +126,7 @@ pub async fn bench_serve(
 async fn start(data_dir: &Path, limits: BatchLimits, device: tch::Device) -> Result<String> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?.to_string();
-    let opts = ServeOptions {
-        data_dir: data_dir.to_path_buf(),
-        max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
-        limits,
-        device,
-    };
+    let opts = ServeOptions::new(data_dir.to_path_buf(), limits, device);
     tokio::spawn(serve_agents(listener, opts, std::future::pending()));
     Ok(addr)
 }

@@ -167,3 +167,85 @@ impl ReplayBuffer {
         Ok(buf)
     }
 }
+
+/// Stager file magic; the trailing digits are the format version.
+const STAGER_MAGIC: &[u8; 8] = b"DICEST01";
+
+fn write_f32s(w: &mut impl Write, values: &[f32]) -> std::io::Result<()> {
+    write_u64(w, to_u64(values.len()))?;
+    let mut bytes = Vec::with_capacity(4 * values.len().min(CHUNK));
+    for chunk in values.chunks(CHUNK) {
+        bytes.clear();
+        bytes.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+        w.write_all(&bytes)?;
+    }
+    Ok(())
+}
+
+fn read_f32_vec(r: &mut impl Read, field: &str) -> Result<Vec<f32>, ReplayError> {
+    let n = read_usize(r, field)?;
+    read_f32s(r, n)
+}
+
+impl super::EpisodeStager {
+    /// Writes the open episodes (by env id, in id order) to `w`.
+    pub fn write_to(&self, w: &mut impl Write) -> Result<(), ReplayError> {
+        w.write_all(STAGER_MAGIC)?;
+        let mut ids: Vec<&u64> = self.open.keys().collect();
+        ids.sort();
+        write_u64(w, to_u64(ids.len()))?;
+        for id in ids {
+            let s = &self.open[id];
+            write_u64(w, *id)?;
+            for col in [&s.obs, &s.actions, &s.rewards, &s.proposals] {
+                write_f32s(w, col)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Replaces the open episodes with those written by [`EpisodeStager::write_to`],
+    /// checking every length against this stager's shapes.
+    pub fn read_from(&mut self, r: &mut impl Read) -> Result<(), ReplayError> {
+        let mut magic = [0u8; 8];
+        r.read_exact(&mut magic)?;
+        if &magic != STAGER_MAGIC {
+            return Err(ReplayError::Format(format!(
+                "expected magic {:?}, got {:?}",
+                String::from_utf8_lossy(STAGER_MAGIC),
+                String::from_utf8_lossy(&magic)
+            )));
+        }
+        let n = read_usize(r, "open episodes")?;
+        let mut open = std::collections::HashMap::new();
+        for _ in 0..n {
+            let id = read_u64(r)?;
+            let staged = super::stager::Staged {
+                obs: read_f32_vec(r, "obs")?,
+                actions: read_f32_vec(r, "actions")?,
+                rewards: read_f32_vec(r, "rewards")?,
+                proposals: read_f32_vec(r, "proposals")?,
+            };
+            let t = staged.rewards.len();
+            let cfg = &self.cfg;
+            let props = cfg.proposals * cfg.proposal_width();
+            if staged.obs.len() != t * cfg.obs_dim
+                || staged.actions.len() != t * cfg.act_dim
+                || staged.proposals.len() != t * props
+            {
+                return Err(ReplayError::Format(format!(
+                    "env {id}: {t} staged steps with {} obs, {} action and {} proposal values \
+                     do not match obs_dim {}, act_dim {} and {props} proposal values per step",
+                    staged.obs.len(),
+                    staged.actions.len(),
+                    staged.proposals.len(),
+                    cfg.obs_dim,
+                    cfg.act_dim
+                )));
+            }
+            open.insert(id, staged);
+        }
+        self.open = open;
+        Ok(())
+    }
+}

@@ -29,11 +29,11 @@ pub struct Step<'a> {
 
 /// Steps of one open episode.
 #[derive(Debug, Default)]
-struct Staged {
-    obs: Vec<f32>,
-    actions: Vec<f32>,
-    rewards: Vec<f32>,
-    proposals: Vec<f32>,
+pub(super) struct Staged {
+    pub(super) obs: Vec<f32>,
+    pub(super) actions: Vec<f32>,
+    pub(super) rewards: Vec<f32>,
+    pub(super) proposals: Vec<f32>,
 }
 
 /// Appends the per-step fields of an already validated `step`.
@@ -49,8 +49,8 @@ fn append(staged: &mut Staged, step: &Step<'_>) {
 /// Stages steps per environment id and returns each episode once it ends.
 #[derive(Debug)]
 pub struct EpisodeStager {
-    cfg: ReplayConfig,
-    open: HashMap<u64, Staged>,
+    pub(super) cfg: ReplayConfig,
+    pub(super) open: HashMap<u64, Staged>,
 }
 
 impl EpisodeStager {
@@ -115,8 +115,9 @@ impl EpisodeStager {
         }))
     }
 
-    /// All checks happen before any mutation so a bad step changes nothing.
-    fn validate(&self, step: &Step<'_>, ends: bool) -> Result<(), ReplayError> {
+    /// Checks one step without storing it; all checks happen before any mutation, so a
+    /// bad step changes nothing.
+    pub fn validate(&self, step: &Step<'_>, ends: bool) -> Result<(), ReplayError> {
         let cfg = &self.cfg;
         check_len("step.obs", cfg.obs_dim, step.obs.len())?;
         check_len("step.action", cfg.act_dim, step.action.len())?;

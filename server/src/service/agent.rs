@@ -3,6 +3,8 @@
 
 use super::batcher::ActJob;
 use super::convert::{self, f32_rows, spec, Dims};
+use super::durable::demos_record;
+use super::gate::{Gate, Work};
 use super::handle::AgentHandle;
 use super::registry::{check_name, dir_bytes, AgentSource, Registry};
 use super::{deadline_of, status_of, ServeOptions};
@@ -13,6 +15,7 @@ use crate::error::DiceError;
 use dice_client::pb::{self, agent_server};
 use dice_client::tensor::{f32_tensor, i64_tensor};
 use futures::StreamExt;
+use prost::Message;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
@@ -33,28 +36,57 @@ type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 pub struct AgentService {
     registry: Arc<Registry>,
     opts: Arc<ServeOptions>,
+    gate: Arc<Gate>,
 }
 
 impl AgentService {
-    /// A service over `registry`.
-    pub fn new(registry: Arc<Registry>, opts: Arc<ServeOptions>) -> Self {
-        Self { registry, opts }
+    /// A service over `registry`, admitting work through `gate`.
+    pub fn new(registry: Arc<Registry>, opts: Arc<ServeOptions>, gate: Arc<Gate>) -> Self {
+        Self {
+            registry,
+            opts,
+            gate,
+        }
+    }
+
+    /// Admits a request (UNAVAILABLE while loading or shutting down).
+    fn admit(&self) -> Result<Work, Status> {
+        self.gate.admit()
     }
 
     fn agent(&self, id: &str) -> Result<Arc<AgentHandle>, Status> {
         self.registry.get(id).map_err(status_of)
     }
 
-    /// Validates one act message, queues it and waits for the batched reply.
+    /// RESOURCE_EXHAUSTED past `limits.max_rows_per_request`.
+    fn check_rows(&self, field: &str, rows: usize) -> Result<(), Status> {
+        let max = self.opts.settings.limits.max_rows_per_request;
+        if rows > max {
+            return Err(Status::resource_exhausted(format!(
+                "`{field}`: {rows} rows exceed limits.max_rows_per_request = {max}; split the request"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Validates one act message, queues it and waits for the batched reply. A stream
+    /// message (`wait`) waits for room in the agent's quotas; a unary call is refused.
     async fn act_inner(
         &self,
         req: pb::ActRequest,
         deadline: Option<Instant>,
+        wait: bool,
     ) -> Result<pb::ActResponse, Status> {
         let received = Instant::now();
         let handle = self.agent(&req.agent_id)?;
         handle.require_ready().map_err(status_of)?;
         let job = act_job(&handle.config(), &handle, &req, deadline).map_err(status_of)?;
+        self.check_rows("obs", job.states)?;
+        let _permit = if wait {
+            handle.quota.acquire(job.states).await?
+        } else {
+            handle.quota.try_acquire(job.states)?
+        };
         let reply = handle.batcher.submit(job).await.map_err(|_| {
             Status::unavailable("the act queue of this agent is gone (agent deleted)")
         })?;
@@ -216,9 +248,10 @@ async fn blocking<T: Send + 'static>(
 #[tonic::async_trait]
 impl agent_server::Agent for AgentService {
     async fn get_server_info(&self, _: Request<pb::GetServerInfoRequest>) -> Res<pb::ServerInfo> {
+        let _work = self.admit()?;
         Ok(Response::new(pb::ServerInfo {
             version: env!("CARGO_PKG_VERSION").into(),
-            max_message_bytes: self.opts.max_message_bytes as u64,
+            max_message_bytes: self.opts.settings.limits.max_message_bytes as u64,
             presets: PRESETS.iter().map(|(n, _)| n.to_string()).collect(),
             device: crate::device::name(self.registry.opts.device),
             max_batch_rows: self.opts.limits.max_rows as u32,
@@ -227,6 +260,7 @@ impl agent_server::Agent for AgentService {
     }
 
     async fn create_agent(&self, req: Request<pb::CreateAgentRequest>) -> Res<pb::AgentInfo> {
+        let _work = self.admit()?;
         let req = req.into_inner();
         let source = if req.checkpoint.is_empty() {
             let preset = if req.preset.is_empty() {
@@ -253,18 +287,21 @@ impl agent_server::Agent for AgentService {
     }
 
     async fn list_agents(&self, _: Request<pb::ListAgentsRequest>) -> Res<pb::ListAgentsResponse> {
+        let _work = self.admit()?;
         let agents = self.registry.list().iter().map(|h| info(h)).collect();
         Ok(Response::new(pb::ListAgentsResponse { agents }))
     }
 
     async fn describe_agent(&self, req: Request<pb::AgentRef>) -> Res<pb::AgentInfo> {
+        let _work = self.admit()?;
         Ok(Response::new(info(&*self.agent(&req.get_ref().agent_id)?)))
     }
 
     async fn delete_agent(&self, req: Request<pb::AgentRef>) -> Res<pb::DeleteAgentResponse> {
-        self.registry
-            .delete(&req.get_ref().agent_id)
-            .map_err(status_of)?;
+        let _work = self.admit()?;
+        let registry = self.registry.clone();
+        let id = req.into_inner().agent_id;
+        blocking(move || registry.delete(&id)).await?;
         Ok(Response::new(pb::DeleteAgentResponse {}))
     }
 
@@ -272,8 +309,10 @@ impl agent_server::Agent for AgentService {
         &self,
         req: Request<Streaming<pb::UploadDemosRequest>>,
     ) -> Res<pb::UploadDemosResponse> {
+        let _work = self.admit()?;
         let mut stream = req.into_inner();
         let (mut handle, mut episodes): (Option<Arc<AgentHandle>>, Vec<_>) = (None, Vec::new());
+        let mut raw = Vec::new();
         while let Some(msg) = stream.next().await {
             let msg = msg?;
             let field = format!("episodes[{}]", episodes.len());
@@ -293,6 +332,9 @@ impl agent_server::Agent for AgentService {
                 convert::episode(&field, msg.episode.as_ref(), Dims::of(&cfg))
                     .map_err(status_of)?,
             );
+            if h.durable() {
+                raw.extend(msg.episode);
+            }
             handle = Some(h);
         }
         let handle = handle
@@ -301,7 +343,9 @@ impl agent_server::Agent for AgentService {
             episodes.len() as u64,
             episodes.iter().map(|e| e.len() as u64).sum(),
         );
-        let (pending, added) = blocking(move || handle.add_demos(episodes)).await?;
+        let record = handle.durable().then(|| demos_record(&raw));
+        let (pending, added) =
+            blocking(move || handle.add_demos(episodes, record.as_deref())).await?;
         Ok(Response::new(pb::UploadDemosResponse {
             episodes: n,
             steps,
@@ -313,10 +357,12 @@ impl agent_server::Agent for AgentService {
     type PretrainStream = BoxStream<pb::PretrainProgress>;
 
     async fn pretrain(&self, req: Request<pb::PretrainRequest>) -> Res<Self::PretrainStream> {
+        let work = self.admit()?;
         let req = req.into_inner();
         let handle = self.agent(&req.agent_id)?;
         let (tx, rx) = tokio::sync::mpsc::channel(64);
         tokio::task::spawn_blocking(move || {
+            let _work = work;
             let mut last = pb::PretrainProgress::default();
             let mut on_tick = |t: &crate::prior::pretrain::PretrainTick| {
                 last.step = t.step as u64;
@@ -329,7 +375,10 @@ impl agent_server::Agent for AgentService {
                 // client left, and pretraining still finishes.
                 let _ = tx.try_send(Ok(msg));
             };
-            let result = handle.pretrain(req.steps, &mut on_tick);
+            // A trained agent is snapshotted at once: its log replays on top of it.
+            let result = handle
+                .pretrain(req.steps, &mut on_tick)
+                .and_then(|r| handle.snapshot(false).map(|_| r));
             let done = result
                 .map_err(status_of)
                 .map(|(chosen, demo)| pb::PretrainProgress {
@@ -344,9 +393,10 @@ impl agent_server::Agent for AgentService {
     }
 
     async fn act(&self, req: Request<pb::ActRequest>) -> Res<pb::ActResponse> {
+        let _work = self.admit()?;
         let deadline = deadline_of(req.metadata());
         Ok(Response::new(
-            self.act_inner(req.into_inner(), deadline).await?,
+            self.act_inner(req.into_inner(), deadline, false).await?,
         ))
     }
 
@@ -356,15 +406,21 @@ impl agent_server::Agent for AgentService {
         &self,
         req: Request<Streaming<pb::ActRequest>>,
     ) -> Res<Self::ActStreamStream> {
+        let work = Arc::new(self.admit()?);
         let svc = self.clone();
+        let gate = self.gate.clone();
+        // On SIGTERM the stream stops reading new messages, answers those in flight, then
+        // ends with UNAVAILABLE so the client reconnects elsewhere (or after the restart).
         let replies = req
             .into_inner()
+            .take_until(self.gate.drain_signal())
             .map(move |msg| {
-                let svc = svc.clone();
+                let (svc, work) = (svc.clone(), work.clone());
                 async move {
+                    let _work = work;
                     let msg = msg?;
                     let request_id = msg.request_id.clone();
-                    let result = Some(match svc.act_inner(msg, None).await {
+                    let result = Some(match svc.act_inner(msg, None, true).await {
                         Ok(r) => pb::act_stream_response::Result::Response(r),
                         Err(s) => pb::act_stream_response::Result::Error(pb::ActError {
                             code: s.code() as i32,
@@ -374,7 +430,14 @@ impl agent_server::Agent for AgentService {
                     Ok(pb::ActStreamResponse { request_id, result })
                 }
             })
-            .buffered(STREAM_IN_FLIGHT);
+            .buffered(STREAM_IN_FLIGHT)
+            .chain(
+                futures::stream::once(async move {
+                    gate.draining()
+                        .then(|| Err(Status::unavailable("the server is shutting down")))
+                })
+                .filter_map(futures::future::ready),
+            );
         Ok(Response::new(Box::pin(replies)))
     }
 
@@ -382,8 +445,10 @@ impl agent_server::Agent for AgentService {
         &self,
         req: Request<pb::PushTransitionsRequest>,
     ) -> Res<pb::PushTransitionsResponse> {
+        let _work = self.admit()?;
         let req = req.into_inner();
         let handle = self.agent(&req.agent_id)?;
+        let _permit = handle.quota.try_acquire(0)?;
         if req.session.is_empty() || req.session.len() > 128 {
             return Err(status_of(DiceError::invalid(
                 "session",
@@ -393,7 +458,11 @@ impl agent_server::Agent for AgentService {
         }
         let cfg = handle.config();
         let steps = convert::pushed_steps(&req, Dims::of(&cfg)).map_err(status_of)?;
-        let ack = blocking(move || handle.push(&req.session, req.seq_no, &steps)).await?;
+        self.check_rows("obs", steps.len())?;
+        let record = handle.durable().then(|| req.encode_to_vec());
+        let ack =
+            blocking(move || handle.push(&req.session, req.seq_no, &steps, record.as_deref()))
+                .await?;
         Ok(Response::new(pb::PushTransitionsResponse {
             accepted: ack.accepted,
             duplicate: ack.duplicate,
@@ -403,8 +472,10 @@ impl agent_server::Agent for AgentService {
     }
 
     async fn train(&self, req: Request<pb::TrainRequest>) -> Res<pb::TrainResponse> {
+        let _work = self.admit()?;
         let req = req.into_inner();
         let handle = self.agent(&req.agent_id)?;
+        let _permit = handle.quota.try_acquire(0)?;
         if !(1..=MAX_TRAIN_STEPS).contains(&req.steps) {
             return Err(status_of(DiceError::invalid(
                 "steps",
@@ -425,8 +496,11 @@ impl agent_server::Agent for AgentService {
         &self,
         req: Request<pb::SetBackgroundTrainingRequest>,
     ) -> Res<pb::AgentInfo> {
+        let _work = self.admit()?;
         let handle = self.agent(&req.get_ref().agent_id)?;
-        handle.set_background(req.get_ref().enabled);
+        handle
+            .set_background(req.get_ref().enabled)
+            .map_err(status_of)?;
         Ok(Response::new(info(&handle)))
     }
 
@@ -434,6 +508,7 @@ impl agent_server::Agent for AgentService {
         &self,
         req: Request<pb::SaveCheckpointRequest>,
     ) -> Res<pb::CheckpointInfo> {
+        let _work = self.admit()?;
         let req = req.into_inner();
         let handle = self.agent(&req.agent_id)?;
         let registry = self.registry.clone();
@@ -443,6 +518,7 @@ impl agent_server::Agent for AgentService {
     }
 
     async fn load_checkpoint(&self, req: Request<pb::LoadCheckpointRequest>) -> Res<pb::AgentInfo> {
+        let _work = self.admit()?;
         let req = req.into_inner();
         let handle = self.agent(&req.agent_id)?;
         let (registry, h) = (self.registry.clone(), handle.clone());
@@ -454,6 +530,7 @@ impl agent_server::Agent for AgentService {
         &self,
         _: Request<pb::ListCheckpointsRequest>,
     ) -> Res<pb::ListCheckpointsResponse> {
+        let _work = self.admit()?;
         let root = self.registry.checkpoints_root();
         let mut checkpoints = Vec::new();
         for entry in std::fs::read_dir(&root).into_iter().flatten().flatten() {
@@ -467,6 +544,7 @@ impl agent_server::Agent for AgentService {
     }
 
     async fn get_stats(&self, req: Request<pb::AgentRef>) -> Res<pb::AgentStats> {
+        let _work = self.admit()?;
         let handle = self.agent(&req.get_ref().agent_id)?;
         Ok(Response::new(super::stats_of(&handle)))
     }

@@ -2,6 +2,8 @@
 //! batcher, and push de-duplication by `(session, seq_no)`.
 
 use super::batcher::{BatchLimits, Batcher, PolicyUpdate};
+use super::durable::{AgentMeta, Journal, RestoredSessions, KIND_DEMOS, KIND_PUSH};
+use super::gate::{Quota, QuotaLimits};
 use super::stats::Window;
 use crate::agent::normalize::Normalizer;
 use crate::agent::{Agent, Counters};
@@ -118,6 +120,13 @@ pub struct AgentHandle {
     pub batcher: Batcher,
     /// Flags.
     pub flags: Flags,
+    /// Request quotas.
+    pub quota: Quota,
+    /// Most steps held in open episodes (a client that never ends an episode cannot grow
+    /// the stager without bound).
+    max_staged_steps: usize,
+    /// Write-ahead log and snapshots, when durability is on. Locked after the engine.
+    journal: parking_lot::Mutex<Option<Journal>>,
 }
 
 impl AgentHandle {
@@ -127,6 +136,7 @@ impl AgentHandle {
         ready: bool,
         background: bool,
         limits: BatchLimits,
+        quota: QuotaLimits,
     ) -> Arc<Self> {
         let batcher = Batcher::spawn(&id, agent.device, limits, agent.cfg.seed ^ 0xBA7C4);
         let handle = Arc::new(Self {
@@ -154,6 +164,9 @@ impl AgentHandle {
                 grad_steps: AtomicU64::new(agent.counters.grad_steps),
                 wake: (Mutex::new(()), Condvar::new()),
             },
+            quota: Quota::new(quota),
+            max_staged_steps: quota.max_staged_steps,
+            journal: parking_lot::Mutex::new(None),
         });
         handle.install(agent, ready);
         let learner = handle.clone();
@@ -251,9 +264,13 @@ impl AgentHandle {
     }
 
     /// Stores validated demos: pending until pretraining, else straight into the demo
-    /// buffer. Returns (pending demos, chunk transitions added).
-    pub fn add_demos(&self, demos: Vec<Episode>) -> Result<(u64, u64)> {
+    /// buffer; with durability on, `record` (the encoded episodes) is logged first.
+    /// Returns (pending demos, chunk transitions added).
+    pub fn add_demos(&self, demos: Vec<Episode>, record: Option<&[u8]>) -> Result<(u64, u64)> {
         self.with_agent(|agent, eng| {
+            if let (Some(j), Some(rec)) = (self.journal.lock().as_mut(), record) {
+                j.append(KIND_DEMOS, rec)?;
+            }
             if self.ready() {
                 Ok((0, agent.add_demos(&demos)? as u64))
             } else {
@@ -323,8 +340,16 @@ impl AgentHandle {
         }
     }
 
-    /// Stores a validated batch of steps unless `(session, seq_no)` was stored before.
-    pub fn push(&self, session: &str, seq_no: u64, steps: &[PushedStep]) -> Result<PushAck> {
+    /// Stores a validated batch of steps unless `(session, seq_no)` was stored before. With
+    /// durability on, `record` (the encoded request) is in the log before anything is
+    /// applied; every step is checked first, so the log never holds a batch that fails.
+    pub fn push(
+        &self,
+        session: &str,
+        seq_no: u64,
+        steps: &[PushedStep],
+        record: Option<&[u8]>,
+    ) -> Result<PushAck> {
         self.require_ready()?;
         self.wait_for_learner();
         self.flags.push_waiters.fetch_add(1, Ordering::AcqRel);
@@ -342,19 +367,28 @@ impl AgentHandle {
                 }
                 _ => {}
             }
+            let staged = agent.staged_steps();
+            if staged + steps.len() > self.max_staged_steps {
+                return Err(DiceError::ResourceExhausted(format!(
+                    "agent {:?} holds {staged} steps of unfinished episodes; {} more would pass \
+                     limits.max_staged_steps = {} (end episodes with terminated or truncated)",
+                    self.id,
+                    steps.len(),
+                    self.max_staged_steps
+                )));
+            }
+            for (i, s) in steps.iter().enumerate() {
+                agent.check_step(&as_step(s)).map_err(|e| match e {
+                    DiceError::Replay(e) => DiceError::invalid(format!("steps[{i}]"), "a valid step", e),
+                    e => e,
+                })?;
+            }
+            if let (Some(j), Some(rec)) = (self.journal.lock().as_mut(), record) {
+                j.append(KIND_PUSH, rec)?;
+            }
             let mut committed = 0;
             for s in steps {
-                let step = Step {
-                    obs: &s.obs,
-                    action: &s.action,
-                    reward: s.reward,
-                    terminated: s.terminated,
-                    truncated: s.truncated,
-                    next_obs: &s.next_obs,
-                    proposals: s.proposals.as_deref(),
-                    next_proposals: s.next_proposals.as_deref(),
-                };
-                committed += agent.observe_step(s.env_id, &step)?;
+                committed += agent.observe_step(s.env_id, &as_step(s))?;
             }
             eng.sessions.insert(session.to_string(), seq_no);
             eng.pushed_steps += steps.len() as u64;
@@ -400,10 +434,83 @@ impl AgentHandle {
         })
     }
 
-    /// Turns the background learner on or off.
-    pub fn set_background(&self, on: bool) {
+    /// Turns the background learner on or off (recorded in `agent.json` when durable).
+    pub fn set_background(&self, on: bool) -> Result<()> {
         self.flags.background.store(on, Ordering::Release);
         self.wake();
+        if let Some(j) = self.journal.lock().as_ref() {
+            j.write_meta(&self.meta())?;
+        }
+        Ok(())
+    }
+
+    /// What `agent.json` records.
+    pub fn meta(&self) -> AgentMeta {
+        AgentMeta {
+            id: self.id.clone(),
+            config: self.config().to_toml(),
+            background: self.flags.background.load(Ordering::Acquire),
+        }
+    }
+
+    /// Attaches the durable log (new agents, or after recovery replayed it).
+    pub(super) fn attach_journal(&self, journal: Journal) {
+        *self.journal.lock() = Some(journal);
+    }
+
+    /// Whether pushes and demo uploads are logged.
+    pub fn durable(&self) -> bool {
+        self.journal.lock().is_some()
+    }
+
+    /// Restores push de-duplication state from a snapshot.
+    pub(super) fn restore_sessions(&self, r: RestoredSessions) {
+        let mut eng = self.engine();
+        eng.sessions = r.sessions;
+        eng.pushed_steps = r.pushed_steps;
+        eng.duplicate_pushes = r.duplicate_pushes;
+    }
+
+    /// Writes a snapshot now (durable, trained agents); `only_if_changed` skips an agent
+    /// with nothing new since its last one. Returns the snapshot folder.
+    pub fn snapshot(&self, only_if_changed: bool) -> Result<Option<std::path::PathBuf>> {
+        if !self.ready() || !self.durable() {
+            return Ok(None);
+        }
+        self.with_agent(|agent, eng| {
+            let mut guard = self.journal.lock();
+            let Some(j) = guard.as_mut() else {
+                return Ok(None);
+            };
+            if only_if_changed && !j.dirty(agent.counters.grad_steps) {
+                return Ok(None);
+            }
+            j.snapshot(agent, &eng.sessions, eng.pushed_steps, eng.duplicate_pushes)
+                .map(Some)
+        })
+    }
+
+    /// A periodic snapshot if one is due.
+    pub fn snapshot_if_due(&self) -> Result<Option<std::path::PathBuf>> {
+        let due = self.ready()
+            && self
+                .journal
+                .lock()
+                .as_ref()
+                .is_some_and(|j| j.snapshot_due(self.flags.grad_steps.load(Ordering::Relaxed)));
+        if due {
+            self.snapshot(true)
+        } else {
+            Ok(None)
+        }
+    }
+
+    /// Flushes the log to disk (the `interval` fsync policy).
+    pub fn sync_journal(&self) -> Result<()> {
+        match self.journal.lock().as_mut() {
+            Some(j) => j.sync(),
+            None => Ok(()),
+        }
     }
 
     pub(super) fn wake(&self) {
@@ -414,6 +521,20 @@ impl AgentHandle {
     pub fn stop(&self) {
         self.flags.stopped.store(true, Ordering::Release);
         self.wake();
+    }
+}
+
+/// The engine's view of a pushed step.
+fn as_step(s: &PushedStep) -> Step<'_> {
+    Step {
+        obs: &s.obs,
+        action: &s.action,
+        reward: s.reward,
+        terminated: s.terminated,
+        truncated: s.truncated,
+        next_obs: &s.next_obs,
+        proposals: s.proposals.as_deref(),
+        next_proposals: s.next_proposals.as_deref(),
     }
 }
 

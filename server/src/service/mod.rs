@@ -3,19 +3,26 @@
 //! and validate here, and engine errors become status codes in [`status_of`].
 
 pub mod agent;
+pub mod auth;
 pub mod batcher;
 pub mod convert;
+pub mod durable;
 pub mod env;
+pub mod gate;
 pub mod handle;
 mod learner;
 pub mod registry;
+pub mod settings;
 pub mod stats;
+pub mod wal;
 
 use crate::error::DiceError;
+use anyhow::Context;
 use batcher::BatchLimits;
 use dice_client::pb;
 use handle::AgentHandle;
 use registry::{Registry, RegistryOptions};
+use settings::{FsyncPolicy, ServerSettings};
 use std::borrow::Borrow;
 use std::future::Future;
 use std::path::PathBuf;
@@ -33,14 +40,30 @@ pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
 /// Settings of `dice serve`.
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
-    /// Where checkpoints live (`data_dir/checkpoints`).
+    /// Where checkpoints (`data_dir/checkpoints`) and durable agents (`data_dir/durable`)
+    /// live.
     pub data_dir: PathBuf,
-    /// Largest message accepted and sent, bytes (advertised in `GetServerInfo`).
-    pub max_message_bytes: usize,
     /// Batching limits per agent.
     pub limits: BatchLimits,
     /// Compute device.
     pub device: tch::Device,
+    /// Auth, TLS, limits, durability, shutdown (`--config`).
+    pub settings: ServerSettings,
+    /// Rebuild the durable agents found in `data_dir` before serving (`--resume`).
+    pub resume: bool,
+}
+
+impl ServeOptions {
+    /// Plain options: no auth, no TLS, default limits, durability off.
+    pub fn new(data_dir: PathBuf, limits: BatchLimits, device: tch::Device) -> Self {
+        Self {
+            data_dir,
+            limits,
+            device,
+            settings: ServerSettings::default(),
+            resume: false,
+        }
+    }
 }
 
 /// Maps an engine error onto its gRPC status; the message keeps field, expected, actual.
@@ -130,26 +153,71 @@ pub fn stats_of(handle: &AgentHandle) -> pb::AgentStats {
 }
 
 /// Serves the Agent service, grpc.health.v1 and reflection on `listener` until
-/// `shutdown` resolves.
+/// `shutdown` resolves, then drains: health turns NOT_SERVING, new calls get UNAVAILABLE,
+/// in-flight calls finish (up to `shutdown.drain_timeout_s`), learners stop and durable
+/// agents write a final snapshot. With `resume`, health is NOT_SERVING (and calls get
+/// UNAVAILABLE) until every saved agent is rebuilt.
 pub async fn serve_agents(
     listener: TcpListener,
     opts: ServeOptions,
     shutdown: impl Future<Output = ()> + Send,
 ) -> anyhow::Result<()> {
     use pb::agent_server::AgentServer;
+    use tonic_health::ServingStatus;
+    let settings = opts.settings.clone();
+    let auth = Arc::new(settings.auth().context("[auth] settings")?);
+    let tls = settings.tls_config().context("[tls] settings")?;
+    let durability =
+        (settings.durability.enabled || opts.resume).then(|| settings.durability.clone());
+    if durability.is_some() && !opts.resume {
+        let existing = durable::agent_dirs(&opts.data_dir)?;
+        anyhow::ensure!(
+            existing.is_empty(),
+            "{} already holds {} durable agent(s); continue them with `dice serve --resume {}` \
+             or pick an empty --data-dir",
+            opts.data_dir.join("durable").display(),
+            existing.len(),
+            opts.data_dir.display()
+        );
+    }
+    let l = &settings.limits;
     let registry = Arc::new(Registry::new(RegistryOptions {
         data_dir: opts.data_dir.clone(),
         device: opts.device,
         limits: opts.limits,
+        quota: gate::QuotaLimits {
+            max_concurrent_requests: l.max_concurrent_requests,
+            max_queued_rows: l.max_queued_rows,
+            max_staged_steps: l.max_staged_steps,
+        },
+        max_agents: l.max_agents,
+        durability: durability.clone(),
     }));
-    let limit = opts.max_message_bytes;
-    let svc = agent::AgentService::new(registry, Arc::new(opts));
+    let limit = l.max_message_bytes;
+    let gate = gate::Gate::new();
+    let svc = agent::AgentService::new(registry.clone(), Arc::new(opts), gate.clone());
     let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_serving::<AgentServer<agent::AgentService>>()
-        .await;
-    tonic::transport::Server::builder()
+    let set_health = |status: ServingStatus| {
+        let reporter = reporter.clone();
+        async move {
+            reporter.set_service_status("", status).await;
+            reporter
+                .set_service_status(
+                    <AgentServer<agent::AgentService> as tonic::server::NamedService>::NAME,
+                    status,
+                )
+                .await;
+        }
+    };
+    set_health(ServingStatus::NotServing).await;
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls).context("TLS configuration")?;
+    }
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = builder
         .layer(tower::util::MapResponseLayer::new(size_limit_code))
+        .layer(auth::AuthLayer::new(auth))
         .add_service(health)
         .add_service(reflection()?)
         .add_service(
@@ -157,9 +225,101 @@ pub async fn serve_agents(
                 .max_decoding_message_size(limit)
                 .max_encoding_message_size(limit),
         )
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
-        .await?;
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+            let _ = stop_rx.await;
+        });
+    let mut server = tokio::spawn(server);
+
+    let reg = registry.clone();
+    let recovered = tokio::task::spawn_blocking(move || reg.recover())
+        .await
+        .context("recovery task")?
+        .context("resuming the durable agents")?;
+    for r in &recovered {
+        tracing::info!("resumed {r}");
+        eprintln!("resumed {r}");
+    }
+    gate.open();
+    set_health(ServingStatus::Serving).await;
+    let background = durability.map(|d| tokio::spawn(durability_loop(registry.clone(), d)));
+
+    tokio::select! {
+        _ = shutdown => {}
+        res = &mut server => {
+            res.context("server task")??;
+            anyhow::bail!("the server stopped on its own");
+        }
+    }
+    tracing::info!(
+        "shutting down: draining {} in-flight request(s)",
+        gate.in_flight()
+    );
+    gate.begin_drain();
+    set_health(ServingStatus::NotServing).await;
+    let drain = Duration::from_secs(settings.shutdown.drain_timeout_s);
+    if tokio::time::timeout(drain, gate.drained()).await.is_err() {
+        tracing::warn!(
+            "{} request(s) still in flight after {drain:?} (shutdown.drain_timeout_s); \
+             stopping anyway",
+            gate.in_flight()
+        );
+    }
+    if let Some(bg) = background {
+        bg.abort();
+    }
+    let reg = registry.clone();
+    tokio::task::spawn_blocking(move || {
+        for h in reg.list() {
+            h.stop();
+            match h.snapshot(true) {
+                Ok(Some(dir)) => tracing::info!(agent = %h.id, "final snapshot {}", dir.display()),
+                Ok(None) => {}
+                Err(e) => tracing::error!(agent = %h.id, "final snapshot failed: {e}"),
+            }
+        }
+    })
+    .await
+    .context("final snapshots")?;
+    let _ = stop_tx.send(());
+    server.await.context("server task")??;
     Ok(())
+}
+
+/// Flushes logs on the `interval` fsync policy and writes periodic snapshots.
+async fn durability_loop(registry: Arc<Registry>, s: settings::DurabilitySettings) {
+    let tick = match s.fsync {
+        FsyncPolicy::Interval => Duration::from_millis(s.fsync_interval_ms.clamp(1, 1000)),
+        _ => Duration::from_secs(1),
+    };
+    let mut last_check = Instant::now();
+    loop {
+        tokio::time::sleep(tick).await;
+        let check = last_check.elapsed() >= Duration::from_secs(1);
+        if check {
+            last_check = Instant::now();
+        }
+        let reg = registry.clone();
+        let done = tokio::task::spawn_blocking(move || {
+            for h in reg.list() {
+                if let Err(e) = h.sync_journal() {
+                    tracing::error!(agent = %h.id, "log fsync failed: {e}");
+                }
+                if check {
+                    match h.snapshot_if_due() {
+                        Ok(Some(dir)) => {
+                            tracing::info!(agent = %h.id, "snapshot {}", dir.display())
+                        }
+                        Ok(None) => {}
+                        Err(e) => tracing::error!(agent = %h.id, "snapshot failed: {e}"),
+                    }
+                }
+            }
+        })
+        .await;
+        if done.is_err() {
+            tracing::error!("durability task panicked");
+        }
+    }
 }
 
 /// Serves a built-in task as the Env service on `listener` until `shutdown` resolves.

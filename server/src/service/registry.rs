@@ -1,12 +1,15 @@
 //! The agents a server hosts, by id, and their checkpoints on disk.
 
 use super::batcher::BatchLimits;
+use super::durable::{self, AgentRecovery, Journal};
+use super::gate::QuotaLimits;
 use super::handle::AgentHandle;
+use super::settings::DurabilitySettings;
 use crate::agent::normalize::Normalizer;
 use crate::agent::Agent;
 use crate::config::Config;
 use crate::error::{DiceError, Result};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, RwLock};
@@ -21,6 +24,12 @@ pub struct RegistryOptions {
     pub device: Device,
     /// Batching limits of every agent.
     pub limits: BatchLimits,
+    /// Request quotas of every agent.
+    pub quota: QuotaLimits,
+    /// Most agents hosted at once.
+    pub max_agents: usize,
+    /// Write-ahead log and snapshots under `data_dir/durable`, when on.
+    pub durability: Option<DurabilitySettings>,
 }
 
 /// Every hosted agent, by id.
@@ -28,7 +37,25 @@ pub struct Registry {
     /// Settings.
     pub opts: RegistryOptions,
     agents: RwLock<BTreeMap<String, Arc<AgentHandle>>>,
+    /// Ids being created (so two creates of one id cannot both write its durable files).
+    creating: std::sync::Mutex<HashSet<String>>,
     next_id: AtomicU64,
+}
+
+/// Releases an id reservation on drop.
+struct Reservation<'a> {
+    registry: &'a Registry,
+    id: String,
+}
+
+impl Drop for Reservation<'_> {
+    fn drop(&mut self) {
+        self.registry
+            .creating
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(&self.id);
+    }
 }
 
 impl Registry {
@@ -37,6 +64,7 @@ impl Registry {
         Self {
             opts,
             agents: RwLock::new(BTreeMap::new()),
+            creating: std::sync::Mutex::new(HashSet::new()),
             next_id: AtomicU64::new(1),
         }
     }
@@ -62,7 +90,29 @@ impl Registry {
             .collect()
     }
 
-    /// Creates an agent from a config (untrained) or from a checkpoint (ready).
+    /// Reserves `id` for a create, or INVALID_ARGUMENT when it is in use.
+    fn reserve(&self, id: &str) -> Result<Reservation<'_>> {
+        let agents = self.agents.read().unwrap_or_else(|e| e.into_inner());
+        let mut creating = self.creating.lock().unwrap_or_else(|e| e.into_inner());
+        if agents.contains_key(id) || creating.contains(id) {
+            return Err(DiceError::invalid("agent_id", "an id not in use", id));
+        }
+        if agents.len() + creating.len() >= self.opts.max_agents {
+            return Err(DiceError::ResourceExhausted(format!(
+                "this server hosts {} agents, its limit (limits.max_agents); delete one first",
+                agents.len()
+            )));
+        }
+        creating.insert(id.to_string());
+        Ok(Reservation {
+            registry: self,
+            id: id.to_string(),
+        })
+    }
+
+    /// Creates an agent from a config (untrained) or from a checkpoint (ready). With
+    /// durability on, its log is started (and a ready agent snapshotted) before it is
+    /// visible, so nothing it acknowledges can miss the log.
     pub fn create(
         &self,
         id: &str,
@@ -70,13 +120,16 @@ impl Registry {
         background: bool,
     ) -> Result<Arc<AgentHandle>> {
         let id = if id.is_empty() {
-            format!("agent-{}", self.next_id.fetch_add(1, Ordering::Relaxed))
+            loop {
+                let id = format!("agent-{}", self.next_id.fetch_add(1, Ordering::Relaxed));
+                if self.get(&id).is_err() {
+                    break id;
+                }
+            }
         } else {
             check_name("agent_id", id)?.to_string()
         };
-        if self.get(&id).is_ok() {
-            return Err(DiceError::invalid("agent_id", "an id not in use", id));
-        }
+        let reservation = self.reserve(&id)?;
         let (agent, ready) = match source {
             AgentSource::Config(cfg) => {
                 let norm = Normalizer::identity(cfg.task.obs_dim, cfg.task.act_dim);
@@ -87,14 +140,87 @@ impl Registry {
                 true,
             ),
         };
-        let handle = AgentHandle::new(id.clone(), agent, ready, background, self.opts.limits);
-        let mut agents = self.agents.write().unwrap_or_else(|e| e.into_inner());
-        if agents.contains_key(&id) {
-            handle.stop();
-            return Err(DiceError::invalid("agent_id", "an id not in use", id));
+        let handle = self.new_handle(id.clone(), agent, ready, background);
+        if let Some(settings) = &self.opts.durability {
+            let started =
+                Journal::create(&self.opts.data_dir, &handle.meta(), settings).and_then(|j| {
+                    handle.attach_journal(j);
+                    handle.snapshot(false)
+                });
+            if let Err(e) = started {
+                handle.stop();
+                let _ = std::fs::remove_dir_all(durable::agent_dir(&self.opts.data_dir, &id));
+                return Err(e);
+            }
         }
-        agents.insert(id, handle.clone());
+        self.agents
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(id, handle.clone());
+        drop(reservation);
         Ok(handle)
+    }
+
+    fn new_handle(
+        &self,
+        id: String,
+        agent: Agent,
+        ready: bool,
+        background: bool,
+    ) -> Arc<AgentHandle> {
+        AgentHandle::new(
+            id,
+            agent,
+            ready,
+            background,
+            self.opts.limits,
+            self.opts.quota,
+        )
+    }
+
+    /// Rebuilds every agent saved under `data_dir/durable` (see [`durable`]): newest
+    /// readable snapshot, then the log after it. Background training resumes as it was.
+    pub fn recover(&self) -> Result<Vec<AgentRecovery>> {
+        let Some(settings) = self.opts.durability.clone() else {
+            return Ok(Vec::new());
+        };
+        let mut out = Vec::new();
+        for dir in durable::agent_dirs(&self.opts.data_dir)? {
+            let meta = durable::read_meta(&dir)?;
+            check_name("agent.json id", &meta.id)?;
+            let durable::Restored {
+                agent,
+                snapshot: snap,
+                skipped,
+                sessions,
+            } = durable::restore_agent(&dir, &meta, self.opts.device)?;
+            let handle = self.new_handle(meta.id.clone(), agent, snap.is_some(), false);
+            if let Some(s) = sessions {
+                handle.restore_sessions(s);
+            }
+            let (replayed, damage) =
+                durable::replay_log(&handle, dir, snap.as_ref().map(|s| s.1), &settings)?;
+            handle.set_background(meta.background)?;
+            if let Some(n) = meta
+                .id
+                .strip_prefix("agent-")
+                .and_then(|n| n.parse::<u64>().ok())
+            {
+                self.next_id.fetch_max(n + 1, Ordering::Relaxed);
+            }
+            self.agents
+                .write()
+                .unwrap_or_else(|e| e.into_inner())
+                .insert(meta.id.clone(), handle);
+            out.push(AgentRecovery {
+                id: meta.id,
+                snapshot: snap.map(|s| s.0),
+                skipped_snapshots: skipped,
+                replayed,
+                damage,
+            });
+        }
+        Ok(out)
     }
 
     /// Removes an agent and stops its learner.
@@ -106,6 +232,15 @@ impl Registry {
             .remove(id);
         let handle = handle.ok_or_else(|| DiceError::NotFound(format!("agent {id:?}")))?;
         handle.stop();
+        if self.opts.durability.is_some() {
+            // Renamed first, so a crash mid-removal never leaves a folder that resumes.
+            let dir = durable::agent_dir(&self.opts.data_dir, id);
+            if dir.exists() {
+                let trash = dir.with_file_name(format!(".deleted-{id}-{}", std::process::id()));
+                std::fs::rename(&dir, &trash).map_err(|e| DiceError::io(&dir, e))?;
+                std::fs::remove_dir_all(&trash).map_err(|e| DiceError::io(&trash, e))?;
+            }
+        }
         Ok(())
     }
 
@@ -147,6 +282,7 @@ impl Registry {
         let agent = Agent::load(&self.checkpoint_dir(name)?, self.opts.device)?;
         handle.with_agent(|_, _| Ok(()))?;
         handle.install(agent, true);
+        handle.snapshot(false)?;
         Ok(())
     }
 }

@@ -2,6 +2,7 @@
 
 - `Agent`: create, pretrain, act (prior, residual, best-of-N), push, train, checkpoints.
 - `launch_server`: start a local `dice serve` process.
+- `Credentials`: bearer token and TLS for servers with auth or TLS on.
 - `VectorRunner` / `EnvRunner`: drive Gymnasium envs with an agent, one act per chunk.
 - `serve_env` / `RemoteEnv`: any Gymnasium env as the Env service, and back.
 - `save_episodes` / `load_episodes`: the demo file format.
@@ -23,6 +24,7 @@ from dice_rl.client import (
     list_checkpoints,
     server_info,
 )
+from dice_rl.credentials import Credentials
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.env_server import EnvServer, RemoteEnv, serve_env
 from dice_rl.errors import (
@@ -43,6 +45,7 @@ __all__ = [
     "ActResult",
     "ActTimings",
     "Agent",
+    "Credentials",
     "DiceError",
     "EnvRunner",
     "EnvServer",

@@ -223,16 +223,20 @@ def _count_success(episodes: Sequence[Episode]) -> int:
 
 def _upload(args: argparse.Namespace) -> int:
     from dice_rl.client import Agent
+    from dice_rl.credentials import Credentials
 
+    creds = Credentials.from_env()
     episodes, _ = _read(args.file, args.obs_keys)
     obs_dim, act_dim = _dims(args.file, episodes)
     if args.create is not None:
         overrides = [f"task.obs_dim={obs_dim}", f"task.act_dim={act_dim}", *args.set]
-        agent = Agent.create(args.server, args.create, overrides, agent_id=args.agent)
+        agent = Agent.create(
+            args.server, args.create, overrides, agent_id=args.agent, credentials=creds
+        )
     else:
         if args.set:
             raise CliError("-s/--set needs --create (it configures a new agent)")
-        agent = Agent(args.server, args.agent)
+        agent = Agent(args.server, args.agent, credentials=creds)
     try:
         if (agent.obs_dim, agent.act_dim) != (obs_dim, act_dim):
             raise CliError(

@@ -27,6 +27,7 @@ import numpy.typing as npt
 from tqdm.auto import tqdm
 
 from dice_rl._proto.dice.v1 import agent_pb2, agent_pb2_grpc
+from dice_rl.credentials import Credentials, make_channel
 from dice_rl.demos import Episode, as_proto
 from dice_rl.errors import DiceError, from_code, from_rpc_error
 from dice_rl.tensor import to_numpy, to_tensor
@@ -60,23 +61,33 @@ _BOOTSTRAP_MESSAGE_BYTES = 4 * 1024 * 1024
 _T = TypeVar("_T")
 
 
-def open_channel(address: str, max_message_bytes: int | None = None) -> grpc.Channel:
-    """An insecure channel to `address` with the message size limits raised.
+def open_channel(
+    address: str,
+    max_message_bytes: int | None = None,
+    *,
+    credentials: Credentials | None = None,
+) -> grpc.Channel:
+    """A channel to `address` with the message size limits raised.
 
     Args:
         address: `host:port` of a dice server.
         max_message_bytes: Send and receive limit; `None` asks the server
             (`GetServerInfo.max_message_bytes`) and uses its advertised limit.
+        credentials: Bearer token and/or TLS (None: plaintext, no token).
     """
     if max_message_bytes is None:
-        max_message_bytes = server_info(address).max_message_bytes or _BOOTSTRAP_MESSAGE_BYTES
+        max_message_bytes = (
+            server_info(address, credentials=credentials).max_message_bytes
+            or _BOOTSTRAP_MESSAGE_BYTES
+        )
     limit = min(int(max_message_bytes), 2**31 - 1)
-    return grpc.insecure_channel(
+    return make_channel(
         address,
-        options=[
+        [
             ("grpc.max_send_message_length", limit),
             ("grpc.max_receive_message_length", limit),
         ],
+        credentials,
     )
 
 
@@ -87,18 +98,20 @@ def _call(fn: Callable[..., _T], request: Any, timeout: float | None = None) -> 
         raise from_rpc_error(err) from None
 
 
-def server_info(address: str, *, timeout: float | None = 30.0) -> agent_pb2.ServerInfo:
+def server_info(
+    address: str, *, timeout: float | None = 30.0, credentials: Credentials | None = None
+) -> agent_pb2.ServerInfo:
     """Version, limits and presets of the server at `address`."""
-    with grpc.insecure_channel(address) as channel:
+    with make_channel(address, credentials=credentials) as channel:
         stub = agent_pb2_grpc.AgentStub(channel)
         return _call(stub.GetServerInfo, agent_pb2.GetServerInfoRequest(), timeout)
 
 
 def list_checkpoints(
-    address: str, *, timeout: float | None = 30.0
+    address: str, *, timeout: float | None = 30.0, credentials: Credentials | None = None
 ) -> list[agent_pb2.CheckpointInfo]:
     """The checkpoints in the data directory of the server at `address`."""
-    with grpc.insecure_channel(address) as channel:
+    with make_channel(address, credentials=credentials) as channel:
         stub = agent_pb2_grpc.AgentStub(channel)
         reply = _call(stub.ListCheckpoints, agent_pb2.ListCheckpointsRequest(), timeout)
         return list(reply.checkpoints)
@@ -288,6 +301,10 @@ class Agent:
         address: `host:port` of the dice server.
         agent_id: Id of an existing agent (see `Agent.create` to make one).
         timeout: Deadline of each unary call in seconds (None: no deadline).
+        credentials: Bearer token and/or TLS for servers that require them.
+        session: Continue this push session (a client that restarts passes its saved
+            `session` and `next_seq`, so a retried push is still stored at most once).
+        next_seq: Sequence number of the next push in `session`.
 
     Example:
         >>> agent = Agent("127.0.0.1:50051", "my-agent")              # doctest: +SKIP
@@ -302,17 +319,23 @@ class Agent:
         agent_id: str,
         *,
         timeout: float | None = 60.0,
+        credentials: Credentials | None = None,
+        session: str | None = None,
+        next_seq: int = 0,
         _info: agent_pb2.AgentInfo | None = None,
     ) -> None:
         self.address = address
         self.agent_id = agent_id
         self.timeout = timeout
-        self.session = uuid.uuid4().hex
-        self._next_seq = 0
+        self.session = session or uuid.uuid4().hex
+        self._next_seq = int(next_seq)
         self._push_lock = threading.Lock()
         self._closed = False
-        self.server_info = server_info(address, timeout=timeout)
-        self._channel = open_channel(address, self.server_info.max_message_bytes or None)
+        self.credentials = credentials
+        self.server_info = server_info(address, timeout=timeout, credentials=credentials)
+        self._channel = open_channel(
+            address, self.server_info.max_message_bytes or None, credentials=credentials
+        )
         self._stub = agent_pb2_grpc.AgentStub(self._channel)
         self._info = _info if _info is not None else self.describe()
 
@@ -327,6 +350,7 @@ class Agent:
         background_training: bool = False,
         checkpoint: str | None = None,
         timeout: float | None = 60.0,
+        credentials: Credentials | None = None,
     ) -> Agent:
         """Creates an agent on the server and returns a client of it.
 
@@ -340,6 +364,7 @@ class Agent:
             background_training: Run the background learner at the configured UTD ratio.
             checkpoint: Name of a saved checkpoint to start from instead of a preset.
             timeout: Deadline of each unary call in seconds.
+            credentials: Bearer token (role `admin`) and/or TLS.
         """
         req = agent_pb2.CreateAgentRequest(
             agent_id=agent_id or "",
@@ -348,11 +373,16 @@ class Agent:
             checkpoint=checkpoint or "",
             background_training=background_training,
         )
-        with grpc.insecure_channel(address) as channel:
+        with make_channel(address, credentials=credentials) as channel:
             info = _call(agent_pb2_grpc.AgentStub(channel).CreateAgent, req, timeout)
-        return cls(address, info.agent_id, timeout=timeout, _info=info)
+        return cls(address, info.agent_id, timeout=timeout, credentials=credentials, _info=info)
 
     # -- description ------------------------------------------------------------------
+
+    @property
+    def next_seq(self) -> int:
+        """Sequence number the next push of this session gets."""
+        return self._next_seq
 
     @property
     def info(self) -> agent_pb2.AgentInfo:

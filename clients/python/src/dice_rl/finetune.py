@@ -41,6 +41,7 @@ from tqdm.auto import tqdm
 from dice_rl import tasks
 from dice_rl._proto.dice.v1 import agent_pb2
 from dice_rl.client import ActMode, Agent, format_overrides
+from dice_rl.credentials import Credentials
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.gym import VectorRunner
 from dice_rl.server import Server, launch_server
@@ -308,6 +309,8 @@ def run(args: argparse.Namespace) -> int:
         if demos:
             save_episodes(out / "demos.pb", demos)
         address = args.server
+        # A remote server may want a token or TLS (DICE_TOKEN, DICE_TLS_CA, ...).
+        creds = Credentials.from_env() if address is not None else None
         if address is None:
             log_file = (out / "server.log").open("a")
             server = launch_server(
@@ -320,10 +323,10 @@ def run(args: argparse.Namespace) -> int:
         train_envs = _make_envs(args.task, args.num_envs, asynchronous=args.num_envs > 1)
         eval_envs = _make_envs(args.task, n_eval, asynchronous=n_eval > 1)
         if state:
-            agent = Agent.create(address, checkpoint=state["checkpoint"])
+            agent = Agent.create(address, checkpoint=state["checkpoint"], credentials=creds)
             log(f"resumed {state['checkpoint']} at {state['env_steps']} env steps")
         else:
-            agent = Agent.create(address, args.preset, overrides)
+            agent = Agent.create(address, args.preset, overrides, credentials=creds)
             log(f"agent {agent.agent_id}: {args.preset} {' '.join(overrides)}")
             up = agent.upload_demos(demos)
             log(f"uploaded {up.episodes} episodes, {up.steps} steps")

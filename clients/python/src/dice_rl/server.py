@@ -24,6 +24,8 @@ from typing import IO
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from dice_rl.credentials import Credentials, make_channel
+
 __all__ = ["Server", "find_binary", "launch_server", "wait_for_health"]
 
 _LISTENING = "listening on "
@@ -63,15 +65,22 @@ def find_binary(binary: str | os.PathLike[str] | None = None) -> Path:
     )
 
 
-def wait_for_health(address: str, timeout: float = 30.0, service: str = "") -> None:
+def wait_for_health(
+    address: str,
+    timeout: float = 30.0,
+    service: str = "",
+    credentials: Credentials | None = None,
+) -> None:
     """Blocks until the gRPC health service at `address` reports SERVING.
+
+    A server that is resuming its saved agents reports NOT_SERVING until they are back.
 
     Raises:
         TimeoutError: Not SERVING within `timeout` seconds.
     """
     deadline = time.monotonic() + timeout
     last: object = None
-    with grpc.insecure_channel(address) as channel:
+    with make_channel(address, credentials=credentials) as channel:
         stub = health_pb2_grpc.HealthStub(channel)
         while time.monotonic() < deadline:
             try:
@@ -180,17 +189,22 @@ def launch_server(
     env: dict[str, str] | None = None,
     stderr: IO[str] | int | None = None,
     timeout: float = 60.0,
+    resume: bool = False,
+    credentials: Credentials | None = None,
 ) -> Server:
     """Starts `dice serve --addr 127.0.0.1:0`, waits until it is healthy, returns it.
 
     Args:
-        data_dir: Data directory for checkpoints (None: a temporary one, removed on close).
+        data_dir: Data directory for checkpoints and durable agents (None: a temporary
+            one, removed on close).
         binary: The `dice` binary (see `find_binary`).
         extra_args: More `serve` flags, e.g. `["--max-message-bytes", "65536"]`.
         global_args: Flags before the subcommand, e.g. `["--threads", "1"]`.
         env: Environment of the process (None: inherit).
         stderr: Where its logs go (None: inherit).
         timeout: Seconds to wait for the `listening on` line and for health.
+        resume: Rebuild the durable agents saved in `data_dir` (`--resume`).
+        credentials: TLS material for the health check (a server with `[tls]`).
 
     Example:
         >>> with launch_server() as server:                          # doctest: +SKIP
@@ -203,8 +217,8 @@ def launch_server(
         tmp = tempfile.TemporaryDirectory(prefix="dice-data-")
         data_dir = tmp.name
     cmd = [
-        str(exe), *global_args, "serve", "--addr", "127.0.0.1:0", "--data-dir",
-        os.fspath(data_dir), *extra_args,
+        str(exe), *global_args, "serve", "--addr", "127.0.0.1:0",
+        "--resume" if resume else "--data-dir", os.fspath(data_dir), *extra_args,
     ]  # fmt: skip
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=stderr, stdin=subprocess.DEVNULL, text=True, env=env
@@ -212,7 +226,7 @@ def launch_server(
     server = Server(proc, "", Path(data_dir), tmp)
     try:
         server.address, _ = read_listening_line(proc, timeout, " ".join(cmd))
-        wait_for_health(server.address, timeout)
+        wait_for_health(server.address, timeout, credentials=credentials)
     except BaseException:
         server.close()
         raise

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Load test of `dice serve`: 64 concurrent clients for a set time with mixed traffic
+# (75% best-of-N Act, 23% PushTransitions of 4 steps, 2% Train of 1 step) against one
+# builtin agent whose background learner trains at its UTD ratio, with a replay small
+# enough (20k transitions) to fill during the run so memory must level off.
+#
+#   bash bench/load.sh [extra `dice bench load` args, e.g. --seconds 120 --clients 32]
+#
+# Builds nothing. Environment:
+#   DICE_BIN   the binary                          (default target/release/dice)
+#   THREADS    libtorch intra-op threads (server)  (default 2)
+# The last line is JSON: requests, errors by code, p50/p99 latency overall and per kind,
+# the server's RSS at start / end / peak and over the part of the run with the replay full.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+dice=${DICE_BIN:-target/release/dice}
+[[ -x $dice ]] || { echo "no $dice: run bash scripts/setup.sh first" >&2; exit 1; }
+out=$(mktemp -d)
+RUST_LOG=${RUST_LOG:-warn} "$dice" --threads "${THREADS:-2}" serve --addr 127.0.0.1:0 \
+  --data-dir "$out/data" > "$out/serve.out" 2> "$out/serve.log" &
+pid=$!
+trap 'kill "$pid" 2>/dev/null || true; wait "$pid" 2>/dev/null || true; rm -rf "$out"' EXIT
+for _ in $(seq 300); do
+  addr=$(sed -n 's/^listening on //p' "$out/serve.out")
+  [[ -n $addr ]] && break
+  sleep 0.1
+done
+[[ -n ${addr:-} ]] || { echo "dice serve did not start:" >&2; cat "$out/serve.log" >&2; exit 1; }
+RUST_LOG=${RUST_LOG:-warn} "$dice" --threads 1 bench load --server "$addr" --server-pid "$pid" "$@" \
+  > "$out/report.json"
+python3 - "$out/report.json" <<'PY'
+import json, sys
+r = json.loads(open(sys.argv[1]).read().strip().splitlines()[-1])
+print(f'{r["clients"]} clients, {r["seconds"]:.0f} s: {r["requests"]} requests, errors {r["errors"] or "none"}, '
+      f'p50 {r["p50_ms"]:.2f} ms, p99 {r["p99_ms"]:.2f} ms')
+for k, v in r["kinds"].items():
+    print(f'  {k:<5} {v["ok"]:>7} ok  p50 {v["p50_ms"]:7.2f} ms  p99 {v["p99_ms"]:7.2f} ms')
+print(f'server RSS {r["rss_start_mib"]:.0f} MiB at start, {r["rss_end_mib"]:.0f} at end, peak {r["rss_max_mib"]:.0f}; '
+      f'replay full: {r["rss_full_first_mib"]:.0f} -> {r["rss_full_last_mib"]:.0f} MiB; '
+      f'{r["online_transitions"]} online transitions, {r["grad_steps"]} gradient steps')
+print(json.dumps(r))
+PY
