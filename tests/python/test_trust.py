@@ -508,6 +508,10 @@ def test_limits_refuse_with_resource_exhausted_and_name_the_limit(
         with pytest.raises(dice_rl.ResourceExhaustedError, match="max_staged_steps"):
             a.push(**p.batch(3, 100))
         assert a.stats().staged_steps == 8, "a refused push stores nothing"
+        ending = p.batch(3, 100)
+        ending["terminated"][0] = True  # ends the open episode first: 2 steps stay open
+        a.push(**ending)
+        assert a.stats().staged_steps == 2
         # One request in flight per agent: a second concurrent Train is refused at once.
         errors: list[Exception] = []
 
@@ -523,4 +527,23 @@ def test_limits_refuse_with_resource_exhausted_and_name_the_limit(
         for t in threads:
             t.join(timeout=120)
         assert len(errors) == 1 and "max_concurrent_requests" in str(errors[0])
+        a.close()
+
+
+def test_an_act_past_its_deadline_is_dropped_from_the_batch(
+    tmp_path: Path, demos: list[dice_rl.Episode]
+) -> None:
+    # The batcher waits up to 300 ms for company: a 50 ms deadline expires in the queue.
+    with launch(tmp_path / "data", "--max-wait-us", "300000") as server:
+        a = pretrained(server.address, demos)
+        hasty = dice_rl.Agent(server.address, a.agent_id, timeout=0.05)
+        with pytest.raises(dice_rl.DiceError) as err:
+            hasty.act(np.zeros((1, OBS), np.float32))
+        assert err.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
+        t0 = time.monotonic()
+        while a.stats().act_dropped == 0 and time.monotonic() - t0 < 10:
+            time.sleep(0.05)
+        assert a.stats().act_dropped == 1, "dropped before the forward pass"
+        assert a.act(np.zeros((1, OBS), np.float32)).chunks.shape == (1, 4, ACT)
+        hasty.close()
         a.close()

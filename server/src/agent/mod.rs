@@ -499,6 +499,11 @@ impl Agent {
         self.stager.staged_steps()
     }
 
+    /// Steps staged in the open episode of `env_id`.
+    pub fn staged_for(&self, env_id: u64) -> usize {
+        self.stager.episode_len(env_id)
+    }
+
     /// Checks a raw step the way [`Agent::observe_step`] will, without storing anything.
     pub fn check_step(&self, step: &Step<'_>) -> Result<()> {
         Ok(self

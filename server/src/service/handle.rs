@@ -367,14 +367,13 @@ impl AgentHandle {
                 }
                 _ => {}
             }
-            let staged = agent.staged_steps();
-            if staged + steps.len() > self.max_staged_steps {
+            let (staged, after) = (agent.staged_steps(), staged_after(agent, steps));
+            if after > self.max_staged_steps {
                 return Err(DiceError::ResourceExhausted(format!(
-                    "agent {:?} holds {staged} steps of unfinished episodes; {} more would pass \
-                     limits.max_staged_steps = {} (end episodes with terminated or truncated)",
-                    self.id,
-                    steps.len(),
-                    self.max_staged_steps
+                    "agent {:?} would hold {after} steps of unfinished episodes after this push \
+                     ({staged} now), past limits.max_staged_steps = {} (end episodes with \
+                     terminated or truncated)",
+                    self.id, self.max_staged_steps
                 )));
             }
             for (i, s) in steps.iter().enumerate() {
@@ -522,6 +521,23 @@ impl AgentHandle {
         self.flags.stopped.store(true, Ordering::Release);
         self.wake();
     }
+}
+
+/// Steps the agent would hold in unfinished episodes after storing `steps`.
+fn staged_after(agent: &Agent, steps: &[PushedStep]) -> usize {
+    let mut open: HashMap<u64, usize> = HashMap::new();
+    for s in steps {
+        let n = open
+            .entry(s.env_id)
+            .or_insert_with(|| agent.staged_for(s.env_id));
+        *n = if s.terminated || s.truncated {
+            0
+        } else {
+            *n + 1
+        };
+    }
+    let before: usize = open.keys().map(|&e| agent.staged_for(e)).sum();
+    agent.staged_steps() - before + open.values().sum::<usize>()
 }
 
 /// The engine's view of a pushed step.

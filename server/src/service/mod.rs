@@ -167,33 +167,9 @@ pub async fn serve_agents(
     let settings = opts.settings.clone();
     let auth = Arc::new(settings.auth().context("[auth] settings")?);
     let tls = settings.tls_config().context("[tls] settings")?;
-    let durability =
-        (settings.durability.enabled || opts.resume).then(|| settings.durability.clone());
-    if durability.is_some() && !opts.resume {
-        let existing = durable::agent_dirs(&opts.data_dir)?;
-        anyhow::ensure!(
-            existing.is_empty(),
-            "{} already holds {} durable agent(s); continue them with `dice serve --resume {}` \
-             or pick an empty --data-dir",
-            opts.data_dir.join("durable").display(),
-            existing.len(),
-            opts.data_dir.display()
-        );
-    }
-    let l = &settings.limits;
-    let registry = Arc::new(Registry::new(RegistryOptions {
-        data_dir: opts.data_dir.clone(),
-        device: opts.device,
-        limits: opts.limits,
-        quota: gate::QuotaLimits {
-            max_concurrent_requests: l.max_concurrent_requests,
-            max_queued_rows: l.max_queued_rows,
-            max_staged_steps: l.max_staged_steps,
-        },
-        max_agents: l.max_agents,
-        durability: durability.clone(),
-    }));
-    let limit = l.max_message_bytes;
+    let registry = Arc::new(registry_for(&opts)?);
+    let durability = registry.opts.durability.clone();
+    let limit = settings.limits.max_message_bytes;
     let gate = gate::Gate::new();
     let svc = agent::AgentService::new(registry.clone(), Arc::new(opts), gate.clone());
     let (reporter, health) = tonic_health::server::health_reporter();
@@ -235,8 +211,8 @@ pub async fn serve_agents(
         .await
         .context("recovery task")?
         .context("resuming the durable agents")?;
+    // Printed whatever the log level: what came back, and any damage, by file.
     for r in &recovered {
-        tracing::info!("resumed {r}");
         eprintln!("resumed {r}");
     }
     gate.open();
@@ -250,27 +226,74 @@ pub async fn serve_agents(
             anyhow::bail!("the server stopped on its own");
         }
     }
+    if let Some(bg) = background {
+        bg.abort();
+    }
+    set_health(ServingStatus::NotServing).await;
+    drain(
+        &gate,
+        &registry,
+        Duration::from_secs(settings.shutdown.drain_timeout_s),
+    )
+    .await;
+    let _ = stop_tx.send(());
+    server.await.context("server task")??;
+    Ok(())
+}
+
+/// The registry `opts` asks for; refuses to start durability over saved agents without
+/// `resume` (they would be overwritten).
+fn registry_for(opts: &ServeOptions) -> anyhow::Result<Registry> {
+    let s = &opts.settings;
+    let durability = (s.durability.enabled || opts.resume).then(|| s.durability.clone());
+    if durability.is_some() && !opts.resume {
+        let existing = durable::agent_dirs(&opts.data_dir)?;
+        anyhow::ensure!(
+            existing.is_empty(),
+            "{} already holds {} durable agent(s); continue them with `dice serve --resume {}` \
+             or pick an empty --data-dir",
+            opts.data_dir.join("durable").display(),
+            existing.len(),
+            opts.data_dir.display()
+        );
+    }
+    let l = &s.limits;
+    Ok(Registry::new(RegistryOptions {
+        data_dir: opts.data_dir.clone(),
+        device: opts.device,
+        limits: opts.limits,
+        quota: gate::QuotaLimits {
+            max_concurrent_requests: l.max_concurrent_requests,
+            max_queued_rows: l.max_queued_rows,
+            max_staged_steps: l.max_staged_steps,
+        },
+        max_agents: l.max_agents,
+        durability,
+    }))
+}
+
+/// Stops admitting work, waits up to `timeout` for in-flight calls, stops the learners
+/// and writes a final snapshot of every durable agent that changed.
+async fn drain(gate: &gate::Gate, registry: &Arc<Registry>, timeout: Duration) {
     tracing::info!(
         "shutting down: draining {} in-flight request(s)",
         gate.in_flight()
     );
     gate.begin_drain();
-    set_health(ServingStatus::NotServing).await;
-    let drain = Duration::from_secs(settings.shutdown.drain_timeout_s);
-    if tokio::time::timeout(drain, gate.drained()).await.is_err() {
+    if tokio::time::timeout(timeout, gate.drained()).await.is_err() {
         tracing::warn!(
-            "{} request(s) still in flight after {drain:?} (shutdown.drain_timeout_s); \
+            "{} request(s) still in flight after {timeout:?} (shutdown.drain_timeout_s); \
              stopping anyway",
             gate.in_flight()
         );
     }
-    if let Some(bg) = background {
-        bg.abort();
-    }
     let reg = registry.clone();
-    tokio::task::spawn_blocking(move || {
+    let done = tokio::task::spawn_blocking(move || {
         for h in reg.list() {
             h.stop();
+            if let Err(e) = h.sync_journal() {
+                tracing::error!(agent = %h.id, "log fsync failed: {e}");
+            }
             match h.snapshot(true) {
                 Ok(Some(dir)) => tracing::info!(agent = %h.id, "final snapshot {}", dir.display()),
                 Ok(None) => {}
@@ -278,11 +301,10 @@ pub async fn serve_agents(
             }
         }
     })
-    .await
-    .context("final snapshots")?;
-    let _ = stop_tx.send(());
-    server.await.context("server task")??;
-    Ok(())
+    .await;
+    if done.is_err() {
+        tracing::error!("the final snapshot task panicked");
+    }
 }
 
 /// Flushes logs on the `interval` fsync policy and writes periodic snapshots.
