@@ -134,6 +134,12 @@ enum Cmd {
         /// Agent service to use; without it one runs in this process.
         #[arg(long)]
         server: Option<String>,
+        /// Bearer token for `--server` (default: $DICE_TOKEN).
+        #[arg(long, env = "DICE_TOKEN", hide_env_values = true)]
+        token: Option<String>,
+        /// PEM CA of a TLS `--server` (connects with TLS when given).
+        #[arg(long, value_name = "PEM")]
+        tls_ca: Option<PathBuf>,
         /// Data folder of the in-process server.
         #[arg(long, default_value = "dice-data")]
         data_dir: PathBuf,
@@ -502,6 +508,8 @@ fn main() -> Result<()> {
             eval_episodes,
             seed,
             server,
+            token,
+            tls_ca,
             data_dir,
             checkpoint,
             json,
@@ -534,6 +542,13 @@ fn main() -> Result<()> {
                     seed,
                     checkpoint,
                     progress: !quiet,
+                    connect: dice_client::ConnectOptions {
+                        token,
+                        tls: tls_ca
+                            .map(dice_client::TlsOptions::with_ca_file)
+                            .transpose()
+                            .context("--tls-ca")?,
+                    },
                 })
                 .await
             })?;

@@ -9,6 +9,10 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 fn sample_twice(kind: &str) -> (Tensor, Tensor, Tensor) {
+    // Every test of this binary runs on one intra-op thread: the thread count is process
+    // wide, and a GEMM split over a different count rounds differently, so a parallel
+    // test switching it between the two samples would break bit-equality.
+    tch::set_num_threads(1);
     tch::manual_seed(3);
     let cfg = tiny_config(&[&format!("prior.kind=\"{kind}\"")]);
     let vs = VarStore::new(Device::Cpu);

@@ -266,6 +266,7 @@ async fn run_finetune_against_two_env_services() {
         seed: 7,
         checkpoint: Some("ft-ckpt".into()),
         progress: false,
+        connect: Default::default(),
     };
     let report = run_finetune(&opts).await.expect("run_finetune");
     println!("{}", serde_json::to_string(&report).unwrap_or_default());

@@ -56,6 +56,8 @@ pub struct FinetuneOptions {
     pub checkpoint: Option<String>,
     /// Show progress bars on stderr.
     pub progress: bool,
+    /// Token and TLS for the agent service.
+    pub connect: crate::ConnectOptions,
 }
 
 /// What a finetuning run did, as printed by `dice finetune --json`.

@@ -157,7 +157,7 @@ async fn pretrain(client: &AgentClient, agent_id: &str, show: bool) -> anyhow::R
 /// Everything before the first evaluation.
 pub(crate) async fn setup(opts: &FinetuneOptions) -> anyhow::Result<(Run, SetupInfo)> {
     let (envs, client) = tokio::join!(connect_envs(&opts.env_endpoints), async {
-        AgentClient::connect(&opts.server)
+        AgentClient::connect_with(&opts.server, &opts.connect)
             .await
             .with_context(|| format!("agent service at {}", opts.server))
     });
@@ -229,6 +229,7 @@ mod tests {
             seed: 7,
             checkpoint: None,
             progress: false,
+            connect: Default::default(),
         };
         assert_eq!(
             overrides(&opts, &spec()),
