@@ -59,14 +59,20 @@ def run_dice(*args: str | os.PathLike[str], timeout: float = 300) -> subprocess.
     return proc
 
 
-def start_server(data_dir: Path, *extra_args: str) -> dice_rl.Server:
-    """`dice serve` on 127.0.0.1:0 with one intra-op thread."""
+def start_server(
+    data_dir: Path, *extra_args: str, resume: bool = False, log: Path | None = None
+) -> dice_rl.Server:
+    """`dice serve` on 127.0.0.1:0 with one intra-op thread (`--resume` with `resume`;
+    stderr appended to `log` when given)."""
+    stderr = open(log, "a") if log is not None else None  # noqa: SIM115 - the process owns it
     return dice_rl.launch_server(
         data_dir,
         binary=dice_binary(),
         extra_args=extra_args,
         global_args=GLOBAL_ARGS,
         env=CHILD_ENV,
+        resume=resume,
+        stderr=stderr,
     )
 
 

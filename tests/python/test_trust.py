@@ -27,24 +27,11 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 import dice_rl
 
-from conftest import CHILD_ENV, GLOBAL_ARGS, SMALL, dice_binary
+from conftest import CHILD_ENV, GLOBAL_ARGS, SMALL, dice_binary, start_server
 
 OBS, ACT = 6, 2  # the builtin task
 STEPS = 600  # a Train call long enough to be in flight when SIGTERM arrives
 DURABLE = '[durability]\nenabled = true\nfsync = "{fsync}"\nsnapshot_every_s = {every}\n'
-
-
-def launch(data: Path, *args: str, resume: bool = False, log: Path | None = None) -> dice_rl.Server:
-    stderr = open(log, "a") if log is not None else None  # noqa: SIM115 - the process owns it
-    return dice_rl.launch_server(
-        data,
-        binary=dice_binary(),
-        extra_args=args,
-        global_args=GLOBAL_ARGS,
-        env=CHILD_ENV,
-        resume=resume,
-        stderr=stderr,
-    )
 
 
 def config(tmp: Path, text: str) -> str:
@@ -144,7 +131,7 @@ def test_kill_9_during_training_then_resume_stores_every_acked_push_exactly_once
 ) -> None:
     data = tmp_path / "data"
     cfg = config(tmp_path, DURABLE.format(fsync="always", every=1))
-    server = launch(data, "--config", cfg)
+    server = start_server(data, "--config", cfg)
     agent = pretrained(server.address, demos, background_training=True)
     pushers = [
         Pusher(dice_rl.Agent(server.address, "durable"), env_id=i, rng=np.random.default_rng(i))
@@ -173,7 +160,7 @@ def test_kill_9_during_training_then_resume_stores_every_acked_push_exactly_once
     agent.close()
     assert sum(len(p.acked) for p in pushers) > 60
 
-    resumed = launch(data, "--config", cfg, resume=True, log=tmp_path / "resume.log")
+    resumed = start_server(data, "--config", cfg, resume=True, log=tmp_path / "resume.log")
     try:
         # The unanswered pushes are re-sent with their original numbers; the last acked
         # one is re-sent too and must come back as a duplicate.
@@ -229,7 +216,7 @@ def test_sigterm_drains_in_flight_work_snapshots_and_exits_0(
         tmp_path,
         DURABLE.format(fsync="interval", every=0) + "\n[shutdown]\ndrain_timeout_s = 300\n",
     )
-    server = launch(data, "--config", cfg)
+    server = start_server(data, "--config", cfg)
     agent = pretrained(server.address, demos)
     result: dict[str, dict] = {}
 
@@ -266,7 +253,7 @@ def test_sigterm_drains_in_flight_work_snapshots_and_exits_0(
     agent.close()
     server.close()
     # The final snapshot is what a resume starts from.
-    with launch(data, "--config", cfg, resume=True) as again:
+    with start_server(data, "--config", cfg, resume=True) as again:
         a = dice_rl.Agent(again.address, "durable")
         assert a.stats().counters.grad_steps == result["train"]["grad_steps"]
         a.close()
@@ -289,7 +276,7 @@ def test_damaged_log_and_snapshot_are_reported_and_recovery_keeps_what_precedes(
 ) -> None:
     data = tmp_path / "data"
     cfg = config(tmp_path, DURABLE.format(fsync="never", every=0))
-    server = launch(data, "--config", cfg)
+    server = start_server(data, "--config", cfg)
     agent = pretrained(server.address, demos)
     p = Pusher(agent, env_id=0, rng=np.random.default_rng(0))
     for _ in range(10):
@@ -307,7 +294,7 @@ def test_damaged_log_and_snapshot_are_reported_and_recovery_keeps_what_precedes(
     with segment.open("r+b") as f:
         f.truncate(off + length // 2)
     log = tmp_path / "resume1.log"
-    with launch(data, "--config", cfg, resume=True, log=log) as s:
+    with start_server(data, "--config", cfg, resume=True, log=log) as s:
         a = dice_rl.Agent(s.address, "durable")
         assert a.stats().counters.env_steps == 18
         a.close()
@@ -328,7 +315,7 @@ def test_damaged_log_and_snapshot_are_reported_and_recovery_keeps_what_precedes(
     raw[off5 + 20] ^= 0xFF
     segment.write_bytes(bytes(raw))
     log = tmp_path / "resume2.log"
-    with launch(data, "--config", cfg, resume=True, log=log) as s:
+    with start_server(data, "--config", cfg, resume=True, log=log) as s:
         a = dice_rl.Agent(s.address, "durable")
         assert a.stats().counters.env_steps == 8  # pushes 1-4
         a.close()
@@ -342,7 +329,7 @@ def test_resume_refuses_a_data_dir_in_use_and_deleted_agents_stay_deleted(
 ) -> None:
     data = tmp_path / "data"
     cfg = config(tmp_path, DURABLE.format(fsync="never", every=0))
-    with launch(data, "--config", cfg) as server:
+    with start_server(data, "--config", cfg) as server:
         pretrained(server.address, demos).close()
         gone = dice_rl.Agent.create(server.address, "builtin", SMALL, agent_id="gone")
         assert (data / "durable" / "gone" / "agent.json").exists()
@@ -353,7 +340,7 @@ def test_resume_refuses_a_data_dir_in_use_and_deleted_agents_stay_deleted(
         [*cmd, "--config", cfg], capture_output=True, text=True, env=CHILD_ENV, timeout=60
     )
     assert proc.returncode != 0 and "--resume" in proc.stderr, proc.stderr
-    with launch(data, "--config", cfg, resume=True) as server:
+    with start_server(data, "--config", cfg, resume=True) as server:
         ids = [a.agent_id for a in _list_agents(server.address)]
         assert "durable" in ids and "gone" not in ids
 
@@ -491,7 +478,7 @@ def test_limits_refuse_with_resource_exhausted_and_name_the_limit(
         "[limits]\nmax_rows_per_request = 8\nmax_agents = 2\nmax_staged_steps = 10\n"
         "max_concurrent_requests = 1\n",
     )
-    with launch(tmp_path / "data", "--config", cfg) as server:
+    with start_server(tmp_path / "data", "--config", cfg) as server:
         a = dice_rl.Agent.create(server.address, "builtin", SMALL)
         a.upload_demos(demos)
         a.pretrain(progress=False)
@@ -534,7 +521,7 @@ def test_an_act_past_its_deadline_is_dropped_from_the_batch(
     tmp_path: Path, demos: list[dice_rl.Episode]
 ) -> None:
     # The batcher waits up to 300 ms for company: a 50 ms deadline expires in the queue.
-    with launch(tmp_path / "data", "--max-wait-us", "300000") as server:
+    with start_server(tmp_path / "data", "--max-wait-us", "300000") as server:
         a = pretrained(server.address, demos)
         hasty = dice_rl.Agent(server.address, a.agent_id, timeout=0.05)
         with pytest.raises(dice_rl.DiceError) as err:

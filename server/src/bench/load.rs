@@ -2,6 +2,7 @@
 //! Train) against a running server for a set time; counts requests and errors by code,
 //! latency percentiles per kind, and the server's resident memory over the run.
 
+use super::serve::builtin_agent;
 use anyhow::{Context, Result};
 use dice_client::{act_request, pb, AgentClient, ConnectOptions, Transitions};
 use serde::Serialize;
@@ -102,38 +103,17 @@ fn percentiles(v: &mut [f64]) -> (f64, f64) {
     (at(0.5), at(0.99))
 }
 
-/// A builtin agent with demos, pretrained briefly, background training on.
-async fn make_agent(client: &AgentClient, opts: &LoadOptions) -> Result<(String, usize, usize)> {
-    let demos = crate::envs::collect_demos("builtin", 10, 0.5, opts.seed, true)?;
-    let (o, a) = (demos[0].obs_dim, demos[0].act_dim);
-    let info = client
-        .create_agent(pb::CreateAgentRequest {
-            preset: "builtin".into(),
-            overrides: vec![
-                "pretrain.steps=100".into(),
-                format!("replay.capacity={}", opts.replay_capacity),
-                "finetune.learning_starts=0".into(),
-                format!("seed={}", opts.seed),
-            ],
-            background_training: true,
-            ..Default::default()
-        })
-        .await?;
-    let eps = demos
-        .iter()
-        .map(|d| dice_client::demos::episode(&d.obs, &d.actions, &d.rewards, d.terminated, o, a))
-        .collect();
-    client.upload_demos(&info.agent_id, eps).await?;
-    client.pretrain(&info.agent_id, 0, |_| {}).await?;
-    Ok((info.agent_id, o, a))
-}
-
 /// Runs the load and reports; errors are counted, never fatal.
 pub async fn bench_load(opts: &LoadOptions) -> Result<LoadReport> {
     let admin = AgentClient::connect_with(&opts.server, &opts.connect)
         .await
         .with_context(|| format!("connecting to {}", opts.server))?;
-    let (agent, o, a) = make_agent(&admin, opts).await?;
+    let extra = [
+        format!("replay.capacity={}", opts.replay_capacity),
+        "finetune.learning_starts=0".into(),
+        format!("seed={}", opts.seed),
+    ];
+    let (agent, o, a) = builtin_agent(&admin, "builtin", &extra, true, opts.seed).await?;
     let g0 = admin
         .stats(&agent)
         .await?

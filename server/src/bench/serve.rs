@@ -82,7 +82,7 @@ pub async fn bench_serve(
     )
     .await?;
     let client = AgentClient::connect(&on).await?;
-    let (id, obs_dim) = pretrained(&client, &opts.preset).await?;
+    let (id, obs_dim, _) = builtin_agent(&client, &opts.preset, &[], false, 0).await?;
     client.save_checkpoint(&id, "bench-serve").await?;
     let off_client = AgentClient::connect(&off).await?;
     let off_id = off_client
@@ -131,19 +131,29 @@ async fn start(data_dir: &Path, limits: BatchLimits, device: tch::Device) -> Res
     Ok(addr)
 }
 
-/// A `preset` agent on the built-in task, briefly pretrained (timing does not depend on
-/// the weights' quality). Returns its id and observation size.
-async fn pretrained(client: &AgentClient, preset: &str) -> Result<(String, usize)> {
-    let demos = crate::envs::collect_demos("builtin", 10, 0.5, 0, true)?;
+/// A `preset` agent on the built-in task, pretrained on 10 expert demos (briefly: the
+/// timings of the serving and load benchmarks do not depend on the weights' quality).
+/// Returns its id, observation size and action size.
+pub(crate) async fn builtin_agent(
+    client: &AgentClient,
+    preset: &str,
+    extra: &[String],
+    background_training: bool,
+    seed: u64,
+) -> Result<(String, usize, usize)> {
+    let demos = crate::envs::collect_demos("builtin", 10, 0.5, seed, true)?;
     let (o, a) = (demos[0].obs_dim, demos[0].act_dim);
+    let mut overrides = vec![
+        format!("task.obs_dim={o}"),
+        format!("task.act_dim={a}"),
+        "pretrain.steps=50".into(),
+    ];
+    overrides.extend_from_slice(extra);
     let info = client
         .create_agent(pb::CreateAgentRequest {
             preset: preset.into(),
-            overrides: vec![
-                format!("task.obs_dim={o}"),
-                format!("task.act_dim={a}"),
-                "pretrain.steps=50".into(),
-            ],
+            overrides,
+            background_training,
             ..Default::default()
         })
         .await?;
@@ -153,7 +163,7 @@ async fn pretrained(client: &AgentClient, preset: &str) -> Result<(String, usize
         .collect();
     client.upload_demos(&info.agent_id, eps).await?;
     client.pretrain(&info.agent_id, 0, |_| {}).await?;
-    Ok((info.agent_id, o))
+    Ok((info.agent_id, o, a))
 }
 
 fn inprocess_ms(dir: &Path, device: tch::Device, k: u32) -> Result<f64> {

@@ -170,6 +170,7 @@ pub async fn serve_agents(
     let registry = Arc::new(registry_for(&opts)?);
     let durability = registry.opts.durability.clone();
     let limit = settings.limits.max_message_bytes;
+    let resume = opts.resume;
     let gate = gate::Gate::new();
     let svc = agent::AgentService::new(registry.clone(), Arc::new(opts), gate.clone());
     let (reporter, health) = tonic_health::server::health_reporter();
@@ -185,7 +186,13 @@ pub async fn serve_agents(
                 .await;
         }
     };
-    set_health(ServingStatus::NotServing).await;
+    // Without --resume there is nothing to load: serve from the first connection.
+    if resume {
+        set_health(ServingStatus::NotServing).await;
+    } else {
+        gate.open();
+        set_health(ServingStatus::Serving).await;
+    }
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = tls {
         builder = builder.tls_config(tls).context("TLS configuration")?;
@@ -206,17 +213,19 @@ pub async fn serve_agents(
         });
     let mut server = tokio::spawn(server);
 
-    let reg = registry.clone();
-    let recovered = tokio::task::spawn_blocking(move || reg.recover())
-        .await
-        .context("recovery task")?
-        .context("resuming the durable agents")?;
-    // Printed whatever the log level: what came back, and any damage, by file.
-    for r in &recovered {
-        eprintln!("resumed {r}");
+    if resume {
+        let reg = registry.clone();
+        let recovered = tokio::task::spawn_blocking(move || reg.recover())
+            .await
+            .context("recovery task")?
+            .context("resuming the durable agents")?;
+        // Printed whatever the log level: what came back, and any damage, by file.
+        for r in &recovered {
+            eprintln!("resumed {r}");
+        }
+        gate.open();
+        set_health(ServingStatus::Serving).await;
     }
-    gate.open();
-    set_health(ServingStatus::Serving).await;
     let background = durability.map(|d| tokio::spawn(durability_loop(registry.clone(), d)));
 
     tokio::select! {
