@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Load test of `dice serve`: 64 concurrent clients for a set time with mixed traffic
-# (75% best-of-N Act, 23% PushTransitions of 4 steps, 2% Train of 1 step) against one
-# builtin agent whose background learner trains at its UTD ratio, with a replay small
-# enough (20k transitions) to fill during the run so memory must level off.
+# Load test of `dice serve`: 64 concurrent clients for 120 s with mixed traffic (75%
+# best-of-N Act, 23% PushTransitions of 4 steps, 2% Train of 1 step) against one builtin
+# agent whose background learner trains at its UTD ratio (its rate limiter holds pushes
+# while it is behind, which is most of the push latency), with a replay small enough
+# (2,000 transitions) to fill in about a minute, so memory must level off after.
 #
 #   bash bench/load.sh [extra `dice bench load` args, e.g. --seconds 120 --clients 32]
 #

@@ -210,10 +210,31 @@ async fn bind(addr: &str) -> Result<tokio::net::TcpListener> {
     Ok(listener)
 }
 
+/// Most threads running engine work (pushes, training, checkpoints) at once; more wait in
+/// tokio's queue instead of each holding a thread (and its malloc arena).
+const MAX_BLOCKING_THREADS: usize = 64;
+
 fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
         .enable_all()
+        .max_blocking_threads(MAX_BLOCKING_THREADS)
         .build()?)
+}
+
+/// glibc gives every thread that allocates its own arena (up to 8 per core), and the
+/// server's many short-lived engine threads leave each one fragmented: under 64 clients
+/// RSS measured 1.3 GiB with the default and 0.6-0.7 GiB with 2 arenas
+/// (`bash bench/load.sh`). Four arenas keep contention low on the few cores we use.
+/// `MALLOC_ARENA_MAX` in the environment still wins.
+fn limit_malloc_arenas() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
+        // SAFETY: mallopt only tunes the allocator; it is called before any other thread
+        // exists.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, 4);
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -272,13 +293,14 @@ enum BenchCmd {
         #[arg(long, default_value_t = 64)]
         clients: usize,
         /// Timed seconds.
-        #[arg(long, default_value_t = 60.0)]
+        #[arg(long, default_value_t = 120.0)]
         seconds: f64,
         /// Server process id, for its RSS (0: not measured).
         #[arg(long, default_value_t = 0)]
         server_pid: u32,
-        /// Replay capacity of the load agent (small so the run fills it).
-        #[arg(long, default_value_t = 20_000)]
+        /// Replay capacity of the load agent (small, so the run fills it in about a
+        /// minute under the rate limiter and RSS can be watched with the replay full).
+        #[arg(long, default_value_t = 2_000)]
         replay_capacity: usize,
         /// Bearer token (default: $DICE_TOKEN).
         #[arg(long, env = "DICE_TOKEN", hide_env_values = true)]
@@ -296,6 +318,7 @@ enum BenchCmd {
 }
 
 fn main() -> Result<()> {
+    limit_malloc_arenas();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

@@ -460,6 +460,7 @@ impl agent_server::Agent for AgentService {
         let steps = convert::pushed_steps(&req, Dims::of(&cfg)).map_err(status_of)?;
         self.check_rows("obs", steps.len())?;
         let record = handle.durable().then(|| req.encode_to_vec());
+        handle.wait_for_learner().await;
         let ack =
             blocking(move || handle.push(&req.session, req.seq_no, &steps, record.as_deref()))
                 .await?;

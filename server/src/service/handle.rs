@@ -340,7 +340,8 @@ impl AgentHandle {
         }
     }
 
-    /// Stores a validated batch of steps unless `(session, seq_no)` was stored before. With
+    /// Stores a validated batch of steps unless `(session, seq_no)` was stored before (the
+    /// service first waits out the rate limiter, [`AgentHandle::wait_for_learner`]). With
     /// durability on, `record` (the encoded request) is in the log before anything is
     /// applied; every step is checked first, so the log never holds a batch that fails.
     pub fn push(
@@ -351,7 +352,6 @@ impl AgentHandle {
         record: Option<&[u8]>,
     ) -> Result<PushAck> {
         self.require_ready()?;
-        self.wait_for_learner();
         self.flags.push_waiters.fetch_add(1, Ordering::AcqRel);
         let ack = self.with_agent(|agent, eng| {
             match eng.sessions.get(session) {

@@ -12,31 +12,34 @@ use std::time::{Duration, Instant};
 const PUBLISH_EVERY_STEPS: u64 = 8;
 /// Longest a push is held back by the rate limiter.
 const PUSH_THROTTLE_MAX: Duration = Duration::from_secs(30);
+/// How often a held push checks the learner again.
+const PUSH_THROTTLE_POLL: Duration = Duration::from_millis(5);
 /// Longest the learner waits for queued pushes between two steps.
 const PUSH_YIELD_MAX: Duration = Duration::from_millis(50);
 
 impl AgentHandle {
+    /// Whether the background learner is more than one round (`utd` steps) behind its
+    /// target, so a push should wait.
+    fn learner_behind(&self) -> bool {
+        let cfg = self.config();
+        let counters = Counters {
+            env_steps: self.flags.env_steps.load(Ordering::Relaxed),
+            grad_steps: self.flags.grad_steps.load(Ordering::Relaxed),
+            ..Default::default()
+        };
+        let lag = grad_steps_due(&cfg, &counters).saturating_sub(counters.grad_steps);
+        self.flags.background.load(Ordering::Acquire) && lag > cfg.finetune.utd as u64
+    }
+
     /// With the background learner on, holds a push while the learner is more than one
-    /// round (`utd` steps) behind its target, so simulators cannot outrun the configured
-    /// update-to-data ratio (a rate limiter, as in Reverb's `SampleToInsertRatio`). Gives
-    /// up after `PUSH_THROTTLE_MAX` so a stalled learner never blocks data for good.
-    pub(super) fn wait_for_learner(&self) {
+    /// round behind, so simulators cannot outrun the configured update-to-data ratio (a
+    /// rate limiter, as in Reverb's `SampleToInsertRatio`). Gives up after
+    /// `PUSH_THROTTLE_MAX` so a stalled learner never blocks data for good. Waits on the
+    /// async runtime, so held pushes occupy no thread.
+    pub async fn wait_for_learner(&self) {
         let t0 = Instant::now();
-        loop {
-            let cfg = self.config();
-            let counters = Counters {
-                env_steps: self.flags.env_steps.load(Ordering::Relaxed),
-                grad_steps: self.flags.grad_steps.load(Ordering::Relaxed),
-                ..Default::default()
-            };
-            let lag = grad_steps_due(&cfg, &counters).saturating_sub(counters.grad_steps);
-            let on = self.flags.background.load(Ordering::Acquire);
-            if !on || lag <= cfg.finetune.utd as u64 || t0.elapsed() > PUSH_THROTTLE_MAX {
-                return;
-            }
-            let (lock, cv) = &self.flags.wake;
-            let guard = lock.lock().unwrap_or_else(|e| e.into_inner());
-            let _ = cv.wait_timeout(guard, Duration::from_millis(20));
+        while self.learner_behind() && t0.elapsed() < PUSH_THROTTLE_MAX {
+            tokio::time::sleep(PUSH_THROTTLE_POLL).await;
         }
     }
 
