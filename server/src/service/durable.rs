@@ -17,7 +17,7 @@
 use super::convert::{self, Dims};
 use super::handle::AgentHandle;
 use super::settings::{DurabilitySettings, FsyncPolicy};
-use super::wal::{Wal, WalOptions};
+use super::wal::{dir_entries, Wal, WalOptions};
 use crate::agent::Agent;
 use crate::config::Config;
 use crate::error::{DiceError, Result};
@@ -240,19 +240,10 @@ impl Journal {
 
 /// Snapshots of an agent folder, newest first.
 fn list_snapshots(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
-    let snaps = dir.join("snapshots");
-    let mut out = Vec::new();
-    let rd = match std::fs::read_dir(&snaps) {
-        Ok(rd) => rd,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-        Err(e) => return Err(DiceError::io(&snaps, e)),
-    };
-    for entry in rd {
-        let entry = entry.map_err(|e| DiceError::io(&snaps, e))?;
-        if let Ok(lsn) = entry.file_name().to_string_lossy().parse::<u64>() {
-            out.push((lsn, entry.path()));
-        }
-    }
+    let mut out: Vec<(u64, PathBuf)> = dir_entries(&dir.join("snapshots"))?
+        .into_iter()
+        .filter_map(|(name, path)| Some((name.parse().ok()?, path)))
+        .collect();
     out.sort_by(|a, b| b.cmp(a));
     Ok(out)
 }
@@ -335,19 +326,11 @@ impl std::fmt::Display for AgentRecovery {
 
 /// The agent folders under `root/durable`.
 pub fn agent_dirs(root: &Path) -> Result<Vec<PathBuf>> {
-    let base = root.join("durable");
-    let mut out = Vec::new();
-    let rd = match std::fs::read_dir(&base) {
-        Ok(rd) => rd,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-        Err(e) => return Err(DiceError::io(&base, e)),
-    };
-    for entry in rd {
-        let path = entry.map_err(|e| DiceError::io(&base, e))?.path();
-        if path.join("agent.json").exists() {
-            out.push(path);
-        }
-    }
+    let mut out: Vec<PathBuf> = dir_entries(&root.join("durable"))?
+        .into_iter()
+        .map(|(_, path)| path)
+        .filter(|path| path.join("agent.json").exists())
+        .collect();
     out.sort();
     Ok(out)
 }

@@ -91,23 +91,29 @@ fn segment_name(first_lsn: u64) -> String {
     format!("{first_lsn:020}.wal")
 }
 
-/// The segments of `dir`, by first lsn.
-pub fn segments(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
-    let mut out = Vec::new();
+/// The entries of `dir` with their file names (none when `dir` does not exist).
+pub(super) fn dir_entries(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
     let rd = match std::fs::read_dir(dir) {
         Ok(rd) => rd,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(e) => return Err(DiceError::io(dir, e)),
     };
-    for entry in rd {
+    rd.map(|entry| {
         let entry = entry.map_err(|e| DiceError::io(dir, e))?;
-        let name = entry.file_name().to_string_lossy().to_string();
-        if let Some(stem) = name.strip_suffix(".wal") {
-            if let Ok(lsn) = stem.parse::<u64>() {
-                out.push((lsn, entry.path()));
-            }
-        }
-    }
+        Ok((
+            entry.file_name().to_string_lossy().to_string(),
+            entry.path(),
+        ))
+    })
+    .collect()
+}
+
+/// The segments of `dir`, by first lsn.
+pub fn segments(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let mut out: Vec<(u64, PathBuf)> = dir_entries(dir)?
+        .into_iter()
+        .filter_map(|(name, path)| Some((name.strip_suffix(".wal")?.parse().ok()?, path)))
+        .collect();
     out.sort();
     Ok(out)
 }
