@@ -146,6 +146,11 @@ impl Quota {
         }
     }
 
+    /// The limits this quota enforces.
+    pub fn limits(&self) -> QuotaLimits {
+        self.limits
+    }
+
     fn rows_needed(&self, rows: usize) -> Result<u32, Status> {
         if rows > self.limits.max_queued_rows {
             return Err(Status::resource_exhausted(format!(

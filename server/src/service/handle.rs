@@ -120,11 +120,9 @@ pub struct AgentHandle {
     pub batcher: Batcher,
     /// Flags.
     pub flags: Flags,
-    /// Request quotas.
+    /// Request quotas, and the most steps held in open episodes (so a client that never
+    /// ends an episode cannot grow the stager without bound).
     pub quota: Quota,
-    /// Most steps held in open episodes (a client that never ends an episode cannot grow
-    /// the stager without bound).
-    max_staged_steps: usize,
     /// Write-ahead log and snapshots, when durability is on. Locked after the engine.
     journal: parking_lot::Mutex<Option<Journal>>,
 }
@@ -165,7 +163,6 @@ impl AgentHandle {
                 wake: (Mutex::new(()), Condvar::new()),
             },
             quota: Quota::new(quota),
-            max_staged_steps: quota.max_staged_steps,
             journal: parking_lot::Mutex::new(None),
         });
         handle.install(agent, ready);
@@ -368,12 +365,13 @@ impl AgentHandle {
                 _ => {}
             }
             let (staged, after) = (agent.staged_steps(), staged_after(agent, steps));
-            if after > self.max_staged_steps {
+            let max_staged = self.quota.limits().max_staged_steps;
+            if after > max_staged {
                 return Err(DiceError::ResourceExhausted(format!(
                     "agent {:?} would hold {after} steps of unfinished episodes after this push \
                      ({staged} now), past limits.max_staged_steps = {} (end episodes with \
                      terminated or truncated)",
-                    self.id, self.max_staged_steps
+                    self.id, max_staged
                 )));
             }
             for (i, s) in steps.iter().enumerate() {
