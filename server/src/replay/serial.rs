@@ -21,6 +21,31 @@ fn read_u64(r: &mut impl Read) -> std::io::Result<u64> {
     Ok(u64::from_le_bytes(b))
 }
 
+/// Reads 8 bytes and checks they are `magic`.
+fn read_magic(r: &mut impl Read, magic: &[u8; 8]) -> Result<(), ReplayError> {
+    let mut got = [0u8; 8];
+    r.read_exact(&mut got)?;
+    if &got != magic {
+        return Err(ReplayError::Format(format!(
+            "expected magic {:?}, got {:?}",
+            String::from_utf8_lossy(magic),
+            String::from_utf8_lossy(&got)
+        )));
+    }
+    Ok(())
+}
+
+/// Writes `values` as little-endian f32, converted in bounded chunks.
+fn write_f32_values(w: &mut impl Write, values: &[f32]) -> std::io::Result<()> {
+    let mut bytes = Vec::with_capacity(4 * values.len().min(CHUNK));
+    for chunk in values.chunks(CHUNK) {
+        bytes.clear();
+        bytes.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+        w.write_all(&bytes)?;
+    }
+    Ok(())
+}
+
 fn read_usize(r: &mut impl Read, field: &str) -> Result<usize, ReplayError> {
     let v = read_u64(r)?;
     usize::try_from(v).map_err(|_| ReplayError::Format(format!("{field} = {v} exceeds usize")))
@@ -69,13 +94,8 @@ impl ReplayBuffer {
         for v in [to_u64(self.len), to_u64(self.next), self.total_inserted] {
             write_u64(w, v)?;
         }
-        let mut bytes = Vec::with_capacity(4 * CHUNK);
         for col in &self.cols.data {
-            for chunk in col.chunks(CHUNK) {
-                bytes.clear();
-                bytes.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
-                w.write_all(&bytes)?;
-            }
+            write_f32_values(w, col)?;
         }
         Ok(())
     }
@@ -83,15 +103,7 @@ impl ReplayBuffer {
     /// Reads a buffer written by [`ReplayBuffer::write_to`], checking the header invariants.
     /// The stored config is restored as is; compare `config()` with the run's config if needed.
     pub fn read_from(r: &mut impl Read) -> Result<Self, ReplayError> {
-        let mut magic = [0u8; 8];
-        r.read_exact(&mut magic)?;
-        if &magic != MAGIC {
-            return Err(ReplayError::Format(format!(
-                "expected magic {:?}, got {:?}",
-                String::from_utf8_lossy(MAGIC),
-                String::from_utf8_lossy(&magic)
-            )));
-        }
+        read_magic(r, MAGIC)?;
         let obs_dim = read_usize(r, "obs_dim")?;
         let act_dim = read_usize(r, "act_dim")?;
         let horizon = read_usize(r, "horizon")?;
@@ -173,13 +185,7 @@ const STAGER_MAGIC: &[u8; 8] = b"DICEST01";
 
 fn write_f32s(w: &mut impl Write, values: &[f32]) -> std::io::Result<()> {
     write_u64(w, to_u64(values.len()))?;
-    let mut bytes = Vec::with_capacity(4 * values.len().min(CHUNK));
-    for chunk in values.chunks(CHUNK) {
-        bytes.clear();
-        bytes.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
-        w.write_all(&bytes)?;
-    }
-    Ok(())
+    write_f32_values(w, values)
 }
 
 fn read_f32_vec(r: &mut impl Read, field: &str) -> Result<Vec<f32>, ReplayError> {
@@ -207,15 +213,7 @@ impl super::EpisodeStager {
     /// Replaces the open episodes with those written by [`EpisodeStager::write_to`],
     /// checking every length against this stager's shapes.
     pub fn read_from(&mut self, r: &mut impl Read) -> Result<(), ReplayError> {
-        let mut magic = [0u8; 8];
-        r.read_exact(&mut magic)?;
-        if &magic != STAGER_MAGIC {
-            return Err(ReplayError::Format(format!(
-                "expected magic {:?}, got {:?}",
-                String::from_utf8_lossy(STAGER_MAGIC),
-                String::from_utf8_lossy(&magic)
-            )));
-        }
+        read_magic(r, STAGER_MAGIC)?;
         let n = read_usize(r, "open episodes")?;
         let mut open = std::collections::HashMap::new();
         for _ in 0..n {

@@ -164,9 +164,7 @@ impl Journal {
     /// Whether a periodic snapshot is due: the period passed and something changed.
     pub fn snapshot_due(&self, grad_steps: u64) -> bool {
         let every = self.settings.snapshot_every_s;
-        every > 0
-            && self.snap_at.elapsed().as_secs() >= every
-            && (self.snap_lsn != Some(self.wal.next_lsn()) || self.snap_grad_steps != grad_steps)
+        every > 0 && self.snap_at.elapsed().as_secs() >= every && self.dirty(grad_steps)
     }
 
     /// Whether anything changed since the last snapshot.
