@@ -2,11 +2,16 @@
 """The runs behind bench/RESULTS.md: `dice-rl finetune` on robosuite and Meta-World tasks.
 
 Each named run is one `dice-rl finetune` invocation with fixed demos, noise, seed, env-step
-budget and 100 fixed evaluation seeds (the same for the prior and every evaluation). Runs go
-to `runs/bench/<name>` (checkpoints included, not committed); their `metrics.jsonl` and
-`curve.png` are copied to `OUT/<name>-s<seed>.jsonl` and `.png`, and a Markdown table row
-per run is printed. An existing run is resumed, a finished one only summarised (`--force`
-reruns from scratch).
+budget and 100 fixed evaluation seeds (the same for the prior and every evaluation), on the
+task's own config preset with the `cpu-small` size overlay (`<task preset>+cpu-small` plus
+`dice_rl.finetune.CPU_OVERRIDES`). Runs go to `runs/bench/<name>` (checkpoints included,
+not committed); their `metrics.jsonl` and `curve.png` are copied to
+`OUT/<name>-s<seed>.jsonl` and `.png`, and a Markdown table row per run is printed. Each
+record is `dice-rl finetune`'s: besides the success rates it names the `preset`, the
+resolved config's `config_hash`, the evaluation's `eval_episodes`, the `demos` count and
+`demo_noise`, `train_success` over `train_episodes`, and `segment_wall_s` / `segments`
+(every invocation's wall seconds, so a resumed run shows each). An existing run is
+resumed, a finished one only summarised (`--force` reruns from scratch).
 
     .venv/bin/python bench/tasks.py lift can        # run (or summarise) these
     .venv/bin/python bench/tasks.py --list          # the runs and their arguments
@@ -23,7 +28,7 @@ from pathlib import Path
 
 from dice_rl.finetune import plot_curve
 
-COMMON = ["--eval-episodes", "100", "-s", "replay.proposal_cache=32"]
+COMMON = ["--eval-episodes", "100"]
 RUNS: dict[str, list[str]] = {
     "lift": ["--task", "robosuite/lift", "--demo-episodes", "25", "--demo-noise", "0.3",
              "--env-steps", "20000", "--eval-every", "5000"],

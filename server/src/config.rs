@@ -147,8 +147,18 @@ pub struct PretrainConfig {
     pub batch_size: usize,
     /// Adam learning rate. Paper: 1e-4.
     pub lr: f64,
-    /// EMA decay of the weights used for sampling. Default 0.999.
+    /// Largest EMA decay of the weights used for sampling. Default 0.999.
     pub ema_decay: f64,
+    /// EMA warm-up power: the decay at step `t` is `min(ema_decay, 1 - (1 + t)^-power)`,
+    /// so it grows from 0 toward `ema_decay` and the random init leaves the average early.
+    /// Reference: 0.75. 0 = the constant `ema_decay` from step 1.
+    pub ema_warmup_power: f64,
+    /// Dropout on the prior network's feed-forward activations while pretraining (the
+    /// sampling copy has none). Reference: 0.1. Applies to the `res_mlp` network.
+    pub dropout: f64,
+    /// Stop once the validation loss has not improved for this many checkpoints
+    /// (0 = always run `steps`). Default 0.
+    pub patience: usize,
     /// Fraction of demo episodes held out for the validation loss. Default 0.1.
     pub val_fraction: f64,
     /// Steps between validation-loss evaluations and periodic checkpoints. Default 1000.
@@ -177,6 +187,9 @@ impl Default for PretrainConfig {
             batch_size: 256,
             lr: 1e-4,
             ema_decay: 0.999,
+            ema_warmup_power: 0.75,
+            dropout: 0.1,
+            patience: 0,
             val_fraction: 0.1,
             checkpoint_every: 1000,
             select: PretrainSelect::Last,
@@ -271,13 +284,36 @@ pub enum FilterVariant {
 pub enum LrSchedule {
     /// Constant learning rate (default).
     Constant,
-    /// Cosine annealing with warm restarts (reference code: cycle 1000).
+    /// Cosine annealing with warm restarts (reference code: cycle 1000, floor 1e-6),
+    /// stepped once per update of the network it drives.
     CosineRestarts {
-        /// Gradient steps per cycle.
+        /// Updates per cycle.
         cycle: u64,
-        /// Floor as a fraction of the base lr.
-        min_factor: f64,
+        /// Learning rate at the end of a cycle.
+        min_lr: f64,
     },
+}
+
+/// What the RL term of the actor loss is averaged over.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum RlAverage {
+    /// The masked per-row term averaged over all B rows, so it weighs `1 - r` of a batch
+    /// (reference code).
+    Batch,
+    /// Averaged over the rows the mask selects (`1 / (1 - r)` times stronger).
+    OnlineRows,
+}
+
+/// When the actor and the Polyak targets update. A round is the `finetune.utd` gradient
+/// steps taken for one vector step (gradient step `g` belongs to round `g / utd`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum UpdateCadence {
+    /// Every gradient step of every other round (rounds 0, 2, 4, ...): reference code.
+    AlternateVectorSteps,
+    /// Every gradient step.
+    EveryStep,
 }
 
 /// The DICE-RL gradient step (ALGORITHM.md, "One gradient step").
@@ -306,24 +342,34 @@ pub struct LearnerConfig {
     pub filter_eps: f64,
     /// Which action the MC check scores. Reference: buffer_action.
     pub filter_variant: FilterVariant,
-    /// Env steps before the filter may drop BC. Reference: 2000-5000.
+    /// Vector steps (one act call for all envs: `num_envs * h` env steps) before the
+    /// filter may drop BC. Reference: 2000-5000.
+    pub filter_warmup_vector_steps: u64,
+    /// Env steps before the filter may drop BC (both warm-ups must be over). Default 0.
     pub filter_warmup_env_steps: u64,
     /// Demo rows always keep BC. Reference: true.
     pub demo_rows_keep_bc: bool,
     /// RL term only on online rows (demo rows contribute BC only). Reference: true.
     pub rl_on_online_rows_only: bool,
+    /// What the masked RL term is averaged over. Reference: batch.
+    pub rl_average: RlAverage,
     /// Adam learning rate (actor and critic). Paper: 1e-4.
     pub lr: f64,
     /// Adam L2 weight decay. Reference: 1e-5.
     pub weight_decay: f64,
     /// Gradient-norm clip. Reference: 1.0.
     pub grad_clip_norm: f64,
-    /// Learning-rate schedule. Default constant.
+    /// Learning-rate schedule of the actor and of the critic, each stepped when its
+    /// network updates. Reference: cosine restarts, cycle 1000, floor 1e-6.
     pub lr_schedule: LrSchedule,
-    /// Actor update every this many gradient steps. Default 1.
-    pub actor_update_period: u64,
+    /// When the actor and the target critics update. Reference: alternate vector steps.
+    pub update_cadence: UpdateCadence,
     /// Polyak rate of the target critics. Paper: 0.01.
     pub tau: f64,
+    /// Compute dtype of the actor, critic and target passes: `f32` (default) or `bf16`
+    /// (bf16 copies of the weights for forward and backward; f32 master weights, Adam,
+    /// losses and reductions). Runs f32, with a warning, where bf16 would be emulated.
+    pub precision: Precision,
     /// RLPD demo ratio at the start. Paper: 0.5-0.9.
     pub ratio_start: f64,
     /// RLPD demo ratio at the end. Paper: 0.1.
@@ -346,15 +392,21 @@ impl Default for LearnerConfig {
             filter: true,
             filter_eps: -0.5,
             filter_variant: FilterVariant::BufferAction,
-            filter_warmup_env_steps: 2000,
+            filter_warmup_vector_steps: 2000,
+            filter_warmup_env_steps: 0,
             demo_rows_keep_bc: true,
             rl_on_online_rows_only: true,
+            rl_average: RlAverage::Batch,
             lr: 1e-4,
             weight_decay: 1e-5,
             grad_clip_norm: 1.0,
-            lr_schedule: LrSchedule::Constant,
-            actor_update_period: 1,
+            lr_schedule: LrSchedule::CosineRestarts {
+                cycle: 1000,
+                min_lr: 1e-6,
+            },
+            update_cadence: UpdateCadence::AlternateVectorSteps,
             tau: 0.01,
+            precision: Precision::F32,
             ratio_start: 0.7,
             ratio_end: 0.1,
             ratio_steps: 160_000,
@@ -372,6 +424,9 @@ pub struct ReplayConfig {
     pub timeout_as_terminal: bool,
     /// Prior proposals cached per stored state (0 = fresh samples every step, the default).
     pub proposal_cache: usize,
+    /// Cut every demonstration at its first positive reward (that step becomes terminal),
+    /// so no row starts from an already-successful state. Reference: true (sparse tasks).
+    pub demos_end_at_success: bool,
 }
 
 impl Default for ReplayConfig {
@@ -380,6 +435,7 @@ impl Default for ReplayConfig {
             capacity: 1_000_000,
             timeout_as_terminal: true,
             proposal_cache: 0,
+            demos_end_at_success: true,
         }
     }
 }
@@ -390,18 +446,27 @@ impl Default for ReplayConfig {
 pub struct ActConfig {
     /// Candidates in best-of-N. Paper: 16.
     pub k: usize,
-    /// Env steps acting with a single latent before best-of-N. Reference: 1000.
+    /// Vector steps (one act call for all envs) acting with a single latent before
+    /// best-of-N. Reference: 1000.
+    pub warmup_vector_steps: u64,
+    /// Env steps acting with a single latent before best-of-N (both warm-ups must be
+    /// over). Default 0.
     pub warmup_env_steps: u64,
     /// Largest K a request may ask for.
     pub max_k: usize,
+    /// Compute dtype of the served actor and critic (`Act`): `f32` (default) or `bf16`.
+    /// Scores are compared in f32. Runs f32, with a warning, where bf16 would be emulated.
+    pub precision: Precision,
 }
 
 impl Default for ActConfig {
     fn default() -> Self {
         Self {
             k: 16,
-            warmup_env_steps: 1000,
+            warmup_vector_steps: 1000,
+            warmup_env_steps: 0,
             max_k: 256,
+            precision: Precision::F32,
         }
     }
 }
@@ -446,30 +511,41 @@ impl Default for FinetuneConfig {
 /// Preset names and their TOML diffs over the defaults.
 pub const PRESETS: &[(&str, &str)] = &[
     ("default", ""),
+    ("lift", include_str!("../presets/lift.toml")),
     ("can", include_str!("../presets/can.toml")),
     ("square", include_str!("../presets/square.toml")),
     ("transport", include_str!("../presets/transport.toml")),
     ("tool_hang", include_str!("../presets/tool_hang.toml")),
+    ("pick-place", include_str!("../presets/pick-place.toml")),
     ("builtin", include_str!("../presets/builtin.toml")),
     ("cpu-small", include_str!("../presets/cpu-small.toml")),
 ];
 
 impl Config {
     /// Resolves a preset and `section.key=value` overrides into a validated config.
+    ///
+    /// `preset` may compose presets with `+`, applied left to right over the defaults:
+    /// `can+cpu-small` is the Can task preset with the small-network overlay on top.
     pub fn resolve(preset: &str, overrides: &[String]) -> Result<Self> {
-        let diff = PRESETS
-            .iter()
-            .find(|(n, _)| *n == preset)
-            .map(|(_, d)| *d)
-            .ok_or_else(|| {
-                let names: Vec<_> = PRESETS.iter().map(|(n, _)| *n).collect();
-                DiceError::invalid("preset", format!("one of {}", names.join(", ")), preset)
-            })?;
         let mut value = toml::Value::try_from(Config::default())
             .map_err(|e| DiceError::FailedPrecondition(format!("default config: {e}")))?;
-        let diff: toml::Table = toml::from_str(diff)
-            .map_err(|e| DiceError::invalid(format!("preset {preset}"), "valid TOML", e))?;
-        merge(&mut value, toml::Value::Table(diff));
+        for name in preset.split('+').map(str::trim) {
+            let diff = PRESETS
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, d)| *d)
+                .ok_or_else(|| {
+                    let names: Vec<_> = PRESETS.iter().map(|(n, _)| *n).collect();
+                    DiceError::invalid(
+                        "preset",
+                        format!("one of {}, or several joined by '+'", names.join(", ")),
+                        preset,
+                    )
+                })?;
+            let diff: toml::Table = toml::from_str(diff)
+                .map_err(|e| DiceError::invalid(format!("preset {name}"), "valid TOML", e))?;
+            merge(&mut value, toml::Value::Table(diff));
+        }
         for ov in overrides {
             apply_override(&mut value, ov)?;
         }
@@ -670,6 +746,52 @@ mod tests {
         assert_eq!(
             (th.learner.n_step, th.prior.sample_steps, th.task.horizon),
             (5, 20, 8)
+        );
+    }
+
+    #[test]
+    fn presets_compose_left_to_right() {
+        let cfg = Config::resolve("can+cpu-small", &[]).unwrap();
+        let (can, small) = (
+            Config::resolve("can", &[]).unwrap(),
+            Config::resolve("cpu-small", &[]).unwrap(),
+        );
+        assert_eq!(cfg.task, can.task);
+        assert_eq!(cfg.learner, can.learner);
+        assert_eq!(cfg.critic, small.critic);
+        assert_eq!(cfg.prior.width, small.prior.width);
+        let err = Config::resolve("can+nope", &[]).unwrap_err().to_string();
+        assert!(
+            err.contains("can+nope") && err.contains("cpu-small"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn defaults_follow_the_reference_code() {
+        let cfg = Config::default();
+        let l = &cfg.learner;
+        assert_eq!(
+            (l.filter_warmup_vector_steps, l.filter_warmup_env_steps),
+            (2000, 0)
+        );
+        assert_eq!(
+            (cfg.act.warmup_vector_steps, cfg.act.warmup_env_steps),
+            (1000, 0)
+        );
+        assert_eq!(l.rl_average, RlAverage::Batch);
+        assert_eq!(l.update_cadence, UpdateCadence::AlternateVectorSteps);
+        assert_eq!(
+            l.lr_schedule,
+            LrSchedule::CosineRestarts {
+                cycle: 1000,
+                min_lr: 1e-6
+            }
+        );
+        assert!(cfg.replay.demos_end_at_success);
+        assert_eq!(
+            (cfg.pretrain.dropout, cfg.pretrain.ema_warmup_power),
+            (0.1, 0.75)
         );
     }
 

@@ -223,12 +223,12 @@ def run_expert(env: Any, expert: Any, seed: int) -> ExpertEpisode:
 
 
 def assert_success_timing(ep: ExpertEpisode) -> None:
-    """Reward 1 only on the success step, which is not terminal; `terminated` one step later."""
+    """The episode ends at its first success step: reward 1, `terminated`, `info["success"]`."""
     k = ep.success.index(True)  # the success step
+    assert len(ep.rewards) == k + 1  # the last step
     assert ep.rewards[k] == 1.0 and sum(ep.rewards) == 1.0
-    assert not ep.terminated[k] and not ep.truncated[k]
-    assert len(ep.rewards) == k + 2 and ep.terminated[k + 1] and ep.success[k + 1]
-    assert not any(ep.terminated[:k]) and not any(ep.truncated)
+    assert ep.terminated[k] and not ep.truncated[k]
+    assert not any(ep.terminated[:k]) and not any(ep.success[:k]) and not any(ep.truncated)
 
 
 def assert_truncates_at_the_horizon(env: Any, act_dim: int) -> None:

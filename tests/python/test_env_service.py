@@ -30,6 +30,92 @@ class StepCounter(gym.Wrapper):
         return super().step(action)
 
 
+class EpisodeRecorder(gym.Wrapper):
+    """Records every episode's observations (reset one first) and executed actions."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.episodes: list[dict[str, list[np.ndarray]]] = []
+
+    def reset(self, **kwargs):
+        obs, info = super().reset(**kwargs)
+        self.episodes.append({"obs": [np.array(obs)], "actions": []})
+        return obs, info
+
+    def step(self, action):
+        out = super().step(action)
+        self.episodes[-1]["actions"].append(np.array(action))
+        self.episodes[-1]["obs"].append(np.array(out[0]))
+        return out
+
+
+class RecordingAgent:
+    """Forwards everything to a real `Agent` and records each act call's obs and chunks."""
+
+    def __init__(self, agent: dice_rl.Agent) -> None:
+        self.agent = agent
+        self.acts: list[tuple[np.ndarray, np.ndarray, int | None]] = []
+
+    def act(self, obs, **kwargs):
+        result = self.agent.act(obs, **kwargs)
+        chunks = np.array(result.chunks)
+        self.acts.append((np.array(obs).reshape(len(chunks), -1), chunks, kwargs.get("seed")))
+        return result
+
+    def __getattr__(self, name: str):
+        return getattr(self.agent, name)
+
+
+def assert_chunks_start_fresh(recorders: list[EpisodeRecorder], acts: list, horizon: int) -> int:
+    """Every env runs whole chunks from index 0 of every episode, one act per round.
+
+    From the recorded episodes alone: env i starts a chunk at each step t of an episode with
+    t a multiple of the horizon. Act call k must then be made at the k-th round (vector
+    step) at which some env starts a chunk, on exactly those envs' observations (in env
+    order), and each of them must execute its row's chunk (clipped to the action space)
+    from index 0. Returns the number of chunks started.
+    """
+    starts: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # round -> (obs, actions)
+    for rec in recorders:
+        start = 0  # the round of the episode's first step
+        for ep in rec.episodes:
+            actions = np.array(ep["actions"])
+            for t in range(0, len(actions), horizon):
+                starts.setdefault(start + t, []).append((ep["obs"][t], actions[t : t + horizon]))
+            start += len(actions)
+    assert len(acts) == len(starts), "one act call per round at which some chunk starts"
+    space = recorders[0].action_space
+    for (obs, chunks, _), r in zip(acts, sorted(starts), strict=True):
+        assert len(obs) == len(starts[r]), f"round {r}: act rows are not the envs starting"
+        for row, (first_obs, run) in enumerate(starts[r]):
+            np.testing.assert_array_equal(obs[row], first_obs)
+            chunk = np.clip(chunks[row][: len(run)], space.low, space.high)
+            np.testing.assert_array_equal(run, chunk.astype(np.float32))
+    return sum(len(v) for v in starts.values())
+
+
+class TightBox(gym.Env):
+    """6-D observations, 2-D actions bounded to [-0.01, 0.01], truncated after `limit` steps."""
+
+    def __init__(self, limit: int = 7) -> None:
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), np.float32)
+        self.action_space = gym.spaces.Box(-0.01, 0.01, (2,), np.float32)
+        self.limit, self.t = limit, 0
+        self.state = np.zeros(6, dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        self.state = self.np_random.uniform(-1, 1, 6).astype(np.float32)
+        return self.state.copy(), {}
+
+    def step(self, action):
+        self.t += 1
+        self.state[:2] += np.asarray(action, dtype=np.float32)
+        self.state[2:] = self.np_random.uniform(-1, 1, 4)
+        return self.state.copy(), 0.0, False, self.t >= self.limit, {}
+
+
 # -- (a) Gymnasium MuJoCo envs served to the Rust training driver ----------------------
 
 
@@ -72,6 +158,7 @@ def test_finetune_driver_steps_served_mujoco_envs_exactly(tmp_path, server):
             "pretrain.batch_size=64",
             "learner.batch_size=64",
             "finetune.learning_starts=100",
+            "act.warmup_vector_steps=0",
             "act.warmup_env_steps=100",
             "finetune.utd=1",
             "act.k=4",
@@ -179,7 +266,7 @@ def test_remote_builtin_reset_is_reproducible(builtin_envs):
     env.close()
 
 
-def test_remote_builtin_episode_ends_one_step_after_success(builtin_envs):
+def test_remote_builtin_episode_ends_at_its_success_step(builtin_envs):
     env = dice_rl.RemoteEnv(builtin_envs[0])
     obs, _ = env.reset(seed=0)
     rewards, successes, terminated, truncated = [], [], False, False
@@ -188,8 +275,8 @@ def test_remote_builtin_episode_ends_one_step_after_success(builtin_envs):
         rewards.append(reward)
         successes.append(info["success"])
     assert terminated and not truncated and len(rewards) < 60
-    # Reward 1 on the success step; the episode terminates on the step after it.
-    assert successes[-2] and rewards[-2:] == [1.0, 0.0]
+    # Reward 1 on the success step, which terminates the episode.
+    assert successes[-1] and rewards[-1] == 1.0 and not any(successes[:-1])
     assert sum(rewards) == 1.0
     env.reset(seed=0)
     _, rewards, terminated, truncated, _ = env.step_chunk(np.zeros((100, 2)))
@@ -208,8 +295,8 @@ def test_vector_runner_pushes_exactly_the_steps_it_executed(
 ):
     agent = new_agent(server, demos)
     counters = [StepCounter(dice_rl.RemoteEnv(a)) for a in builtin_envs]
-    # A 10-step limit ends episodes inside a chunk (horizon 4): NEXT_STEP then executes
-    # autoreset pseudo-steps, which must not be pushed.
+    # A 10-step limit ends episodes inside a chunk (horizon 4): those envs get a fresh chunk
+    # at once, so the envs' chunks drift out of phase.
     wrapped = [c if limit is None else TimeLimit(c, limit) for c in counters]
     envs = SyncVectorEnv([lambda e=e: e for e in wrapped], autoreset_mode=mode)
     assert envs.metadata["autoreset_mode"] == mode
@@ -231,20 +318,18 @@ def test_vector_runner_pushes_exactly_the_steps_it_executed(
             assert np.all(infos["episode"]["r"][~mask] == 0)
             assert np.all(infos["final_obs"][~mask] == 0)
             seen += int(mask.sum())
-        pseudo_before = runner.autoreset_steps
+        calls_before = runner.act_calls
         summary = runner.run(num_chunks=2)
-        assert summary["act_calls"] == 2
-        assert summary["env_steps"] + runner.autoreset_steps - pseudo_before == 2 * 4 * 3
+        assert summary["act_calls"] == runner.act_calls - calls_before >= 2
+        assert summary["env_steps"] == 2 * 4 * 3
         executed = sum(c.steps for c in counters)
         stats = agent.stats()
-        assert runner.env_steps == executed == runner.pushed_steps
+        # Every env steps `horizon` times per step() call, every step real and pushed.
+        assert runner.env_steps == executed == runner.pushed_steps == 27 * 4 * 3
         assert stats.pushed_steps == executed and stats.counters.env_steps == executed
-        assert runner.act_calls == 27
-        assert executed + runner.autoreset_steps == 27 * 4 * 3
-        if limit is not None and mode == AutoresetMode.NEXT_STEP:
-            assert runner.autoreset_steps > 0
-        if mode == AutoresetMode.SAME_STEP:
-            assert runner.autoreset_steps == 0
+        assert runner.act_calls >= 27
+        if limit is not None:  # 10-step episodes take 3 chunks: more acts than step() calls
+            assert runner.act_calls > 27
         assert seen >= 3 and len(runner.episodes) >= seen
         # The server committed exactly the episodes the runner ended; the rest is staged.
         assert stats.counters.episodes == len(runner.episodes)
@@ -255,6 +340,84 @@ def test_vector_runner_pushes_exactly_the_steps_it_executed(
     finally:
         runner.close()
         runner.close()
+        agent.delete()
+
+
+@pytest.mark.parametrize(
+    "mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP, AutoresetMode.DISABLED]
+)
+def test_vector_runner_starts_every_episode_with_a_fresh_chunk(builtin_envs, agent, mode):
+    # Time limits that are no multiple of the horizon (4) and differ per env: episodes end
+    # mid-chunk and the envs' chunks go out of phase.
+    horizon, limits, runs = agent.horizon, (10, 11, 13), []
+    for _ in range(2):  # the same seeds twice: the same actions
+        recorders = [
+            EpisodeRecorder(TimeLimit(dice_rl.RemoteEnv(a), n))
+            for a, n in zip(builtin_envs, limits, strict=True)
+        ]
+        envs = SyncVectorEnv([lambda e=e: e for e in recorders], autoreset_mode=mode)
+        recording = RecordingAgent(agent)
+        runner = dice_rl.VectorRunner(envs, recording, mode="prior_only", act_seed=5, push=False)
+        try:
+            runner.reset(seed=[7, 8, 9])
+            for _ in range(12):  # 48 steps per env: several episodes each
+                _, _, _, _, infos = runner.step()
+                assert infos["_q"].any()
+            assert (
+                runner.env_steps
+                == 12 * horizon * 3
+                == sum(len(ep["actions"]) for r in recorders for ep in r.episodes)
+            )
+        finally:
+            runner.close()
+        lengths = [len(ep["actions"]) for r in recorders for ep in r.episodes[:-1]]
+        assert len(lengths) >= 9 and any(n % horizon for n in lengths), lengths
+        assert len(runner.episodes) == len(lengths)
+        # One act call per round with an empty queue, on exactly those envs' observations.
+        assert [seed for _, _, seed in recording.acts] == list(range(5, 5 + runner.act_calls))
+        assert assert_chunks_start_fresh(recorders, recording.acts, horizon) > 12
+        assert any(len(obs) < 3 for obs, _, _ in recording.acts)
+        runs.append([np.array(ep["actions"]) for r in recorders for ep in r.episodes])
+    assert len(runs[0]) == len(runs[1])
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_runners_clip_and_push_the_executed_actions(server, demos):
+    agent = new_agent(server, demos)  # act_dim 2, obs_dim 6, actions in about [-1, 1]
+    recording = RecordingAgent(agent)
+    recorders = [EpisodeRecorder(TightBox(limit)) for limit in (7, 9)]
+    envs = SyncVectorEnv([lambda e=e: e for e in recorders])
+    runner = dice_rl.VectorRunner(envs, recording, mode="prior_only", act_seed=0)
+    single = EpisodeRecorder(TightBox(6))
+    env_runner = dice_rl.EnvRunner(single, recording, mode="prior_only", act_seed=0, env_id=2)
+    try:
+        runner.run(num_chunks=6, seed=0)
+        vector_acts = list(recording.acts)
+        env_runner.run_episode(seed=1)
+        env_acts = recording.acts[len(vector_acts) :]
+        raw = np.concatenate([chunks for _, chunks, _ in recording.acts])
+        assert np.abs(raw).max() > 0.01  # the agent's chunks leave the bounds
+        executed = np.array(
+            [a for r in [*recorders, single] for e in r.episodes for a in e["actions"]]
+        )
+        assert len(executed) == 6 * 4 * 2 + 6
+        assert np.all(np.abs(executed) <= np.float32(0.01))
+        assert np.abs(executed).max() == np.float32(0.01)  # clipped, not rescaled
+        # What each env executed is the clipped chunk, from index 0 of every episode.
+        assert_chunks_start_fresh(recorders, vector_acts, agent.horizon)
+        assert_chunks_start_fresh([single], env_acts, agent.horizon)
+        stats = agent.stats()
+        assert runner.pushed_steps + env_runner.pushed_steps == len(executed) == stats.pushed_steps
+
+        # clip_actions=False executes the chunks as chosen.
+        raw_env = EpisodeRecorder(TightBox(6))
+        unclipped = dice_rl.EnvRunner(raw_env, agent, mode="prior_only", clip_actions=False)
+        unclipped.run_episode(seed=1)
+        assert np.abs(np.array(raw_env.episodes[0]["actions"])).max() > 0.01
+    finally:
+        runner.close()
+        env_runner.close()
         agent.delete()
 
 

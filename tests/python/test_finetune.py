@@ -1,11 +1,13 @@
 """`dice-rl finetune` end to end on robosuite/lift through the real server, then `--resume`.
 
 Tiny budgets (3 clean demos, 30 pretrain steps, 2 envs, 160 + 80 env steps): this checks
-the plumbing (metrics, checkpoints, curve, summary, resume), not learning.
+the plumbing (preset, resolved config, metrics, checkpoints, curve, summary, resume), not
+learning.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -16,11 +18,18 @@ from pathlib import Path
 
 import pytest
 
+from dice_rl import finetune as ft
+from dice_rl import tasks
 from dice_rl.cli import build_parser, main
+from dice_rl.client import format_overrides
 
 from conftest import dice_binary
 
-FIELDS = {"env_steps", "grad_steps", "success", "prior_success", "train_success", "wall_s"}
+FIELDS = {
+    "env_steps", "grad_steps", "success", "eval_episodes", "prior_success", "train_success",
+    "train_episodes", "wall_s", "segment_wall_s", "segments", "policy_version", "checkpoint",
+    "demos", "demo_noise", "preset", "config_hash",
+}  # fmt: skip
 SUMMARY = {"task", "prior_success", "finetuned_success", "env_steps", "grad_steps", "wall_s"}
 
 
@@ -29,6 +38,7 @@ def finetune(out: Path, env_steps: int, *extra: str) -> list[str]:
         "finetune", "--task", "robosuite/lift", "--out", str(out), "--seed", "0",
         "--demo-episodes", "3", "--demo-noise", "0", "--num-envs", "2",
         "--env-steps", str(env_steps), "--eval-every", "80", "--eval-episodes", "2",
+        "--final-eval-episodes", "3",
         "-s", "pretrain.steps=30", "-s", "learner.batch_size=32",
         "-s", "finetune.learning_starts=50", "--server-threads", "1", "--quiet", *extra,
     ]  # fmt: skip
@@ -47,8 +57,52 @@ def records(out: Path) -> list[dict]:
 
 def test_parser_defaults() -> None:
     args = build_parser().parse_args(["finetune", "--task", "robosuite/can"])
-    assert (args.preset, args.num_envs, args.out, args.resume) == ("cpu-small", 4, None, False)
+    assert (args.preset, args.size, args.num_envs, args.out, args.resume) == (
+        None, "cpu-small", 4, None, False,
+    )  # fmt: skip
     assert (args.eval_episodes, args.eval_every, args.env_steps) == (100, 5000, 20000)
+    assert args.final_eval_episodes is None  # = --eval-episodes
+
+
+def test_default_preset_per_task() -> None:
+    assert [tasks.default_preset(f"robosuite/{n}") for n in ("lift", "can", "square")] == [
+        "lift", "can", "square",
+    ]  # fmt: skip
+    assert tasks.default_preset("metaworld/pick-place-v3") == "pick-place"
+    assert tasks.default_preset("metaworld/assembly-v3") == "default"
+    assert tasks.default_preset("gym/CartPole-v1") == "default"
+    with pytest.raises(ValueError, match="task"):
+        tasks.default_preset("lift")
+
+
+def test_preset_is_the_tasks_with_the_size_overlay_and_cpu_overrides_go_first() -> None:
+    def parse(*argv: str):
+        return build_parser().parse_args(["finetune", "--task", "robosuite/can", *argv])
+
+    args = parse("-s", "learner.batch_size=64", "--pretrain-steps", "7")
+    assert ft.preset_of(args) == "can+cpu-small"
+    overrides = ft._overrides(args, 23, 7)
+    cpu = format_overrides(ft.CPU_OVERRIDES)
+    assert overrides[: len(cpu)] == cpu
+    assert "task.obs_dim=23" in overrides and "task.act_dim=7" in overrides
+    assert overrides[-2:] == ["learner.batch_size=64", "pretrain.steps=7"]  # -s wins
+    assert "act.warmup_vector_steps=62" in overrides and "learner.ratio_steps" not in str(cpu)
+
+    paper = parse("--size", "none", "--preset", "square")
+    assert ft.preset_of(paper) == "square"
+    assert not set(ft.CPU_OVERRIDES) & {o.split("=")[0] for o in ft._overrides(paper, 23, 7)}
+    assert ft.preset_of(parse("--size", "cpu-small", "--preset", "lift")) == "lift+cpu-small"
+
+
+def test_train_success_counts_the_episodes_started_in_the_window() -> None:
+    def ep(start: int, success: bool) -> dict:
+        return {"start_env_steps": start, "success": success}
+
+    # Ended in the window: one that started before it (a long failure) and two inside.
+    ended = [ep(90, False), ep(100, True), ep(140, False)]
+    assert ft.train_window(ended, 100) == (0.5, 2)
+    assert ft.train_window(ended, 150) == (None, 0)
+    assert ft.train_window(ended, 0) == (pytest.approx(1 / 3), 3)
 
 
 def test_finetune_then_resume(
@@ -64,6 +118,16 @@ def test_finetune_then_resume(
     first = records(out)
     assert [r["env_steps"] for r in first] == [80, 160]
     assert all(set(r) >= FIELDS for r in first)
+    assert [r["eval_episodes"] for r in first] == [2, 3]  # --final-eval-episodes at the end
+    config = (out / "config.toml").read_text()
+    config_hash = hashlib.sha256(config.encode()).hexdigest()[:12]
+    assert "[pretrain]" in config and config_hash in (out / "log.txt").read_text()
+    for r in first:
+        assert (r["preset"], r["config_hash"]) == ("lift+cpu-small", config_hash)
+        assert (r["demos"], r["demo_noise"]) == (3, 0.0)
+        assert (r["train_success"] is None) == (r["train_episodes"] == 0)
+        assert len(r["segments"]) == 1 and r["segments"][0]["started_env_steps"] == 0
+        assert r["segment_wall_s"] == r["segments"][-1]["wall_s"] == r["wall_s"]
     assert len({r["prior_success"] for r in first}) == 1
     assert first[-1]["prior_success"] == summary["prior_success"]
     assert first[-1]["success"] == summary["finetuned_success"]
@@ -74,6 +138,7 @@ def test_finetune_then_resume(
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
     state = json.loads((out / "state.json").read_text())
     assert (state["checkpoint"], state["env_steps"]) == (summary["checkpoint"], 160)
+    assert (state["preset"], state["config_hash"]) == ("lift+cpu-small", config_hash)
     assert "pretrained 30 steps" in (out / "log.txt").read_text()
 
     # A second run into the same dir without --resume is refused.
@@ -88,6 +153,12 @@ def test_finetune_then_resume(
     later = records(out)
     assert later[:2] == first
     assert [r["env_steps"] for r in later] == [80, 160, 240]
+    assert later[-1]["eval_episodes"] == 3 and later[-1]["config_hash"] == config_hash
+    segments = later[-1]["segments"]
+    assert [s["started_env_steps"] for s in segments] == [0, 160]
+    assert segments[0] == first[-1]["segments"][0]
+    assert later[-1]["segment_wall_s"] == segments[1]["wall_s"] > 0
+    assert later[-1]["wall_s"] == pytest.approx(sum(s["wall_s"] for s in segments), abs=0.01)
     assert len({r["prior_success"] for r in later}) == 1
     log = (out / "log.txt").read_text()
     assert log.count("pretrained") == 1 and log.count("demos:") == 1  # nothing redone

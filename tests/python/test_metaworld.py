@@ -124,7 +124,7 @@ def test_constructor_seed_seeds_the_first_reset_and_global_rng_is_untouched() ->
 
 
 @pytest.mark.parametrize("name", TASKS)
-def test_reward_is_one_on_the_success_step_and_the_next_step_terminates(
+def test_reward_is_one_on_the_success_step_which_terminates(
     clean_episodes: dict[str, list[ExpertEpisode]], name: str
 ) -> None:
     for ep in clean_episodes[name]:

@@ -366,7 +366,8 @@ def test_generate_robosuite_lift(tmp_path, capsys):
     assert env_args["env_name"] == "Lift" and env_args["type"] == 1
     assert env_args["env_kwargs"]["controller_configs"]["body_parts"]["right"]["type"] == "OSC_POSE"
     for ep in episodes:
-        assert ep.terminated and ep.rewards.sum() == 1.0
+        # The episode ends at its success step: the last reward is the only one.
+        assert ep.terminated and ep.rewards.sum() == 1.0 and ep.rewards[-1] == 1.0
         assert ep.obs.shape == (len(ep) + 1, 19) and ep.actions.shape == (len(ep), 7)
     # The robomimic key order reads it back the same way.
     again, _ = read_hdf5(out, obs_keys=list(ROBOMIMIC_LOW_DIM_KEYS))

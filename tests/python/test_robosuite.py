@@ -131,7 +131,7 @@ def test_relative_terms_are_the_current_object_pose_in_the_eef_frame(
 
 
 @pytest.mark.parametrize("name", TASKS)
-def test_reward_is_one_on_the_success_step_and_the_next_step_terminates(
+def test_reward_is_one_on_the_success_step_which_terminates(
     clean_episodes: dict[str, list[ExpertEpisode]], name: str
 ) -> None:
     for ep in clean_episodes[name]:

@@ -1,8 +1,9 @@
 """Client-driven finetuning from Python: a Gymnasium vector env steps, the server learns.
 
 Four `dice serve-env` simulators of the built-in task are wrapped as Gymnasium envs
-(`RemoteEnv`) in a `SyncVectorEnv`; `VectorRunner` asks the agent once per chunk for all
-envs and pushes every transition; the server's background learner trains at the
+(`RemoteEnv`) in a `SyncVectorEnv`; `VectorRunner` asks the agent for a fresh chunk for
+every env whose chunk ran out or whose episode ended (one act call per env step at most)
+and pushes every transition; the server's background learner trains at the
 configured update-to-data ratio. Prior and finetuned policy are compared on the same
 evaluation seeds.
 

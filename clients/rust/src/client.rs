@@ -422,6 +422,17 @@ impl AgentClient {
         Ok(r.map_err(ClientError::rpc("LoadCheckpoint"))?.into_inner())
     }
 
+    /// Makes the EMA weights of pretraining checkpoint `step` (one of the final
+    /// [`pb::PretrainProgress::checkpoint_steps`]) the agent's frozen prior.
+    pub async fn select_prior(&self, agent_id: &str, step: u64) -> Result<pb::AgentInfo> {
+        let req = pb::SelectPriorRequest {
+            agent_id: agent_id.to_string(),
+            step,
+        };
+        let r = self.inner.clone().select_prior(req).await;
+        Ok(r.map_err(ClientError::rpc("SelectPrior"))?.into_inner())
+    }
+
     /// Checkpoints in the server's data directory.
     pub async fn list_checkpoints(&self) -> Result<Vec<pb::CheckpointInfo>> {
         let r = self

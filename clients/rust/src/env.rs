@@ -30,6 +30,27 @@ pub struct EnvSpecInfo {
     pub action_high: Vec<f64>,
 }
 
+impl EnvSpecInfo {
+    /// `chunk` (`[steps * act_dim]`) with every action clipped to the action bounds (an
+    /// unbounded spec leaves it as it is): what is executed is also what is pushed.
+    pub fn clip_actions(&self, chunk: &[f32]) -> Vec<f32> {
+        let a = self.act_dim.max(1);
+        chunk
+            .iter()
+            .enumerate()
+            .map(|(i, &x)| {
+                let j = i % a;
+                let lo = self
+                    .action_low
+                    .get(j)
+                    .map_or(f32::NEG_INFINITY, |&l| l as f32);
+                let hi = self.action_high.get(j).map_or(f32::INFINITY, |&h| h as f32);
+                x.clamp(lo, hi)
+            })
+            .collect()
+    }
+}
+
 /// What one `Step` call returned.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepOutcome {
@@ -255,6 +276,16 @@ mod tests {
         let s = parse_spec(spec(vec![6], vec![2], vec![-1.0, -1.0])).unwrap();
         assert_eq!((s.obs_dim, s.act_dim, s.max_episode_steps), (6, 2, 60));
         assert_eq!(s.action_low, vec![-1.0, -1.0]);
+    }
+
+    #[test]
+    fn actions_are_clipped_to_the_spec_bounds() {
+        let mut s = parse_spec(spec(vec![6], vec![2], vec![-1.0, -0.5])).unwrap();
+        s.action_high = vec![1.0, 0.5];
+        let chunk = [-3.0, 0.2, 0.7, -0.9, 2.0, 0.6];
+        assert_eq!(s.clip_actions(&chunk), vec![-1.0, 0.2, 0.7, -0.5, 1.0, 0.5]);
+        let unbounded = parse_spec(spec(vec![6], vec![2], vec![])).unwrap();
+        assert_eq!(unbounded.clip_actions(&chunk), chunk.to_vec());
     }
 
     fn step_reply(k: usize, o: usize, terminated: bool) -> pb::StepResponse {

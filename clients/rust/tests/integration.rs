@@ -100,7 +100,7 @@ async fn client_round_trip_against_the_binary() {
 
     let mut progress = Vec::new();
     let done = client
-        .pretrain(&id, 0, |p| progress.push(*p))
+        .pretrain(&id, 0, |p| progress.push(p.clone()))
         .await
         .expect("pretrain");
     assert!(

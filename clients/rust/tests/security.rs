@@ -74,7 +74,7 @@ fn code<T>(r: Result<tonic::Response<T>, tonic::Status>) -> Code {
 }
 
 /// Every Agent RPC with the role the issue assigns it.
-const RPCS: [(&str, u8); 16] = [
+const RPCS: [(&str, u8); 17] = [
     ("GetServerInfo", 0),
     ("ListAgents", 0),
     ("DescribeAgent", 0),
@@ -87,6 +87,7 @@ const RPCS: [(&str, u8); 16] = [
     ("SetBackgroundTraining", 1),
     ("UploadDemos", 1),
     ("Pretrain", 1),
+    ("SelectPrior", 1),
     ("CreateAgent", 2),
     ("DeleteAgent", 2),
     ("LoadCheckpoint", 2),
@@ -150,6 +151,13 @@ async fn call(c: &mut Raw<AuthChannel>, rpc: &str) -> Code {
             c.pretrain(pb::PretrainRequest {
                 agent_id: id(),
                 ..Default::default()
+            })
+            .await,
+        ),
+        "SelectPrior" => code(
+            c.select_prior(pb::SelectPriorRequest {
+                agent_id: id(),
+                step: 1,
             })
             .await,
         ),

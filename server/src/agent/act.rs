@@ -4,7 +4,7 @@
 use super::dice::{self, HeadReduction};
 use super::noise;
 use super::normalize::Normalizer;
-use super::{repeat_rows, to_tensor, to_vec, Agent, Nets};
+use super::{repeat_rows, to_tensor, to_vec, warmed_up, Agent, Counters, Nets};
 use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
 use rand::Rng;
@@ -102,17 +102,17 @@ impl Agent {
 
     /// The acting mode for online rollouts: one latent during the warm-up, then best-of-N.
     pub fn rollout_mode(&self) -> ActMode {
-        rollout_mode(&self.cfg, self.counters.env_steps)
+        rollout_mode(&self.cfg, &self.counters)
     }
 }
 
-/// The acting mode for online rollouts after `env_steps` steps: one latent during the
-/// warm-up, then best-of-N.
-pub fn rollout_mode(cfg: &Config, env_steps: u64) -> ActMode {
-    if env_steps < cfg.act.warmup_env_steps {
-        ActMode::Residual
-    } else {
+/// The acting mode for online rollouts after the steps counted in `c`: one latent during
+/// the warm-up (`act.warmup_vector_steps` and `act.warmup_env_steps`), then best-of-N.
+pub fn rollout_mode(cfg: &Config, c: &Counters) -> ActMode {
+    if warmed_up(c, cfg.act.warmup_vector_steps, cfg.act.warmup_env_steps) {
         ActMode::BestOfN
+    } else {
+        ActMode::Residual
     }
 }
 
@@ -291,5 +291,33 @@ impl Policy<'_> {
             .squeeze_dim(1);
         let q_chosen = q.gather(1, &idx.view([s, 1]), false).squeeze_dim(1);
         Ok((chosen, q_chosen, idx, cand, q_heads))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn best_of_n_starts_once_both_warm_ups_are_over() {
+        let cfg = Config::resolve(
+            "default",
+            &[
+                "act.warmup_vector_steps=10".into(),
+                "act.warmup_env_steps=100".into(),
+            ],
+        )
+        .unwrap();
+        let at = |vector_steps: f64, env_steps: u64| {
+            let c = Counters {
+                vector_steps,
+                env_steps,
+                ..Default::default()
+            };
+            rollout_mode(&cfg, &c)
+        };
+        assert_eq!(at(9.5, 1000), ActMode::Residual);
+        assert_eq!(at(10.0, 99), ActMode::Residual);
+        assert_eq!(at(10.0, 100), ActMode::BestOfN);
     }
 }

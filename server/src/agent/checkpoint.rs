@@ -97,7 +97,9 @@ fn read_tensors(path: &Path) -> Result<Vec<(String, Tensor)>> {
     })
 }
 
-fn load_var_store(vs: &mut VarStore, path: &Path) -> Result<()> {
+/// Copies the tensors of a safetensors file into `vs` (names and shapes must match; the
+/// dtype converts to the store's).
+pub fn load_var_store(vs: &mut VarStore, path: &Path) -> Result<()> {
     let tensors = read_tensors(path)?;
     let vars = vs.variables();
     for (name, dst) in &vars {
@@ -268,6 +270,7 @@ impl Agent {
             })?;
         }
         agent.finalize_prior();
+        agent.nets.refresh_copies();
         let demo = read_replay(&dir.join("replay_demo.bin"))?;
         let online = read_replay(&dir.join("replay_online.bin"))?;
         if let (Some(demo), Some(online)) = (demo, online) {

@@ -2,7 +2,7 @@
 //! each. Shapes: `E` heads, `B` states, `K` latents per state, `C = h*A` chunk width.
 //! No replay indexing, I/O or transport types belong here.
 
-use crate::config::{FilterVariant, HeadReductionKind};
+use crate::config::{FilterVariant, HeadReductionKind, RlAverage};
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
@@ -63,15 +63,26 @@ pub fn critic_loss(q: &Tensor, y: &Tensor) -> Tensor {
         .sum(Kind::Float)
 }
 
-/// RL term of the actor: `-mean_{b,k} Q(s_b, a_cur_bk)` over rows with `rl_mask` = 1,
-/// scaled by `1 / mean|Q|` (detached) when `q_normalize`. `q_cur` `[B, K]` (reduced over
-/// heads), `rl_mask` `[B]`. Zero when no row is selected.
-pub fn actor_rl_loss(q_cur: &Tensor, rl_mask: &Tensor, q_normalize: bool) -> Tensor {
+/// RL term of the actor: `-sum_{b,k} m_b Q(s_b, a_cur_bk) / D`, scaled by `1 / mean|Q|`
+/// over the selected rows (detached) when `q_normalize`. `D` is all `B*K` pairs for
+/// `RlAverage::Batch` (reference: the term weighs the online share of the batch) or the
+/// selected pairs for `RlAverage::OnlineRows`. `q_cur` `[B, K]` (reduced over heads),
+/// `rl_mask` `m` `[B]`. Zero when no row is selected.
+pub fn actor_rl_loss(
+    q_cur: &Tensor,
+    rl_mask: &Tensor,
+    q_normalize: bool,
+    average: RlAverage,
+) -> Tensor {
     let w = rl_mask.unsqueeze(-1).expand_as(q_cur);
-    let count = w.sum(Kind::Float).clamp_min(1.0);
-    let mean_q = (q_cur * &w).sum(Kind::Float) / &count;
+    let selected = w.sum(Kind::Float).clamp_min(1.0);
+    let sum_q = (q_cur * &w).sum(Kind::Float);
+    let mean_q = match average {
+        RlAverage::Batch => sum_q / q_cur.numel().max(1) as f64,
+        RlAverage::OnlineRows => sum_q / &selected,
+    };
     if q_normalize {
-        let scale = ((q_cur.abs() * &w).sum(Kind::Float) / &count)
+        let scale = ((q_cur.abs() * &w).sum(Kind::Float) / &selected)
             .detach()
             .clamp_min(1e-6);
         -mean_q / scale
@@ -204,15 +215,21 @@ mod tests {
     }
 
     #[test]
-    fn actor_rl_loss_uses_only_online_rows_and_normalises() {
+    fn actor_rl_loss_masks_rows_and_averages_over_the_batch() {
+        // Row 0 (online) has Q 2 and 4, row 1 (demo) is masked out.
         let q = t(&[2.0, 4.0, 100.0, 100.0]).view([2, 2]);
         let mask = t(&[1.0, 0.0]);
-        let plain = f64::try_from(actor_rl_loss(&q, &mask, false)).unwrap();
-        assert!((plain + 3.0).abs() < 1e-6);
-        let norm = f64::try_from(actor_rl_loss(&q, &mask, true)).unwrap();
-        assert!((norm + 1.0).abs() < 1e-6);
-        let none = f64::try_from(actor_rl_loss(&q, &t(&[0.0, 0.0]), true)).unwrap();
-        assert_eq!(none, 0.0);
+        let loss = |norm, avg| f64::try_from(actor_rl_loss(&q, &mask, norm, avg)).unwrap();
+        // Batch: (2 + 4) / 4 pairs; the |Q| scale is the online rows' mean, 3.
+        assert!((loss(false, RlAverage::Batch) + 1.5).abs() < 1e-6);
+        assert!((loss(true, RlAverage::Batch) + 0.5).abs() < 1e-6);
+        // Online rows: (2 + 4) / 2, 1 / (1 - r) = 2 times stronger at r = 0.5.
+        assert!((loss(false, RlAverage::OnlineRows) + 3.0).abs() < 1e-6);
+        assert!((loss(true, RlAverage::OnlineRows) + 1.0).abs() < 1e-6);
+        for avg in [RlAverage::Batch, RlAverage::OnlineRows] {
+            let none = actor_rl_loss(&q, &t(&[0.0, 0.0]), true, avg);
+            assert_eq!(f64::try_from(none).unwrap(), 0.0);
+        }
     }
 
     /// The filter on one latent per row; each row is `[q_cur, q_pre, q_buffer, G_hat, is_demo]`.

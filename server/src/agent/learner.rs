@@ -3,7 +3,8 @@
 
 use super::dice::{self, FilterInputs, HeadReduction};
 use super::schedule::learning_rate;
-use super::{noise, repeat_rows, to_tensor, to_tensor1, Agent};
+use super::{noise, repeat_rows, to_tensor, to_tensor1, warmed_up, Agent};
+use crate::config::{LearnerConfig, UpdateCadence};
 use crate::error::Result;
 use crate::optim::clip_grad_norm;
 use crate::replay::RatioSchedule;
@@ -32,8 +33,10 @@ pub struct UpdateInfo {
     pub critic_grad_norm: f64,
     /// `actor/grad_norm` before clipping.
     pub actor_grad_norm: f64,
-    /// `charts/lr`.
+    /// `charts/lr`: the critic's learning rate.
     pub lr: f64,
+    /// `charts/actor_lr` (0 when the actor was not updated this step).
+    pub actor_lr: f64,
     /// `charts/demo_ratio` used for this batch.
     pub demo_ratio: f64,
     /// Whether the actor was updated.
@@ -54,6 +57,7 @@ impl UpdateInfo {
             ("critic/grad_norm", self.critic_grad_norm),
             ("actor/grad_norm", self.actor_grad_norm),
             ("charts/lr", self.lr),
+            ("charts/actor_lr", self.actor_lr),
             ("charts/demo_ratio", self.demo_ratio),
         ]
     }
@@ -153,12 +157,23 @@ impl Agent {
         ])
     }
 
+    /// Whether the actor and the target critics update on this gradient step.
+    pub fn actor_due(&self) -> bool {
+        actor_due(
+            &self.cfg.learner,
+            self.counters.grad_steps,
+            self.cfg.finetune.utd,
+        )
+    }
+
     /// The DICE-RL step: target, actor (with the pre-update critic), critic, Polyak.
+    /// Each learning-rate schedule advances with the updates of its own network.
     fn update(&mut self, batch: &DeviceBatch) -> Result<UpdateInfo> {
         let cfg = self.cfg.learner.clone();
         let red = self.draw_reduction();
         let lr = learning_rate(cfg.lr_schedule, cfg.lr, self.counters.grad_steps);
-        self.actor_opt.lr = lr;
+        let actor_lr = learning_rate(cfg.lr_schedule, cfg.lr, self.counters.actor_updates);
+        self.actor_opt.lr = actor_lr;
         self.critic_opt.lr = lr;
         let p = self.step_proposals(batch)?;
 
@@ -178,21 +193,22 @@ impl Agent {
 
         // 2. Actor step against the PRE-update critic: the filter and the RL term must score
         // the same critic that produced the TD error this step.
-        let actor_due = self
-            .counters
-            .grad_steps
-            .is_multiple_of(cfg.actor_update_period.max(1));
+        let actor_due = self.actor_due();
         if actor_due {
             stats.extend(self.actor_update(batch, &p, &q_buffer, red)?);
         }
 
         // 3. Critic step.
-        let mut grads = self.critic_opt.grads(&critic_loss);
+        let mut grads = self.nets.critic_grads(&self.critic_opt, &critic_loss);
         stats.push(clip_grad_norm(&mut grads, cfg.grad_clip_norm));
         self.critic_opt.step(&grads);
+        self.nets.refresh_critic();
 
-        // 4. Polyak update of the target critics.
-        dice::polyak_update(&self.nets.target_vs, &self.nets.critic_vs, cfg.tau);
+        // 4. Polyak update of the target critics, on the actor's cadence (reference).
+        if actor_due {
+            dice::polyak_update(&self.nets.target_vs, &self.nets.critic_vs, cfg.tau);
+            self.nets.refresh_target();
+        }
         self.counters.grad_steps += 1;
         self.counters.policy_version += 1;
 
@@ -211,6 +227,7 @@ impl Agent {
         };
         if actor_due {
             info.actor_updated = true;
+            info.actor_lr = actor_lr;
             (
                 info.actor_rl_loss,
                 info.actor_bc_loss,
@@ -299,7 +316,12 @@ impl Agent {
             mc_return: &batch.mc_return,
             is_demo: &batch.is_demo,
         };
-        let active = cfg.filter && self.counters.env_steps >= cfg.filter_warmup_env_steps;
+        let active = cfg.filter
+            && warmed_up(
+                &self.counters,
+                cfg.filter_warmup_vector_steps,
+                cfg.filter_warmup_env_steps,
+            );
         let filter = dice::bc_filter(
             &inputs,
             cfg.filter_eps,
@@ -312,16 +334,17 @@ impl Agent {
         } else {
             batch.is_demo.ones_like()
         };
-        let rl = dice::actor_rl_loss(&q_cur, &rl_mask, cfg.q_normalize);
+        let rl = dice::actor_rl_loss(&q_cur, &rl_mask, cfg.q_normalize, cfg.rl_average);
         let bc = dice::bc_loss(
             &a_cur.view([b, k_a, c]),
             &p.a_pre.view([b, k_a, c]),
             &filter,
             cfg.bc_weight,
         );
-        let mut grads = self.actor_opt.grads(&(&rl + &bc));
+        let mut grads = self.nets.actor_grads(&self.actor_opt, &(&rl + &bc));
         let gn = clip_grad_norm(&mut grads, cfg.grad_clip_norm);
         self.actor_opt.step(&grads);
+        self.nets.refresh_actor();
         self.counters.actor_updates += 1;
         let rms = residual.detach().square().mean(Kind::Float).sqrt();
         Ok(vec![
@@ -331,6 +354,15 @@ impl Agent {
             rms,
             gn,
         ])
+    }
+}
+
+/// Whether gradient step `grad_step` (0-based) updates the actor and the targets: every
+/// step, or every step of the even rounds, a round being the `utd` steps of one vector step.
+pub fn actor_due(cfg: &LearnerConfig, grad_step: u64, utd: usize) -> bool {
+    match cfg.update_cadence {
+        UpdateCadence::EveryStep => true,
+        UpdateCadence::AlternateVectorSteps => (grad_step / utd.max(1) as u64).is_multiple_of(2),
     }
 }
 
@@ -434,12 +466,113 @@ mod tests {
     }
 
     #[test]
-    fn actor_update_period_skips_actor_steps() {
-        let mut agent = small_agent(&["learner.actor_update_period=2"]);
-        let updated: Vec<bool> = (0..4)
-            .map(|_| agent.train_step().unwrap().actor_updated)
-            .collect();
-        assert_eq!(updated, vec![true, false, true, false]);
-        assert_eq!(agent.counters.actor_updates, 2);
+    fn the_utd_clock_counts_the_envs_that_push_not_the_config() {
+        let mut agent = small_agent(&[
+            "finetune.num_envs=8",
+            "finetune.learning_starts=0",
+            "finetune.utd=3",
+        ]);
+        let (obs, act) = ([0.1f32; 6], [0.0f32; 2]);
+        for i in 0..80 {
+            agent
+                .observe(i % 2, &obs, &act, 0.0, false, false, &obs)
+                .unwrap();
+        }
+        assert_eq!(agent.active_envs(), 2);
+        // 80 steps of 2 envs at h = 4 are 10 vector steps (the very first step, with one
+        // env seen, counts 1/4 instead of 1/8): 30 gradient steps at utd 3.
+        assert!((agent.counters.vector_steps - 10.125).abs() < 1e-9);
+        assert_eq!(agent.grad_steps_due(), 30);
+    }
+
+    #[test]
+    fn demos_are_cut_at_their_first_reward_unless_switched_off() {
+        // A demo of 9 steps with rewards on steps 5 and 9: cut after step 5.
+        let mut agent = small_agent(&[]);
+        let before = agent.replay.demo.len();
+        let t = 9;
+        let obs: Vec<f32> = (0..(t + 1) * 6).map(|i| (i % 5) as f32 / 5.0).collect();
+        let mut rewards = vec![0.0; t];
+        (rewards[4], rewards[8]) = (1.0, 1.0);
+        let ep = Episode::new(obs, vec![0.1; t * 2], rewards, false);
+        assert_eq!(agent.add_demos(std::slice::from_ref(&ep)).unwrap(), 5);
+        assert_eq!(agent.replay.demo.len(), before + 5);
+        let mut keep = small_agent(&["replay.demos_end_at_success=false"]);
+        assert_eq!(keep.add_demos(&[ep]).unwrap(), 9);
+    }
+
+    #[test]
+    fn bf16_learner_keeps_f32_masters_and_tracks_f32_values() {
+        let f32_agent = small_agent(&[]);
+        let mut bf16_agent = small_agent(&["learner.precision=\"bf16\""]);
+        // The masters are initialised exactly as in f32; the copies come on top.
+        let masters = snapshot(&f32_agent.nets.critic_vs);
+        assert_eq!(max_change(&masters, &bf16_agent.nets.critic_vs), 0.0);
+        let native = crate::device::bf16_support(tch::Device::Cpu).native();
+        assert_eq!(bf16_agent.nets.bf16(), native);
+        let obs = Tensor::rand([64, 6], (Kind::Float, tch::Device::Cpu));
+        let chunk = Tensor::rand([64, 8], (Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0;
+        let (q32, q16) = (
+            f32_agent.nets.q(&obs, &chunk),
+            bf16_agent.nets.q(&obs, &chunk),
+        );
+        assert_eq!(q16.kind(), Kind::Float);
+        let err = f64::try_from((&q32 - &q16).abs().max()).unwrap();
+        let scale = f64::try_from(q32.abs().max()).unwrap();
+        assert!(
+            err <= 0.02 * (1.0 + scale),
+            "bf16 Q off by {err} (|Q| <= {scale})"
+        );
+        let actor = snapshot(&bf16_agent.nets.actor_vs);
+        let info = bf16_agent.train_step().unwrap();
+        assert!(
+            info.critic_loss.is_finite() && info.actor_updated,
+            "{info:?}"
+        );
+        for (_, t) in bf16_agent.nets.critic_vs.variables() {
+            assert_eq!(t.kind(), Kind::Float);
+        }
+        assert!(max_change(&masters, &bf16_agent.nets.critic_vs) > 0.0);
+        assert!(max_change(&actor, &bf16_agent.nets.actor_vs) > 0.0);
+    }
+
+    #[test]
+    fn actor_and_targets_update_on_alternate_rounds() {
+        let mut agent = small_agent(&[
+            "learner.update_cadence=\"alternate_vector_steps\"",
+            "finetune.utd=2",
+        ]);
+        let mut updated = vec![];
+        let mut target_moved = vec![];
+        for _ in 0..8 {
+            let before = snapshot(&agent.nets.target_vs);
+            updated.push(agent.train_step().unwrap().actor_updated);
+            target_moved.push(max_change(&before, &agent.nets.target_vs) > 0.0);
+        }
+        let expect = [true, true, false, false, true, true, false, false];
+        assert_eq!(updated, expect);
+        assert_eq!(target_moved, expect);
+        assert_eq!(agent.counters.actor_updates, 4);
+        assert_eq!(agent.counters.grad_steps, 8);
+    }
+
+    #[test]
+    fn each_lr_schedule_follows_its_own_network() {
+        let mut agent = small_agent(&[
+            "learner.update_cadence=\"alternate_vector_steps\"",
+            "learner.lr_schedule={type=\"cosine_restarts\", cycle=4, min_lr=0.0}",
+            "learner.lr=1.0",
+            "finetune.utd=1",
+        ]);
+        let infos: Vec<UpdateInfo> = (0..4).map(|_| agent.train_step().unwrap()).collect();
+        // The critic's schedule steps every gradient step, the actor's every other one.
+        let critic: Vec<f64> = infos.iter().map(|i| i.lr).collect();
+        let actor: Vec<f64> = infos.iter().map(|i| i.actor_lr).collect();
+        let cos = |s: f64| 0.5 * (1.0 + (std::f64::consts::PI * s / 4.0).cos());
+        for (got, want) in critic.iter().zip([cos(0.0), cos(1.0), cos(2.0), cos(3.0)]) {
+            assert!((got - want).abs() < 1e-9, "{critic:?}");
+        }
+        assert!((actor[0] - cos(0.0)).abs() < 1e-9 && (actor[2] - cos(1.0)).abs() < 1e-9);
+        assert_eq!((actor[1], actor[3]), (0.0, 0.0));
     }
 }

@@ -6,6 +6,7 @@
 
 pub mod act;
 pub mod checkpoint;
+pub mod clock;
 pub mod dice;
 pub mod learner;
 pub mod noise;
@@ -22,6 +23,7 @@ use crate::replay::{
     self, build_chunk_transitions, Batch, ChunkTransitions, Episode, EpisodeStager, MixedReplay,
     ReplayBuffer, Step,
 };
+use clock::EnvClock;
 use normalize::Normalizer;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -31,7 +33,8 @@ use tch::nn::{Module, VarStore};
 use tch::{Device, Kind, Tensor};
 
 /// Monotonic counters of one agent (stored in checkpoints).
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Counters {
     /// Gradient steps taken.
     pub grad_steps: u64,
@@ -39,6 +42,9 @@ pub struct Counters {
     pub actor_updates: u64,
     /// Online env steps observed.
     pub env_steps: u64,
+    /// Vector steps observed (see [`clock`]): each pushed step adds `1 / (n * h)` with `n`
+    /// the envs pushing, so `n` envs stepping one chunk each add one.
+    pub vector_steps: f64,
     /// Online episodes committed.
     pub episodes: u64,
     /// Bumped whenever acting weights change (every gradient step, every load).
@@ -63,44 +69,113 @@ pub struct Nets {
     target: EnsembleMlp,
     bound: ResidualBound,
     sees_base_chunk: bool,
+    /// bf16 compute copies of the actor, critic and target (`Precision::Bf16`).
+    bf16: Option<Bf16Copies>,
+}
+
+/// bf16 compute copies of the trainable networks. Forward and backward run on them (bf16
+/// matmuls, AMX / tensor cores); the f32 stores of [`Nets`] keep the master weights, Adam's
+/// state and the Polyak averages, and each copy is refreshed after its master changes, so
+/// no step casts weights. Gradients come back to f32 before clipping and Adam; losses, TD
+/// targets and every reduction that decides something (min over heads, best-of-N argmax,
+/// the filter) run on f32 values. bf16 keeps f32's exponent range, so no loss scaling.
+struct Bf16Copies {
+    actor_vs: VarStore,
+    actor: Mlp,
+    critic_vs: VarStore,
+    critic: EnsembleMlp,
+    target_vs: VarStore,
+    target: EnsembleMlp,
+}
+
+impl Bf16Copies {
+    /// The three networks of `cfg` in bf16 stores (values come from the masters).
+    fn new(cfg: &Config, device: Device) -> Self {
+        let (actor_vs, critic_vs, target_vs) = (
+            VarStore::new(device),
+            VarStore::new(device),
+            VarStore::new(device),
+        );
+        let mut b = Self {
+            actor: build_actor(&actor_vs, cfg),
+            critic: build_critic(&critic_vs, cfg),
+            target: build_critic(&target_vs, cfg),
+            actor_vs,
+            critic_vs,
+            target_vs,
+        };
+        for vs in [&mut b.actor_vs, &mut b.critic_vs, &mut b.target_vs] {
+            vs.set_kind(Kind::BFloat16);
+        }
+        b.target_vs.freeze();
+        b
+    }
+}
+
+/// The actor network of `cfg` under `vs`.
+fn build_actor(vs: &VarStore, cfg: &Config) -> Mlp {
+    let c = cfg.chunk_dim();
+    let input = cfg.task.obs_dim + c + if cfg.actor.sees_base_chunk { c } else { 0 };
+    Mlp::new(
+        &(vs.root() / "actor"),
+        input,
+        &cfg.actor.hidden,
+        c,
+        cfg.actor.zero_init,
+    )
+}
+
+/// The critic ensemble of `cfg` under `vs` (the target critic has the same paths).
+fn build_critic(vs: &VarStore, cfg: &Config) -> EnsembleMlp {
+    EnsembleMlp::new(
+        &(vs.root() / "critic"),
+        cfg.critic.ensemble_size,
+        cfg.task.obs_dim + cfg.chunk_dim(),
+        &cfg.critic.hidden,
+    )
+}
+
+/// Gradients of `loss` with respect to the trainable variables of `vs`, in name order (the
+/// order of [`Adam::params`]), as f32.
+fn grads_in_f32(loss: &Tensor, vs: &VarStore) -> Vec<Tensor> {
+    let mut named: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let params: Vec<Tensor> = named.into_iter().map(|(_, t)| t).collect();
+    Tensor::run_backward(&[loss], &params, false, false)
+        .into_iter()
+        .map(|g| g.to_kind(Kind::Float))
+        .collect()
+}
+
+/// Copies `src`'s values into `dst` (same variable names; the dtype converts).
+fn refresh_copy(dst: &mut VarStore, src: &VarStore) {
+    dst.copy(src)
+        .expect("a compute copy shares its master's architecture. This is a bug.");
 }
 
 impl Nets {
-    /// Builds fresh networks for `cfg` on `device` (seeded by `cfg.seed`).
-    pub fn new(cfg: &Config, device: Device) -> Self {
+    /// Builds fresh networks for `cfg` on `device` (seeded by `cfg.seed`); with `compute`
+    /// bf16, also their bf16 compute copies.
+    pub fn new(cfg: &Config, device: Device, compute: Precision) -> Self {
         // A poisoned lock only means another thread panicked while initialising.
         let _guard = noise::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(cfg.seed as i64);
-        let (o, c) = (cfg.task.obs_dim, cfg.chunk_dim());
         let prior_vs = VarStore::new(device);
-        let prior = build_prior(&(prior_vs.root() / "prior"), cfg);
+        let prior = build_prior(&(prior_vs.root() / "prior"), cfg, 0.0);
         let actor_vs = VarStore::new(device);
-        let actor_in = o + c + if cfg.actor.sees_base_chunk { c } else { 0 };
-        let actor = Mlp::new(
-            &(actor_vs.root() / "actor"),
-            actor_in,
-            &cfg.actor.hidden,
-            c,
-            cfg.actor.zero_init,
-        );
+        let actor = build_actor(&actor_vs, cfg);
         let critic_vs = VarStore::new(device);
-        let critic = EnsembleMlp::new(
-            &(critic_vs.root() / "critic"),
-            cfg.critic.ensemble_size,
-            o + c,
-            &cfg.critic.hidden,
-        );
+        let critic = build_critic(&critic_vs, cfg);
         let mut target_vs = VarStore::new(device);
-        let target = EnsembleMlp::new(
-            &(target_vs.root() / "critic"),
-            cfg.critic.ensemble_size,
-            o + c,
-            &cfg.critic.hidden,
-        );
-        target_vs
-            .copy(&critic_vs)
-            .expect("target and critic share one architecture. This is a bug.");
+        let target = build_critic(&target_vs, cfg);
+        refresh_copy(&mut target_vs, &critic_vs);
         target_vs.freeze();
+        // Built last, so the f32 networks' initialisation does not depend on the precision.
+        let bf16 = (compute == Precision::Bf16).then(|| Bf16Copies::new(cfg, device));
         let mut nets = Self {
             prior_vs,
             prior,
@@ -112,9 +187,60 @@ impl Nets {
             target,
             bound: cfg.actor.bound,
             sees_base_chunk: cfg.actor.sees_base_chunk,
+            bf16,
         };
         nets.prior_vs.freeze();
+        nets.refresh_copies();
         nets
+    }
+
+    /// Whether forward and backward run on bf16 compute copies.
+    pub fn bf16(&self) -> bool {
+        self.bf16.is_some()
+    }
+
+    /// Refreshes every bf16 compute copy from its master (after loading weights).
+    pub fn refresh_copies(&mut self) {
+        self.refresh_actor();
+        self.refresh_critic();
+        self.refresh_target();
+    }
+
+    /// Refreshes the actor's compute copy (after an actor step).
+    pub fn refresh_actor(&mut self) {
+        if let Some(b) = self.bf16.as_mut() {
+            refresh_copy(&mut b.actor_vs, &self.actor_vs);
+        }
+    }
+
+    /// Refreshes the critic's compute copy (after a critic step).
+    pub fn refresh_critic(&mut self) {
+        if let Some(b) = self.bf16.as_mut() {
+            refresh_copy(&mut b.critic_vs, &self.critic_vs);
+        }
+    }
+
+    /// Refreshes the target critic's compute copy (after a Polyak update).
+    pub fn refresh_target(&mut self) {
+        if let Some(b) = self.bf16.as_mut() {
+            refresh_copy(&mut b.target_vs, &self.target_vs);
+        }
+    }
+
+    /// Gradients of `loss` for the actor's master weights, in `opt`'s parameter order.
+    pub fn actor_grads(&self, opt: &Adam, loss: &Tensor) -> Vec<Tensor> {
+        match &self.bf16 {
+            Some(b) => grads_in_f32(loss, &b.actor_vs),
+            None => opt.grads(loss),
+        }
+    }
+
+    /// Gradients of `loss` for the critic's master weights, in `opt`'s parameter order.
+    pub fn critic_grads(&self, opt: &Adam, loss: &Tensor) -> Vec<Tensor> {
+        match &self.bf16 {
+            Some(b) => grads_in_f32(loss, &b.critic_vs),
+            None => opt.grads(loss),
+        }
     }
 
     /// Residual `r_theta(s, z)` (optionally also seeing the base chunk), bounded as
@@ -125,21 +251,41 @@ impl Nets {
         } else {
             Tensor::cat(&[obs, z], -1)
         };
-        let r = self.actor.forward(&input);
+        let r = match &self.bf16 {
+            Some(b) => b
+                .actor
+                .forward(&input.to_kind(Kind::BFloat16))
+                .to_kind(Kind::Float),
+            None => self.actor.forward(&input),
+        };
         match self.bound {
             ResidualBound::None => r,
             ResidualBound::Tanh { scale } => r.tanh() * scale,
         }
     }
 
-    /// Q of every head: `obs` `[N, obs_dim]`, `chunk` `[N, C]` -> `[E, N]`.
+    /// Q of every head: `obs` `[N, obs_dim]`, `chunk` `[N, C]` -> `[E, N]` (f32).
     pub fn q(&self, obs: &Tensor, chunk: &Tensor) -> Tensor {
-        self.critic.forward(&Tensor::cat(&[obs, chunk], -1))
+        let x = Tensor::cat(&[obs, chunk], -1);
+        match &self.bf16 {
+            Some(b) => b
+                .critic
+                .forward(&x.to_kind(Kind::BFloat16))
+                .to_kind(Kind::Float),
+            None => self.critic.forward(&x),
+        }
     }
 
-    /// Target-critic Q of every head, `[E, N]`.
+    /// Target-critic Q of every head, `[E, N]` (f32).
     pub fn q_target(&self, obs: &Tensor, chunk: &Tensor) -> Tensor {
-        self.target.forward(&Tensor::cat(&[obs, chunk], -1))
+        let x = Tensor::cat(&[obs, chunk], -1);
+        match &self.bf16 {
+            Some(b) => b
+                .target
+                .forward(&x.to_kind(Kind::BFloat16))
+                .to_kind(Kind::Float),
+            None => self.target.forward(&x),
+        }
     }
 
     /// Number of critic heads.
@@ -198,7 +344,9 @@ impl Nets {
                 dst.shallow_clone().copy_(src);
             }
             Ok(())
-        })
+        })?;
+        self.refresh_copies();
+        Ok(())
     }
 }
 
@@ -219,6 +367,7 @@ pub struct Agent {
     /// Demo and online buffers.
     pub replay: MixedReplay,
     stager: EpisodeStager,
+    clock: EnvClock,
     rng: StdRng,
     batch: Batch,
 }
@@ -237,7 +386,9 @@ impl Agent {
                 format!("{} and {}", norm.obs.dim(), norm.act.dim()),
             ));
         }
-        let nets = Nets::new(&cfg, device);
+        let compute =
+            crate::device::effective_precision(cfg.learner.precision, device, "learner.precision");
+        let nets = Nets::new(&cfg, device, compute);
         let (l, r) = (&cfg.learner, &cfg.replay);
         let actor_opt = Adam::new(&nets.actor_vs, l.lr, l.weight_decay);
         let critic_opt = Adam::new(&nets.critic_vs, l.lr, l.weight_decay);
@@ -269,6 +420,7 @@ impl Agent {
             counters: Counters::default(),
             replay: MixedReplay::new(demo, online)?,
             stager,
+            clock: EnvClock::default(),
             batch,
         })
     }
@@ -306,7 +458,11 @@ impl Agent {
         let train_prior = {
             let _guard = noise::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
             tch::manual_seed(self.cfg.seed as i64 + 1);
-            build_prior(&(train_vs.root() / "prior"), &self.cfg)
+            build_prior(
+                &(train_vs.root() / "prior"),
+                &self.cfg,
+                self.cfg.pretrain.dropout,
+            )
         };
         self.nets.prior_vs.unfreeze();
         let models = PretrainModels {
@@ -331,6 +487,38 @@ impl Agent {
         report
     }
 
+    /// Replaces the frozen prior with the EMA weights pretraining saved at `step` in `dir`
+    /// (see [`pretrain_checkpoint_steps`]) and rebuilds the demo buffer from `demos`, so
+    /// its cached proposals come from the new prior. Only before any online step or
+    /// gradient step: the actor and critics must not have learned against another prior.
+    pub fn select_prior(&mut self, dir: &Path, step: usize, demos: &[Episode]) -> Result<()> {
+        let c = &self.counters;
+        if c.env_steps > 0 || c.grad_steps > 0 {
+            return Err(DiceError::FailedPrecondition(format!(
+                "a prior checkpoint can be selected only before online data and training \
+                 (this agent has {} env steps and {} gradient steps)",
+                c.env_steps, c.grad_steps
+            )));
+        }
+        let steps = pretrain_checkpoint_steps(dir);
+        if !steps.contains(&step) {
+            return Err(DiceError::NotFound(format!(
+                "pretraining checkpoint at step {step} (kept: {steps:?})"
+            )));
+        }
+        let path = dir.join(prior_checkpoint_file(step));
+        checkpoint::load_var_store(&mut self.nets.prior_vs, &path)?;
+        self.finalize_prior();
+        let demo = ReplayBuffer::new_demo(replay::ReplayConfig {
+            capacity: self.cfg.replay.capacity.max(1),
+            ..replay_config(&self.cfg)
+        })?;
+        self.replay = MixedReplay::new(demo, ReplayBuffer::new(replay_config(&self.cfg))?)?;
+        self.add_demos(demos)?;
+        self.counters.policy_version += 1;
+        Ok(())
+    }
+
     /// Switches the frozen prior to its configured sampling precision. Call once its
     /// weights are final (after pretraining or loading).
     pub fn finalize_prior(&mut self) {
@@ -342,7 +530,7 @@ impl Agent {
         let cfg = replay_config(&self.cfg);
         let (mut obs, mut chunks) = (Vec::new(), Vec::new());
         for ep in episodes {
-            let tr = build_chunk_transitions(&cfg, &self.normalize_episode(ep))?;
+            let tr = build_chunk_transitions(&cfg, &self.demo_episode(ep))?;
             obs.extend_from_slice(&tr.obs);
             chunks.extend_from_slice(&tr.actions);
         }
@@ -356,9 +544,15 @@ impl Agent {
         })
     }
 
-    /// A copy of `ep` with normalised observations, actions and proposal base chunks.
-    fn normalize_episode(&self, ep: &Episode) -> Episode {
-        let mut ep = ep.clone();
+    /// A demonstration as BC and the demo buffer see it: cut at its first reward when
+    /// `replay.demos_end_at_success`, with normalised observations, actions and proposal
+    /// base chunks.
+    fn demo_episode(&self, ep: &Episode) -> Episode {
+        let mut ep = if self.cfg.replay.demos_end_at_success {
+            ep.ended_at_first_reward()
+        } else {
+            ep.clone()
+        };
         self.norm.obs.normalize(&mut ep.obs);
         self.norm.act.normalize(&mut ep.actions);
         if let Some(p) = ep.proposals.as_mut() {
@@ -380,7 +574,7 @@ impl Agent {
         let cfg = replay_config(&self.cfg);
         let mut added = 0;
         for ep in demos {
-            let mut tr = build_chunk_transitions(&cfg, &self.normalize_episode(ep))?;
+            let mut tr = build_chunk_transitions(&cfg, &self.demo_episode(ep))?;
             if tr.proposals.is_none() {
                 self.attach_proposals(&mut tr)?;
             }
@@ -450,6 +644,8 @@ impl Agent {
             },
         )?;
         self.counters.env_steps += 1;
+        let envs = self.clock.tick(env_id, self.counters.env_steps);
+        self.counters.vector_steps += clock::vector_step_increment(envs, self.cfg.task.horizon);
         let Some(ep) = finished else { return Ok(0) };
         let mut tr = build_chunk_transitions(&replay_config(&self.cfg), &ep)?;
         if tr.proposals.is_none() {
@@ -494,6 +690,17 @@ impl Agent {
         Ok(())
     }
 
+    /// Envs pushing now (see [`clock::EnvClock`]).
+    pub fn active_envs(&self) -> usize {
+        self.clock.active()
+    }
+
+    /// Gradient steps owed at the update-to-data ratio: `utd` per vector step once
+    /// `finetune.learning_starts` env steps are in.
+    pub fn grad_steps_due(&self) -> u64 {
+        grad_steps_due(&self.cfg, &self.counters, self.clock.active())
+    }
+
     /// Env steps staged but not yet committed (open episodes).
     pub fn staged_steps(&self) -> usize {
         self.stager.staged_steps()
@@ -520,6 +727,48 @@ impl Agent {
     pub fn read_staging(&mut self, r: &mut impl std::io::Read) -> Result<()> {
         Ok(self.stager.read_from(r)?)
     }
+}
+
+/// Gradient steps owed after `c`'s pushed steps with `envs` envs pushing: `utd` per vector
+/// step past the vector step at which `learning_starts` env steps were in (taken at the
+/// current env count, so a steady set of envs gives exactly `utd` per `envs * h` steps).
+pub fn grad_steps_due(cfg: &Config, c: &Counters, envs: usize) -> u64 {
+    let ft = &cfg.finetune;
+    if c.env_steps < ft.learning_starts {
+        return 0;
+    }
+    let start = ft.learning_starts as f64 * clock::vector_step_increment(envs, cfg.task.horizon);
+    let due = (c.vector_steps - start).max(0.0) * ft.utd as f64;
+    // The tiny slack keeps a float sum like 0.9999999 from owing one step less.
+    (due + 1e-6).floor() as u64
+}
+
+/// Whether a warm-up of `vector` vector steps and `env` env steps is over after `c`.
+pub fn warmed_up(c: &Counters, vector: u64, env: u64) -> bool {
+    c.vector_steps + 1e-6 >= vector as f64 && c.env_steps >= env
+}
+
+/// The file pretraining writes the EMA weights of step `step` to.
+pub fn prior_checkpoint_file(step: usize) -> String {
+    format!("prior_step{step}.safetensors")
+}
+
+/// The steps of the EMA checkpoints pretraining kept in `dir`, ascending (none when `dir`
+/// does not exist).
+pub fn pretrain_checkpoint_steps(dir: &Path) -> Vec<usize> {
+    let mut steps: Vec<usize> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.ok()?.file_name().into_string().ok()?;
+            name.strip_prefix("prior_step")?
+                .strip_suffix(".safetensors")?
+                .parse()
+                .ok()
+        })
+        .collect();
+    steps.sort_unstable();
+    steps
 }
 
 /// Switches a frozen prior to its configured sampling precision once its weights are final.

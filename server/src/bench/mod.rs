@@ -82,6 +82,21 @@ pub struct LearnerBench {
     pub bf16_act_ms_1: f64,
     /// Best-of-16 for 64 states with the bf16 prior (ms, median).
     pub bf16_act_ms_64: f64,
+    /// Median step time with the proposal cache and `learner.precision = "bf16"` (ms).
+    pub cached_bf16_step_ms_median: f64,
+    /// `cached_step_ms_median / cached_bf16_step_ms_median`: the same engine and inputs
+    /// in f32 and in bf16 (0 when this machine has no native bf16 and both ran f32).
+    pub bf16_vs_f32: f64,
+    /// Best-of-16 for one state, everything in bf16 (prior, actor, critic; ms, median).
+    pub best_of_16_1_ms: f64,
+    /// Best-of-16 for 64 states, everything in bf16 (ms, median).
+    pub best_of_16_64_ms: f64,
+    /// Matmul GFLOP of one cached step (no prior ODE).
+    pub cached_step_gflop: f64,
+    /// Achieved GFLOP/s of the cached bf16 step.
+    pub bf16_step_gflops: f64,
+    /// This machine's bf16 GEMM GFLOP/s (1024^3 matmul, median).
+    pub bf16_gemm_gflops: f64,
     /// Estimated GFLOP per fresh step (matmuls only).
     pub step_gflop: f64,
     /// Achieved GFLOP/s of the fresh step.
@@ -115,8 +130,13 @@ fn time_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 
 /// sgemm throughput of this machine in GFLOP/s.
 pub fn sgemm_gflops() -> Result<f64> {
-    let a = Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu));
-    let b = Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu));
+    gemm_gflops(Kind::Float)
+}
+
+/// 1024^3 matmul throughput in `kind` (GFLOP/s, median of 10).
+pub fn gemm_gflops(kind: Kind) -> Result<f64> {
+    let a = Tensor::randn([1024, 1024], (kind, Device::Cpu));
+    let b = Tensor::randn([1024, 1024], (kind, Device::Cpu));
     let ms = time_ms(10, || {
         let _ = a.matmul(&b);
         Ok(())
@@ -124,8 +144,14 @@ pub fn sgemm_gflops() -> Result<f64> {
     Ok(2.0 * 1024f64.powi(3) / (ms * 1e-3) / 1e9)
 }
 
-/// The bench agent config for a case (Can shapes), optionally with the proposal cache.
-pub fn case_config(case: LearnerCase, cache: usize, precision: &str) -> Result<Config> {
+/// The bench agent config for a case (Can shapes), optionally with the proposal cache;
+/// `precision` is the prior's, `learner` the actor's and critics'.
+pub fn case_config(
+    case: LearnerCase,
+    cache: usize,
+    precision: &str,
+    learner: &str,
+) -> Result<Config> {
     let ov = vec![
         "task.obs_dim=23".to_string(),
         "task.act_dim=7".into(),
@@ -140,6 +166,7 @@ pub fn case_config(case: LearnerCase, cache: usize, precision: &str) -> Result<C
         "replay.capacity=20000".into(),
         format!("replay.proposal_cache={cache}"),
         format!("prior.precision=\"{precision}\""),
+        format!("learner.precision=\"{learner}\""),
     ];
     Config::resolve("default", &ov)
 }
@@ -189,7 +216,7 @@ fn bench_agent(cfg: Config, n: usize) -> Result<Agent> {
 
 /// Runs one learner case: `steps` timed gradient steps each way, acting latencies.
 pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBench> {
-    let cfg = case_config(case, 0, "f32")?;
+    let cfg = case_config(case, 0, "f32", "f32")?;
     let mut agent = bench_agent(cfg.clone(), 2048)?;
     let prior_params = crate::nets::num_params(&agent.nets.prior_vs);
     let step_ms = time_ms(steps, || agent.train_step().map(|_| ()))?;
@@ -213,14 +240,23 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
     };
     let act_ms_1 = time_ms(20, || act(&mut agent, &obs1))?;
     let act_ms_64 = time_ms(10, || act(&mut agent, &obs64))?;
-    let mut cached = bench_agent(case_config(case, 32, "f32")?, 2048)?;
+    let mut cached = bench_agent(case_config(case, 32, "f32", "f32")?, 2048)?;
     let cached_ms = time_ms(steps, || cached.train_step().map(|_| ()))?;
     drop(cached);
-    let mut bf16 = bench_agent(case_config(case, 0, "bf16")?, 2048)?;
+    let mut cached_bf16 = bench_agent(case_config(case, 32, "f32", "bf16")?, 2048)?;
+    let native = cached_bf16.nets.bf16();
+    let cached_bf16_ms = time_ms(steps, || cached_bf16.train_step().map(|_| ()))?;
+    drop(cached_bf16);
+    let mut bf16 = bench_agent(case_config(case, 0, "bf16", "f32")?, 2048)?;
     let bf16_ms = time_ms(steps, || bf16.train_step().map(|_| ()))?;
     let bf16_act_ms_1 = time_ms(20, || act(&mut bf16, &obs1))?;
     let bf16_act_ms_64 = time_ms(10, || act(&mut bf16, &obs64))?;
+    drop(bf16);
+    let mut all_bf16 = bench_agent(case_config(case, 0, "bf16", "bf16")?, 256)?;
+    let best_of_16_1_ms = time_ms(20, || act(&mut all_bf16, &obs1))?;
+    let best_of_16_64_ms = time_ms(10, || act(&mut all_bf16, &obs64))?;
     let gflop = step_gflop(&cfg, prior_params);
+    let cached_gflop = step_gflop(&cfg, 0);
     Ok(LearnerBench {
         config: case.name.into(),
         hidden: case.hidden,
@@ -238,6 +274,17 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
         act_ms_64,
         bf16_act_ms_1,
         bf16_act_ms_64,
+        cached_bf16_step_ms_median: cached_bf16_ms,
+        bf16_vs_f32: if native {
+            cached_ms / cached_bf16_ms
+        } else {
+            0.0
+        },
+        best_of_16_1_ms,
+        best_of_16_64_ms,
+        cached_step_gflop: cached_gflop,
+        bf16_step_gflops: cached_gflop / (cached_bf16_ms * 1e-3),
+        bf16_gemm_gflops: gemm_gflops(Kind::BFloat16)?,
         step_gflop: gflop,
         step_gflops: gflop / (step_ms * 1e-3),
         sgemm_gflops: sgemm_gflops()?,

@@ -159,9 +159,9 @@ mod tests {
             assert!(d.success && d.terminated && t > 0, "seed {}", d.seed);
             assert_eq!(d.obs.len(), (t + 1) * d.obs_dim);
             assert_eq!(d.actions.len(), t * d.act_dim);
-            // One reward of 1 on the success step, then the extra terminal step.
+            // One reward of 1, on the success step, which ends the episode.
             assert_eq!(d.rewards.iter().sum::<f32>(), 1.0);
-            assert_eq!(d.rewards[t - 2], 1.0);
+            assert_eq!(d.rewards[t - 1], 1.0);
         }
         let seeds: std::collections::HashSet<_> = demos.iter().map(|d| d.seed).collect();
         assert_eq!(seeds.len(), 20, "every episode has its own seed");

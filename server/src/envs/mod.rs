@@ -9,8 +9,9 @@
 //! Episode protocol (Gymnasium-style five-tuple, see [`StepResult`]):
 //! - `reset(seed)` makes the episode a pure function of `seed`;
 //! - `reward` is 1 on the step where success happens, else 0;
-//! - with `end_one_step_after_success` (default) the success step returns
-//!   `terminated = false` and the *next* step returns `terminated = true`, reward 0;
+//! - the success step returns `terminated = true` (the reference's episodes end at the
+//!   success step); with `end_one_step_after_success` it returns `terminated = false` and
+//!   the *next* step returns `terminated = true`, reward 0;
 //! - `truncated` is set at `max_steps` when the episode did not terminate;
 //! - stepping a finished episode keeps returning the last state; call `reset`.
 //!

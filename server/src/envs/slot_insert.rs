@@ -47,7 +47,7 @@ pub struct SlotInsertConfig {
     /// Steps after which an episode is truncated. Default 60.
     pub max_steps: usize,
     /// Success step returns `terminated = false`; the step after returns
-    /// `terminated = true` with reward 0 (the chunked-rollout convention). Default true.
+    /// `terminated = true` with reward 0. Default false: the success step is terminal.
     pub end_one_step_after_success: bool,
 }
 
@@ -65,7 +65,7 @@ impl Default for SlotInsertConfig {
             start_y: [0.6, 0.9],
             goal_x: [-0.4, 0.4],
             max_steps: 60,
-            end_one_step_after_success: true,
+            end_one_step_after_success: false,
         }
     }
 }

@@ -2,6 +2,8 @@
 //! (ALGORITHM.md, "State network"; the authors' Can config is about 8.6M parameters).
 
 use super::ChunkNet;
+use crate::agent::noise;
+use rand::rngs::StdRng;
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -35,11 +37,13 @@ pub struct ResMlpNet {
     blocks: Vec<Block>,
     out_ln: nn::LayerNorm,
     out: nn::Linear,
+    /// Dropout rate on each block's feed-forward activation while training.
+    dropout: f64,
 }
 
 impl ResMlpNet {
     /// Builds the network: chunk width `chunk`, observation width `obs`, `blocks` blocks of
-    /// `width -> ffn_mult*width -> width`, time embedding `time_dim`.
+    /// `width -> ffn_mult*width -> width`, time embedding `time_dim`, no dropout.
     pub fn new(
         p: &nn::Path,
         chunk: usize,
@@ -84,16 +88,25 @@ impl ResMlpNet {
             blocks,
             out_ln: nn::layer_norm(p / "out_ln", vec![w], Default::default()),
             out: nn::linear(p / "out", w, c, zero),
+            dropout: 0.0,
         }
     }
-}
 
-impl ChunkNet for ResMlpNet {
-    fn condition(&self, obs: &Tensor) -> Tensor {
-        obs.to_kind(self.in_obs.ws.kind()).apply(&self.in_obs)
+    /// The same network with dropout `p` on each block's feed-forward activation in
+    /// [`ChunkNet::forward_train`].
+    pub fn with_dropout(mut self, p: f64) -> Self {
+        self.dropout = p;
+        self
     }
 
-    fn forward(&self, x: &Tensor, cond: &Tensor, t: &Tensor) -> Tensor {
+    /// The blocks and output head; `mask(u)` is applied to each feed-forward activation.
+    fn run(
+        &self,
+        x: &Tensor,
+        cond: &Tensor,
+        t: &Tensor,
+        mut mask: impl FnMut(Tensor) -> Tensor,
+    ) -> Tensor {
         // Inputs are cast to the weights' dtype (a no-op in f32; bf16 for a bf16 prior) and
         // the output comes back in f32, so integrators always accumulate in f32.
         let kind = self.in_x.ws.kind();
@@ -105,11 +118,40 @@ impl ChunkNet for ResMlpNet {
         for b in &self.blocks {
             let u = (&h + temb.apply(&b.time)).apply(&b.ln);
             // Not `+=`: `h` is saved by autograd, an in-place add would corrupt the graph.
-            h = &h + u.apply(&b.up).gelu("none").apply(&b.down);
+            h = &h + mask(u.apply(&b.up).gelu("none")).apply(&b.down);
         }
         self.out
             .forward(&h.apply(&self.out_ln))
             .to_kind(Kind::Float)
+    }
+}
+
+impl ChunkNet for ResMlpNet {
+    fn condition(&self, obs: &Tensor) -> Tensor {
+        obs.to_kind(self.in_obs.ws.kind()).apply(&self.in_obs)
+    }
+
+    fn forward(&self, x: &Tensor, cond: &Tensor, t: &Tensor) -> Tensor {
+        self.run(x, cond, t, |u| u)
+    }
+
+    fn forward_train(&self, x: &Tensor, cond: &Tensor, t: &Tensor, rng: &mut StdRng) -> Tensor {
+        if self.dropout <= 0.0 {
+            return self.forward(x, cond, t);
+        }
+        let keep = 1.0 - self.dropout;
+        self.run(x, cond, t, |u| {
+            let size = u.size();
+            let n = size.iter().product::<i64>() as usize;
+            // Inverted dropout: kept units scaled by 1 / keep, so sampling needs no rescale.
+            let m = noise::uniform(rng, n)
+                .to_device(u.device())
+                .view(size.as_slice())
+                .lt(keep)
+                .to_kind(u.kind())
+                / keep;
+            u * m
+        })
     }
 }
 

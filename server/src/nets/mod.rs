@@ -12,6 +12,7 @@ pub use flow_net::{sinusoidal_embedding, ResMlpNet};
 pub use mlp::Mlp;
 pub use unet1d::Unet1d;
 
+use rand::rngs::StdRng;
 use tch::Tensor;
 
 /// A network that maps a noisy chunk, its conditioning and a time in [0, 1] to a chunk-shaped
@@ -22,6 +23,12 @@ pub trait ChunkNet: Send {
     fn condition(&self, obs: &Tensor) -> Tensor;
     /// `x` `[N, h*A]`, `cond` from [`ChunkNet::condition`], `t` `[N]` or `[1]` -> `[N, h*A]`.
     fn forward(&self, x: &Tensor, cond: &Tensor, t: &Tensor) -> Tensor;
+    /// [`ChunkNet::forward`] while training: the network's dropout (if any) applies, with
+    /// masks drawn from `rng` so pretraining stays reproducible.
+    fn forward_train(&self, x: &Tensor, cond: &Tensor, t: &Tensor, rng: &mut StdRng) -> Tensor {
+        let _ = rng;
+        self.forward(x, cond, t)
+    }
 }
 
 /// Counts the scalar parameters of a var store.

@@ -100,7 +100,9 @@ impl Prior for DiffusionPrior {
         let eps = noise::gaussian_shaped(rng, &chunk.size(), dev);
         let x_t = ab.sqrt() * chunk + (-&ab + 1.0).sqrt() * &eps;
         let t = idx.to_kind(Kind::Float) / self.train_steps() as f64;
-        let pred = self.net.forward(&x_t, &self.net.condition(obs), &t);
+        let pred = self
+            .net
+            .forward_train(&x_t, &self.net.condition(obs), &t, rng);
         Ok((pred - eps).square().mean(Kind::Float))
     }
 }

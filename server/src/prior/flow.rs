@@ -53,7 +53,9 @@ impl Prior for FlowPrior {
         let t = noise::uniform(rng, n as usize).to_device(chunk.device());
         let tc = t.unsqueeze(-1);
         let x_t = &tc * chunk + (-&tc + 1.0) * &eps;
-        let v = self.net.forward(&x_t, &self.net.condition(obs), &t);
+        let v = self
+            .net
+            .forward_train(&x_t, &self.net.condition(obs), &t, rng);
         Ok((v - (chunk - eps)).square().mean(Kind::Float))
     }
 }

@@ -31,19 +31,23 @@ pub trait Prior: Send {
     fn bc_loss(&self, obs: &Tensor, chunk: &Tensor, rng: &mut StdRng) -> Result<Tensor>;
 }
 
-/// Builds the chunk network the config names under `p`.
-pub fn build_net(p: &nn::Path, cfg: &Config) -> Box<dyn ChunkNet> {
+/// Builds the chunk network the config names under `p`, with training-time `dropout`
+/// (the `res_mlp` network's feed-forward activations; the U-Net has none).
+pub fn build_net(p: &nn::Path, cfg: &Config, dropout: f64) -> Box<dyn ChunkNet> {
     let (pc, t) = (&cfg.prior, &cfg.task);
     match pc.net {
-        PriorNet::ResMlp => Box::new(ResMlpNet::new(
-            p,
-            cfg.chunk_dim(),
-            t.obs_dim,
-            pc.width,
-            pc.blocks,
-            pc.ffn_mult,
-            pc.time_embed_dim,
-        )),
+        PriorNet::ResMlp => Box::new(
+            ResMlpNet::new(
+                p,
+                cfg.chunk_dim(),
+                t.obs_dim,
+                pc.width,
+                pc.blocks,
+                pc.ffn_mult,
+                pc.time_embed_dim,
+            )
+            .with_dropout(dropout),
+        ),
         PriorNet::Unet1d => Box::new(Unet1d::new(
             p,
             t.horizon,
@@ -85,17 +89,18 @@ pub fn in_tiles(
     Tensor::cat(&parts, 0)
 }
 
-/// Builds the prior the config names, with its variables under `p`.
-pub fn build_prior(p: &nn::Path, cfg: &Config) -> Box<dyn Prior> {
+/// Builds the prior the config names, with its variables under `p`; `dropout` applies
+/// while it trains (pass 0 for the frozen sampling copy).
+pub fn build_prior(p: &nn::Path, cfg: &Config, dropout: f64) -> Box<dyn Prior> {
     let tile = sample_tile_rows(cfg);
     match cfg.prior.kind {
         PriorKind::Flow => Box::new(FlowPrior::new(
-            build_net(p, cfg),
+            build_net(p, cfg, dropout),
             cfg.prior.sample_steps,
             tile,
         )),
         PriorKind::Diffusion => Box::new(DiffusionPrior::new(
-            build_net(p, cfg),
+            build_net(p, cfg, dropout),
             cfg.prior.diffusion_train_steps,
             cfg.prior.sample_steps,
             tile,

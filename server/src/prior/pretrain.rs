@@ -4,6 +4,7 @@
 
 use super::Prior;
 use crate::agent::noise;
+use crate::agent::schedule::ema_decay;
 use crate::config::{PretrainConfig, PretrainSelect};
 use crate::error::{DiceError, Result};
 use crate::optim::Adam;
@@ -43,6 +44,8 @@ pub struct PretrainReport {
     pub val_loss: Vec<(usize, f64)>,
     /// The step whose EMA weights became the prior.
     pub chosen_step: usize,
+    /// Steps run: `steps`, or fewer when `patience` stopped pretraining early.
+    pub steps_run: usize,
 }
 
 /// Progress of pretraining, reported every 1% of the steps and at every checkpoint.
@@ -129,7 +132,10 @@ pub fn pretrain(
         train_loss: vec![],
         val_loss: vec![],
         chosen_step: cfg.steps,
+        steps_run: cfg.steps,
     };
+    let mut best_val = f64::INFINITY;
+    let mut stale_checkpoints = 0usize;
     let mut best: Option<(f64, Vec<(String, Tensor)>)> = None;
     let mut running = 0.0;
     let (mut tick_loss, mut tick_n) = (0.0, 0usize);
@@ -145,12 +151,14 @@ pub fn pretrain(
         )?;
         let grads = opt.grads(&loss);
         opt.step(&grads);
-        crate::agent::dice::polyak_update(models.ema_vs, models.train_vs, 1.0 - cfg.ema_decay);
+        let decay = ema_decay(step, cfg.ema_decay, cfg.ema_warmup_power);
+        crate::agent::dice::polyak_update(models.ema_vs, models.train_vs, 1.0 - decay);
         let loss = f64::try_from(&loss)?;
         running += loss;
         tick_loss += loss;
         tick_n += 1;
         let mut val_loss = None;
+        let mut stop = false;
         if step % cfg.checkpoint_every.max(1) == 0 || step == cfg.steps {
             let every = (step - 1) % cfg.checkpoint_every.max(1) + 1;
             let train_loss = running / every as f64;
@@ -164,7 +172,7 @@ pub fn pretrain(
                 use crate::agent::checkpoint::save_var_store;
                 save_var_store(
                     models.ema_vs,
-                    &dir.join(format!("prior_step{step}.safetensors")),
+                    &dir.join(crate::agent::prior_checkpoint_file(step)),
                 )?;
                 save_var_store(
                     models.train_vs,
@@ -176,6 +184,12 @@ pub fn pretrain(
             } else {
                 cfg.select == PretrainSelect::BestVal && best.as_ref().is_none_or(|(b, _)| v < *b)
             };
+            if v < best_val {
+                (best_val, stale_checkpoints) = (v, 0);
+            } else {
+                stale_checkpoints += 1;
+            }
+            stop = cfg.patience > 0 && stale_checkpoints >= cfg.patience;
             if keep {
                 let snapshot = models
                     .ema_vs
@@ -196,6 +210,10 @@ pub fn pretrain(
                 val_loss,
             });
             (tick_loss, tick_n) = (0.0, 0);
+        }
+        if stop {
+            (report.steps_run, report.chosen_step) = (step, step);
+            break;
         }
     }
     pb.finish_and_clear();

@@ -41,6 +41,30 @@ impl Episode {
     pub fn is_empty(&self) -> bool {
         self.rewards.is_empty()
     }
+
+    /// The episode cut at its first positive reward, that step made terminal (the
+    /// reference's demos end at the success step); unchanged when no reward is positive.
+    /// Observation, action and proposal rows keep their widths.
+    pub fn ended_at_first_reward(&self) -> Episode {
+        let t = self.len();
+        let Some(stop) = self.rewards.iter().position(|r| *r > 0.0) else {
+            return self.clone();
+        };
+        if stop + 1 == t {
+            return Episode {
+                terminated: true,
+                ..self.clone()
+            };
+        }
+        let rows = |v: &[f32], n: usize, keep: usize| v[..v.len() / n * keep].to_vec();
+        Episode {
+            obs: rows(&self.obs, t + 1, stop + 2),
+            actions: rows(&self.actions, t, stop + 1),
+            rewards: self.rewards[..=stop].to_vec(),
+            terminated: true,
+            proposals: self.proposals.as_ref().map(|p| rows(p, t + 1, stop + 2)),
+        }
+    }
 }
 
 /// Overlapping chunk transitions built from one episode, one for every start step t in 0..T.

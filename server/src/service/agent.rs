@@ -133,13 +133,7 @@ fn act_job(
         return Err(DiceError::invalid("obs.shape[0]", "at least one state", 0));
     }
     let mode = match pb::ActMode::try_from(req.mode) {
-        Ok(pb::ActMode::Unspecified) => rollout_mode(
-            cfg,
-            handle
-                .flags
-                .env_steps
-                .load(std::sync::atomic::Ordering::Relaxed),
-        ),
+        Ok(pb::ActMode::Unspecified) => rollout_mode(cfg, &handle.flags.counters()),
         Ok(pb::ActMode::PriorOnly) => ActMode::PriorOnly,
         Ok(pb::ActMode::Residual) => ActMode::Residual,
         Ok(pb::ActMode::BestOfN) => ActMode::BestOfN,
@@ -193,13 +187,15 @@ fn act_job(
     })
 }
 
-fn counters(c: &Counters) -> pb::Counters {
+/// The wire form of an agent's counters.
+pub(super) fn counters(c: &Counters) -> pb::Counters {
     pb::Counters {
         grad_steps: c.grad_steps,
         actor_updates: c.actor_updates,
         env_steps: c.env_steps,
         episodes: c.episodes,
         policy_version: c.policy_version,
+        vector_steps: c.vector_steps,
     }
 }
 
@@ -360,6 +356,7 @@ impl agent_server::Agent for AgentService {
         let work = self.admit()?;
         let req = req.into_inner();
         let handle = self.agent(&req.agent_id)?;
+        let ckpt_dir = self.registry.pretrain_dir(&req.agent_id);
         let (tx, rx) = tokio::sync::mpsc::channel(64);
         tokio::task::spawn_blocking(move || {
             let _work = work;
@@ -369,7 +366,7 @@ impl agent_server::Agent for AgentService {
                 last.total = t.total as u64;
                 last.train_loss = t.train_loss;
                 last.val_loss = t.val_loss.unwrap_or(last.val_loss);
-                let mut msg = last;
+                let mut msg = last.clone();
                 msg.val_loss = t.val_loss.unwrap_or(f64::NAN);
                 // A full channel only delays a progress message; a closed one means the
                 // client left, and pretraining still finishes.
@@ -377,7 +374,7 @@ impl agent_server::Agent for AgentService {
             };
             // A trained agent is snapshotted at once: its log replays on top of it.
             let result = handle
-                .pretrain(req.steps, &mut on_tick)
+                .pretrain(req.steps, Some(&ckpt_dir), &mut on_tick)
                 .and_then(|r| handle.snapshot(false).map(|_| r));
             let done = result
                 .map_err(status_of)
@@ -385,7 +382,11 @@ impl agent_server::Agent for AgentService {
                     done: true,
                     chosen_step: chosen,
                     demo_transitions: demo,
-                    ..last
+                    checkpoint_steps: crate::agent::pretrain_checkpoint_steps(&ckpt_dir)
+                        .into_iter()
+                        .map(|s| s as u64)
+                        .collect(),
+                    ..last.clone()
                 });
             let _ = tx.blocking_send(done);
         });
@@ -524,6 +525,21 @@ impl agent_server::Agent for AgentService {
         let handle = self.agent(&req.agent_id)?;
         let (registry, h) = (self.registry.clone(), handle.clone());
         blocking(move || registry.load(&h, &req.name)).await?;
+        Ok(Response::new(info(&handle)))
+    }
+
+    async fn select_prior(&self, req: Request<pb::SelectPriorRequest>) -> Res<pb::AgentInfo> {
+        let _work = self.admit()?;
+        let req = req.into_inner();
+        let handle = self.agent(&req.agent_id)?;
+        let dir = self.registry.pretrain_dir(&req.agent_id);
+        let h = handle.clone();
+        // Snapshotted like a pretrained agent: a resumed server keeps the chosen prior.
+        blocking(move || {
+            h.select_prior(req.step, &dir)
+                .and_then(|_| h.snapshot(false))
+        })
+        .await?;
         Ok(Response::new(info(&handle)))
     }
 

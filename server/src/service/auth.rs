@@ -76,7 +76,9 @@ pub fn required_role(path: &str) -> Option<Role> {
         "dice.v1.Agent" => Some(match method {
             "GetServerInfo" | "ListAgents" | "DescribeAgent" | "GetStats" | "ListCheckpoints"
             | "Act" | "ActStream" | "PushTransitions" => Role::Actor,
-            "Train" | "SetBackgroundTraining" | "UploadDemos" | "Pretrain" => Role::Trainer,
+            "Train" | "SetBackgroundTraining" | "UploadDemos" | "Pretrain" | "SelectPrior" => {
+                Role::Trainer
+            }
             // CreateAgent, DeleteAgent, LoadCheckpoint, SaveCheckpoint and any RPC added
             // later without a decision here: the safe default.
             _ => Role::Admin,

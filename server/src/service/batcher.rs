@@ -218,7 +218,12 @@ impl Worker {
     fn apply(&mut self, u: PolicyUpdate) {
         let result = (|| -> crate::error::Result<()> {
             if let Some(cfg) = u.rebuild {
-                let nets = Nets::new(&cfg, self.device);
+                let compute = crate::device::effective_precision(
+                    cfg.act.precision,
+                    self.device,
+                    "act.precision",
+                );
+                let nets = Nets::new(&cfg, self.device, compute);
                 self.snapshot = Some(Snapshot {
                     cfg,
                     norm: u.norm.clone(),

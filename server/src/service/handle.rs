@@ -13,6 +13,7 @@ use crate::prior::pretrain::PretrainTick;
 use crate::replay::{Episode, Step};
 use parking_lot::{FairMutex, FairMutexGuard};
 use std::collections::{HashMap, VecDeque};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, RwLock};
 use std::time::Instant;
@@ -75,6 +76,9 @@ pub struct Engine {
     pub counters: Counters,
     /// Demonstrations uploaded before pretraining.
     pub pending_demos: Vec<Episode>,
+    /// The demonstrations pretraining used, kept so `SelectPrior` can rebuild the demo
+    /// buffer with another prior checkpoint's proposals.
+    pretrain_demos: Vec<Episode>,
     /// Last stored seq_no per session.
     sessions: HashMap<String, u64>,
     /// Steps accepted by pushes.
@@ -101,11 +105,26 @@ pub struct Flags {
     pub stopped: AtomicBool,
     /// Env steps (for the rollout mode without locking the engine).
     pub env_steps: AtomicU64,
+    /// Vector steps as `f64` bits (for the rollout mode without locking the engine).
+    vector_steps: AtomicU64,
+    /// Gradient steps the update-to-data ratio owes (for the rate limiter).
+    pub(super) grad_steps_due: AtomicU64,
     /// Pushes waiting for the engine: the learner lets them through between steps.
     pub(super) push_waiters: AtomicUsize,
     /// Gradient steps (for the rate limiter without locking the engine).
     pub(super) grad_steps: AtomicU64,
     pub(super) wake: (Mutex<()>, Condvar),
+}
+
+impl Flags {
+    /// The env and vector step counters as last published (other fields zero).
+    pub fn counters(&self) -> Counters {
+        Counters {
+            env_steps: self.env_steps.load(Ordering::Relaxed),
+            vector_steps: f64::from_bits(self.vector_steps.load(Ordering::Relaxed)),
+            ..Default::default()
+        }
+    }
 }
 
 /// One hosted agent.
@@ -143,6 +162,7 @@ impl AgentHandle {
                 counters: agent.counters.clone(),
                 agent: None,
                 pending_demos: Vec::new(),
+                pretrain_demos: Vec::new(),
                 sessions: HashMap::new(),
                 pushed_steps: 0,
                 duplicate_pushes: 0,
@@ -160,6 +180,8 @@ impl AgentHandle {
                 env_steps: AtomicU64::new(agent.counters.env_steps),
                 push_waiters: AtomicUsize::new(0),
                 grad_steps: AtomicU64::new(agent.counters.grad_steps),
+                vector_steps: AtomicU64::new(agent.counters.vector_steps.to_bits()),
+                grad_steps_due: AtomicU64::new(agent.grad_steps_due()),
                 wake: (Mutex::new(()), Condvar::new()),
             },
             quota: Quota::new(quota),
@@ -210,6 +232,12 @@ impl AgentHandle {
         self.flags
             .grad_steps
             .store(agent.counters.grad_steps, Ordering::Relaxed);
+        self.flags
+            .vector_steps
+            .store(agent.counters.vector_steps.to_bits(), Ordering::Relaxed);
+        self.flags
+            .grad_steps_due
+            .store(agent.grad_steps_due(), Ordering::Relaxed);
         eng.agent = Some(agent);
     }
 
@@ -278,10 +306,13 @@ impl AgentHandle {
     }
 
     /// Fits the normaliser on the pending demos, pretrains (unless the prior is external),
-    /// fills the demo buffer and publishes. Returns (chosen step, demo transitions).
+    /// fills the demo buffer and publishes. With `ckpt_dir`, the EMA weights of every
+    /// periodic checkpoint are kept there for [`AgentHandle::select_prior`]. Returns
+    /// (chosen step, demo transitions).
     pub fn pretrain(
         &self,
         steps: u64,
+        ckpt_dir: Option<&Path>,
         on_tick: &mut dyn FnMut(&PretrainTick),
     ) -> Result<(u64, u64)> {
         let (mut agent, demos) = {
@@ -317,8 +348,15 @@ impl AgentHandle {
             let chosen = if agent.cfg.prior.kind == PriorKind::External {
                 0
             } else {
+                if let Some(dir) = ckpt_dir {
+                    // Checkpoints of an earlier agent with this id must not be selectable.
+                    if dir.exists() {
+                        std::fs::remove_dir_all(dir).map_err(|e| DiceError::io(dir, e))?;
+                    }
+                    std::fs::create_dir_all(dir).map_err(|e| DiceError::io(dir, e))?;
+                }
                 agent
-                    .pretrain_with(&demos, None, false, on_tick)?
+                    .pretrain_with(&demos, ckpt_dir, false, on_tick)?
                     .chosen_step as u64
             };
             Ok((chosen, agent.add_demos(&demos)? as u64))
@@ -326,6 +364,7 @@ impl AgentHandle {
         match result {
             Ok(r) => {
                 self.install(agent, true);
+                self.engine().pretrain_demos = demos;
                 Ok(r)
             }
             Err(e) => {
@@ -335,6 +374,29 @@ impl AgentHandle {
                 Err(e)
             }
         }
+    }
+
+    /// Makes the EMA weights of pretraining step `step` (kept in `ckpt_dir`) the frozen
+    /// prior, rebuilds the demo buffer and the acting snapshot ([`Agent::select_prior`]).
+    pub fn select_prior(&self, step: u64, ckpt_dir: &Path) -> Result<()> {
+        self.require_ready()?;
+        self.with_agent(|agent, eng| {
+            if eng.pretrain_demos.is_empty() {
+                return Err(DiceError::FailedPrecondition(format!(
+                    "agent {:?} was not pretrained by this server process; a prior \
+                     checkpoint can be selected only after Pretrain",
+                    self.id
+                )));
+            }
+            agent.select_prior(ckpt_dir, step as usize, &eng.pretrain_demos)?;
+            self.batcher.publish(PolicyUpdate {
+                rebuild: Some(agent.cfg.clone()),
+                norm: agent.norm.clone(),
+                weights: agent.nets.acting_weights(true),
+                version: agent.counters.policy_version,
+            });
+            Ok(())
+        })
     }
 
     /// Stores a validated batch of steps unless `(session, seq_no)` was stored before (the

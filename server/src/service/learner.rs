@@ -2,8 +2,6 @@
 //! steps at the configured update-to-data ratio.
 
 use super::handle::{train_once, AgentHandle};
-use crate::agent::Counters;
-use crate::config::Config;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -21,14 +19,9 @@ impl AgentHandle {
     /// Whether the background learner is more than one round (`utd` steps) behind its
     /// target, so a push should wait.
     fn learner_behind(&self) -> bool {
-        let cfg = self.config();
-        let counters = Counters {
-            env_steps: self.flags.env_steps.load(Ordering::Relaxed),
-            grad_steps: self.flags.grad_steps.load(Ordering::Relaxed),
-            ..Default::default()
-        };
-        let lag = grad_steps_due(&cfg, &counters).saturating_sub(counters.grad_steps);
-        self.flags.background.load(Ordering::Acquire) && lag > cfg.finetune.utd as u64
+        let due = self.flags.grad_steps_due.load(Ordering::Relaxed);
+        let lag = due.saturating_sub(self.flags.grad_steps.load(Ordering::Relaxed));
+        self.flags.background.load(Ordering::Acquire) && lag > self.config().finetune.utd as u64
     }
 
     /// With the background learner on, holds a push while the learner is more than one
@@ -44,8 +37,8 @@ impl AgentHandle {
     }
 
     /// Keeps `grad_steps` at the configured update-to-data ratio of pushed env steps:
-    /// `utd` steps per `num_envs` chunks once `learning_starts` steps are in (the same
-    /// ratio as `dice demo`'s loop). A rate limiter in both directions: the learner sleeps
+    /// `utd` steps per vector step once `learning_starts` steps are in (the same ratio as
+    /// `dice demo`'s loop; [`crate::agent::grad_steps_due`]). A rate limiter in both directions: the learner sleeps
     /// when it is ahead; while it is within one round (`utd` steps) of its target, waiting
     /// pushes go first, and beyond that pushes wait one step each, which throttles the
     /// simulators until the learner catches up.
@@ -54,7 +47,8 @@ impl AgentHandle {
         while !self.flags.stopped.load(Ordering::Acquire) {
             let lag = if self.flags.background.load(Ordering::Acquire) && self.ready() {
                 self.with_agent(|agent, eng| {
-                    let lag = grad_steps_due(&agent.cfg, &agent.counters)
+                    let lag = agent
+                        .grad_steps_due()
                         .saturating_sub(agent.counters.grad_steps);
                     if lag > 0 {
                         train_once(agent, eng)?;
@@ -89,14 +83,4 @@ impl AgentHandle {
             }
         }
     }
-}
-
-/// Gradient steps the background learner owes after `c.env_steps` pushed steps.
-fn grad_steps_due(cfg: &Config, c: &Counters) -> u64 {
-    let ft = &cfg.finetune;
-    if c.env_steps < ft.learning_starts {
-        return 0;
-    }
-    let chunk_steps = (ft.num_envs.max(1) * cfg.task.horizon) as u64;
-    (c.env_steps - ft.learning_starts) * ft.utd as u64 / chunk_steps
 }

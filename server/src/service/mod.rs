@@ -119,13 +119,7 @@ pub fn stats_of(handle: &AgentHandle) -> pb::AgentStats {
         }
         let c = &eng.counters;
         pb::AgentStats {
-            counters: Some(pb::Counters {
-                grad_steps: c.grad_steps,
-                actor_updates: c.actor_updates,
-                env_steps: c.env_steps,
-                episodes: c.episodes,
-                policy_version: c.policy_version,
-            }),
+            counters: Some(agent::counters(c)),
             demo_transitions: eng.replay_sizes.0,
             online_transitions: eng.replay_sizes.1,
             staged_steps: eng.replay_sizes.2,

@@ -232,6 +232,10 @@ impl Registry {
             .remove(id);
         let handle = handle.ok_or_else(|| DiceError::NotFound(format!("agent {id:?}")))?;
         handle.stop();
+        let pretrain = self.pretrain_dir(id);
+        if pretrain.exists() {
+            std::fs::remove_dir_all(&pretrain).map_err(|e| DiceError::io(&pretrain, e))?;
+        }
         if self.opts.durability.is_some() {
             // Renamed first, so a crash mid-removal never leaves a folder that resumes.
             let dir = durable::agent_dir(&self.opts.data_dir, id);
@@ -242,6 +246,11 @@ impl Registry {
             }
         }
         Ok(())
+    }
+
+    /// `data_dir/pretrain/<id>`: the prior checkpoints of an agent's pretraining.
+    pub fn pretrain_dir(&self, id: &str) -> PathBuf {
+        self.opts.data_dir.join("pretrain").join(id)
     }
 
     /// `data_dir/checkpoints/<name>` after checking the name.

@@ -3,7 +3,7 @@
 - `Agent`: create, pretrain, act (prior, residual, best-of-N), push, train, checkpoints.
 - `launch_server`: start a local `dice serve` process.
 - `Credentials`: bearer token and TLS for servers with auth or TLS on.
-- `VectorRunner` / `EnvRunner`: drive Gymnasium envs with an agent, one act per chunk.
+- `VectorRunner` / `EnvRunner`: drive Gymnasium envs with an agent, whole chunks per episode.
 - `serve_env` / `RemoteEnv`: any Gymnasium env as the Env service, and back.
 - `save_episodes` / `load_episodes`: the demo file format.
 

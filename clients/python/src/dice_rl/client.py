@@ -210,6 +210,8 @@ class PretrainProgress:
     done: bool
     chosen_step: int
     demo_transitions: int
+    checkpoint_steps: tuple[int, ...] = ()
+    """With `done`: the kept checkpoints' steps, each selectable with `select_prior`."""
 
 
 @dataclass(frozen=True)
@@ -448,6 +450,7 @@ class Agent:
                     m.done,
                     m.chosen_step,
                     m.demo_transitions,
+                    tuple(int(s) for s in m.checkpoint_steps),
                 )
         except grpc.RpcError as err:
             raise from_rpc_error(err) from None
@@ -478,6 +481,20 @@ class Agent:
         if last is None or not last.done:
             raise DiceError(grpc.StatusCode.UNKNOWN, "pretrain stream ended before `done`")
         return last
+
+    def select_prior(self, step: int) -> agent_pb2.AgentInfo:
+        """Makes pretraining checkpoint `step` the frozen prior (see `SelectPrior`).
+
+        Only after `pretrain` and before any push or training step; the demo buffer is
+        rebuilt with the new prior. Evaluate each of `pretrain().checkpoint_steps` with
+        `ActMode` "prior_only" to choose one by measured success.
+
+        Args:
+            step: One of the final progress message's `checkpoint_steps`.
+        """
+        req = agent_pb2.SelectPriorRequest(agent_id=self.agent_id, step=int(step))
+        self._info = self._unary(self._stub.SelectPrior, req)
+        return self._info
 
     # -- acting -----------------------------------------------------------------------
 

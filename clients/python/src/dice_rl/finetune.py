@@ -3,27 +3,42 @@
 Flow: demos (a file, or generated with the task's scripted expert, successes only) ->
 a local `dice serve` (or `--server`) -> an agent with the env's dims -> upload ->
 pretrain -> the prior's success on fixed seeds -> background training on, then until
-`--env-steps`: `VectorRunner` chunks on a subprocess vector env up to the next evaluation
-point; training paused, the policy (best-of-N) evaluated on the same seeds as the prior,
-a record appended to `OUT/metrics.jsonl`, a checkpoint saved, `OUT/state.json` and
-`OUT/curve.png` rewritten. The last line on stdout is one JSON summary.
+`--env-steps`: `VectorRunner` steps on a subprocess vector env up to the next evaluation
+point; training paused, the policy (best-of-N) evaluated on the same seeds as the prior
+(`--final-eval-episodes` at the last point, `--eval-episodes` elsewhere), a record appended
+to `OUT/metrics.jsonl`, a checkpoint saved, `OUT/state.json` and `OUT/curve.png`
+rewritten. The last line on stdout is one JSON summary.
+
+Config: the agent is created with preset `PRESET+SIZE`, applied left to right by the
+server: `--preset` defaults to the task's (`tasks.default_preset`: `lift`, `can`,
+`square`, `pick-place`, else `default`), `--size` to the `cpu-small` overlay (small
+networks; `--size none` keeps the preset's paper-size networks). With `--size cpu-small`,
+`CPU_OVERRIDES` (what 2 CPU cores force for a 20k-env-step run) go before the `-s`
+overrides, which win. The resolved config is written to `OUT/config.toml` and logged; its
+`config_hash` (sha256, 12 hex digits) goes into `state.json` and every record.
 
 Files under OUT: `metrics.jsonl` (one record per evaluation: env_steps, grad_steps,
-success, prior_success, train_success, wall_s, policy_version, checkpoint), `state.json`
-(what `--resume` needs), `curve.png`, `demos.pb`, `log.txt`, `server/` (the local
-server's data dir; checkpoints under `server/checkpoints/`), `server.log`.
+success, eval_episodes, prior_success, train_success, train_episodes, wall_s,
+segment_wall_s, segments, policy_version, checkpoint, demos, demo_noise, preset,
+config_hash), `state.json` (what `--resume` needs, and `segments`: the env steps each
+invocation started at and its wall seconds), `config.toml`, `curve.png`, `demos.pb`,
+`log.txt`, `server/` (the local server's data dir; checkpoints under
+`server/checkpoints/`), `server.log`.
 
 Evaluation episode i starts from seed 1_000_000 + i; only each env's first episode after
 a seeded reset counts, so every evaluation sees the same initial states.
 
-With the `cpu-small` preset, `QUICK_OVERRIDES` go before the `-s` overrides (which win):
-sized for 2 CPU cores, `robosuite/lift` at the defaults takes about 20 minutes.
+`train_success` is the success rate of the training episodes that started in the window
+since the previous evaluation and ended before this one (`train_episodes` of them); the
+episodes still running at the evaluation are left out, a remaining bias toward short
+episodes among the last ones each env started.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import json
 import logging
 import math
@@ -46,28 +61,38 @@ from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.gym import VectorRunner
 from dice_rl.server import Server, launch_server
 
-__all__ = ["EVAL_SEED", "QUICK_OVERRIDES", "add_arguments", "evaluate", "plot_curve", "run"]
+__all__ = [
+    "CPU_OVERRIDES",
+    "EVAL_SEED",
+    "SELECT_SEED",
+    "add_arguments",
+    "config_hash",
+    "evaluate",
+    "plot_curve",
+    "preset_of",
+    "run",
+    "select_prior",
+    "train_window",
+]
 
 EVAL_SEED = 1_000_000
 """Evaluation episode i starts from seed EVAL_SEED + i."""
-QUICK_OVERRIDES: dict[str, Any] = {
+SELECT_SEED = 2_000_000
+"""Prior-selection episode i starts from seed SELECT_SEED + i (apart from the evaluation
+seeds, so the reported prior success is not the maximum of the selection's estimates)."""
+CPU_OVERRIDES: dict[str, Any] = {
+    # A 3k-step prior at lr 1e-3 finetunes better than 15k steps at the default lr.
     "pretrain.steps": 3000,
     "pretrain.lr": 1e-3,
-    "pretrain.checkpoint_every": 500,
-    "actor.zero_init": True,
     "learner.batch_size": 128,
     "learner.k_actor": 8,
     "learner.k_target": 2,
-    "learner.ratio_steps": 20000,
     "finetune.utd": 4,
-    "finetune.learning_starts": 1000,
-    "act.warmup_env_steps": 1000,
-    "replay.capacity": 200000,
-    # Each stored state keeps 32 prior proposals, so gradient steps never run the prior's
-    # ODE (about 10x fewer prior samples per env step at these settings).
-    "replay.proposal_cache": 32,
+    # The warm-ups scaled to a 20k-env-step budget: 2k and 1k env steps at 4 envs x h=4.
+    "learner.filter_warmup_vector_steps": 125,
+    "act.warmup_vector_steps": 62,
 }
-"""Applied under the `-s` overrides with the `cpu-small` preset (fast on 2 CPU cores)."""
+"""Applied before the `-s` overrides with `--size cpu-small` (what 2 CPU cores force)."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -76,11 +101,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     Args:
         p: The subcommand's parser.
     """
-    quick = ", ".join(f"{k}={v}" for k, v in QUICK_OVERRIDES.items())
+    cpu = ", ".join(f"{k}={v}" for k, v in CPU_OVERRIDES.items())
     p.add_argument("--task", required=True, help="task id, e.g. robosuite/lift")
     p.add_argument(
-        "--preset", default="cpu-small",
-        help=f"config preset (default cpu-small; with it, before -s: {quick})",
+        "--preset", default=None,
+        help="config preset (default: the task's, e.g. lift for robosuite/lift, else default)",
+    )  # fmt: skip
+    p.add_argument(
+        "--size", default="cpu-small",
+        help=f"size overlay sent as PRESET+SIZE (default cpu-small; none: the preset's own "
+        f"networks); with cpu-small, before -s: {cpu}",
     )  # fmt: skip
     p.add_argument(
         "-s", "--set", action="append", default=[], metavar="KEY=VALUE",
@@ -94,13 +124,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env-steps", type=int, default=20000, help="online env steps (20000)")
     p.add_argument("--eval-every", type=int, default=5000, help="env steps between evals")
     p.add_argument("--eval-episodes", type=int, default=100, help="episodes per eval (100)")
+    p.add_argument(
+        "--final-eval-episodes", type=int, default=None,
+        help="episodes of the last evaluation (default --eval-episodes; the paper: 300)",
+    )  # fmt: skip
+    p.add_argument(
+        "--select-prior-episodes", type=int, default=50,
+        help="evaluate every pretraining checkpoint on this many episodes (seeds 2_000_000 + i) "
+        "and keep the most successful as the prior (default 50; 0: the config's choice)",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="agent, demo and train-env seed")
     p.add_argument("--out", default=None, help="output dir (default runs/<task-name>-<seed>)")
     p.add_argument("--server", default=None, help="host:port of a running `dice serve`")
     p.add_argument("--server-threads", type=int, default=2, help="local server's --threads")
     p.add_argument(
         "--resume", action="store_true",
-        help="continue OUT from its state.json (same --task; seed, eval episodes from it)",
+        help="continue OUT from its state.json (same --task; seed, eval episodes, preset "
+        "and config from it)",
     )  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars or eval lines")
 
@@ -111,10 +151,10 @@ class _Log:
     def __init__(self, path: Path, quiet: bool) -> None:
         self.path, self.quiet = path, quiet
 
-    def __call__(self, msg: str) -> None:
+    def __call__(self, msg: str, *, file_only: bool = False) -> None:
         with self.path.open("a") as f:
             f.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
-        if not self.quiet:
+        if not (self.quiet or file_only):
             tqdm.write(msg, file=sys.stderr)
 
 
@@ -199,6 +239,67 @@ def evaluate(
     return wins / episodes
 
 
+def train_window(episodes: Sequence[dict[str, Any]], started: int) -> tuple[float | None, int]:
+    """Training success over the episodes that started at `started` env steps or later.
+
+    Args:
+        episodes: `VectorRunner.episodes` records (`success`, `start_env_steps`), the
+            episodes that ended so far.
+        started: The runner's `env_steps` at the start of the window.
+
+    Returns:
+        `(success rate or None when there is none, number of episodes)`.
+    """
+    window = [e for e in episodes if e["start_env_steps"] >= started]
+    if not window:
+        return None, 0
+    return float(np.mean([e["success"] for e in window])), len(window)
+
+
+def preset_of(args: argparse.Namespace) -> str:
+    """The preset string sent to the server: `PRESET+SIZE`, or `PRESET` with `--size none`.
+
+    Args:
+        args: Parsed options (`--preset` None: the task's `tasks.default_preset`).
+    """
+    preset = args.preset or tasks.default_preset(args.task)
+    return preset if args.size.lower() in ("", "none") else f"{preset}+{args.size}"
+
+
+def config_hash(config_toml: str) -> str:
+    """The first 12 hex digits of the sha256 of a resolved config's TOML."""
+    return hashlib.sha256(config_toml.encode()).hexdigest()[:12]
+
+
+def select_prior(
+    agent: Agent, envs: gym.vector.VectorEnv, steps: Sequence[int], episodes: int, log: _Log
+) -> list[dict[str, Any]]:
+    """Makes the most successful pretraining checkpoint the prior, measured, not guessed.
+
+    Each checkpoint in `steps` becomes the prior in turn and is evaluated on `episodes`
+    episodes from seeds `SELECT_SEED + i`; the best one (the earliest of equals) is kept.
+    Nothing happens with `episodes` 0 or fewer than two checkpoints.
+
+    Returns:
+        One record per checkpoint: `step`, `success`, `chosen`.
+    """
+    if episodes <= 0 or len(steps) < 2:
+        return []
+    results = []
+    for step in tqdm(steps, desc="prior checkpoints", unit="ckpt", disable=log.quiet):
+        agent.select_prior(step)
+        results.append((step, evaluate(agent, envs, "prior_only", episodes, seed=SELECT_SEED)))
+    best = max(results, key=lambda r: (r[1], -r[0]))[0]
+    agent.select_prior(best)
+    log(
+        "prior checkpoints (success over "
+        f"{episodes} selection episodes): "
+        + ", ".join(f"{s}: {x:.2f}" for s, x in results)
+        + f"; chosen: step {best}"
+    )
+    return [{"step": s, "success": x, "chosen": s == best} for s, x in results]
+
+
 def plot_curve(out: Path, records: Sequence[dict[str, Any]], prior: float, title: str) -> None:
     """Writes `out/curve.png`: success vs env steps from (0, prior), the prior dashed.
 
@@ -242,13 +343,11 @@ def _write_json(path: Path, value: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _overrides(args: argparse.Namespace, env: gym.Env[Any, Any]) -> list[str]:
-    """Preset defaults, the env's dims, num_envs and seed, then `-s` and `--pretrain-steps`."""
-    base = dict(QUICK_OVERRIDES) if args.preset == "cpu-small" else {}
+def _overrides(args: argparse.Namespace, obs_dim: int, act_dim: int) -> list[str]:
+    """`CPU_OVERRIDES` (`--size cpu-small`), dims, num_envs, seed, `-s`, `--pretrain-steps`."""
+    base = dict(CPU_OVERRIDES) if args.size == "cpu-small" else {}
     base.update({
-        "task.obs_dim": int(env.observation_space.shape[-1]),  # type: ignore[index]
-        "task.act_dim": int(env.action_space.shape[-1]),  # type: ignore[index]
-        "finetune.num_envs": args.num_envs,
+        "task.obs_dim": obs_dim, "task.act_dim": act_dim, "finetune.num_envs": args.num_envs,
         "seed": args.seed,
     })  # fmt: skip
     out = [*format_overrides(base), *args.set]
@@ -261,13 +360,18 @@ def _checkpoint(
     agent: Agent, state: dict[str, Any], out: Path, args: argparse.Namespace, t0: float,
     wall0: float,
 ) -> agent_pb2.Counters:  # fmt: skip
-    """Saves checkpoint `<task>-s<seed>-<env_steps>`, rewrites `state.json`; the counters."""
+    """Saves checkpoint `<task>-s<seed>-<env_steps>`, rewrites `state.json`; the counters.
+
+    The wall time of this invocation goes to the last of `state["segments"]`.
+    """
     counters = agent.stats().counters
     name = f"{args.task.replace('/', '-')}-s{args.seed}-{int(state['env_steps']):08d}"
     info = agent.save(name)
+    now = time.perf_counter() - t0
+    state["segments"][-1]["wall_s"] = round(now, 3)
     state.update(
         checkpoint=name, checkpoint_path=info.path, grad_steps=int(counters.grad_steps),
-        wall_s=round(wall0 + time.perf_counter() - t0, 3),
+        wall_s=round(wall0 + now, 3),
     )  # fmt: skip
     _write_json(out / "state.json", state)
     return counters
@@ -280,8 +384,14 @@ def run(args: argparse.Namespace) -> int:
         args: Parsed options of `add_arguments`.
     """
     tasks.parse_task(args.task)
-    if min(args.num_envs, args.eval_every, args.eval_episodes) < 1 or args.env_steps < 0:
-        raise ValueError("--num-envs, --eval-every, --eval-episodes >= 1; --env-steps >= 0")
+    final_eval = args.final_eval_episodes
+    if min(args.num_envs, args.eval_every, args.eval_episodes, final_eval or 1) < 1 or (
+        args.env_steps < 0
+    ):
+        raise ValueError(
+            "--num-envs, --eval-every, --eval-episodes, --final-eval-episodes >= 1; "
+            "--env-steps >= 0"
+        )
     out = Path(args.out or Path("runs") / f"{tasks.parse_task(args.task)[1]}-{args.seed}")
     out.mkdir(parents=True, exist_ok=True)
     log, t0 = _Log(out / "log.txt", args.quiet), time.perf_counter()
@@ -293,18 +403,26 @@ def run(args: argparse.Namespace) -> int:
         if state["task"] != args.task:
             raise ValueError(f"--resume: {out} holds task {state['task']!r}, not {args.task!r}")
         args.eval_episodes, args.seed = int(state["eval_episodes"]), int(state["seed"])
+        if final_eval is None:  # state.json from before it was kept: None
+            final_eval = state.get("final_eval_episodes")
     elif (out / "state.json").exists():
         raise ValueError(f"{out} holds a run: pass --resume, or another --out")
     else:
         (out / "metrics.jsonl").unlink(missing_ok=True)
+    args.final_eval_episodes = final_eval = args.eval_episodes if final_eval is None else final_eval
     wall0 = float(state.get("wall_s", 0.0))
+    # state.json from before segments were kept: the earlier invocations as one segment.
+    earlier = state.get("segments", [{"started_env_steps": 0, "wall_s": wall0}] if state else [])
+    segments = [*earlier, {"started_env_steps": int(state.get("env_steps", 0)), "wall_s": 0.0}]
     server: Server | None = None
     agent: Agent | None = None
     train_envs = eval_envs = None
     try:
         probe = _quiet_env(args.task)
-        overrides = _overrides(args, probe)
+        obs_dim = int(probe.observation_space.shape[-1])  # type: ignore[index]
+        act_dim = int(probe.action_space.shape[-1])  # type: ignore[index]
         probe.close()
+        preset, overrides = preset_of(args), _overrides(args, obs_dim, act_dim)
         demos = [] if state else _load_demos(args, log)
         if demos:
             save_episodes(out / "demos.pb", demos)
@@ -325,19 +443,34 @@ def run(args: argparse.Namespace) -> int:
         if state:
             agent = Agent.create(address, checkpoint=state["checkpoint"], credentials=creds)
             log(f"resumed {state['checkpoint']} at {state['env_steps']} env steps")
+            resumed_hash = _write_config(agent, out, log)
+            if state.get("config_hash", resumed_hash) != resumed_hash:
+                log(f"config hash {resumed_hash} differs from state.json's {state['config_hash']}")
+            state.update(
+                config_hash=resumed_hash, segments=segments, final_eval_episodes=final_eval
+            )
+            state.setdefault("preset", None)  # unknown for a run from before it was kept
         else:
-            agent = Agent.create(address, args.preset, overrides, credentials=creds)
-            log(f"agent {agent.agent_id}: {args.preset} {' '.join(overrides)}")
+            agent = Agent.create(address, preset, overrides, credentials=creds)
+            log(f"agent {agent.agent_id}: preset {preset}, overrides {' '.join(overrides)}")
+            hash_ = _write_config(agent, out, log)
             up = agent.upload_demos(demos)
             log(f"uploaded {up.episodes} episodes, {up.steps} steps")
             p = agent.pretrain(progress=not args.quiet)
             log(f"pretrained {p.total} steps: train loss {p.train_loss:.4f}, val {p.val_loss:.4f}")
+            checkpoints = select_prior(
+                agent, eval_envs, p.checkpoint_steps, args.select_prior_episodes, log
+            )
             prior = evaluate(agent, eval_envs, "prior_only", args.eval_episodes)
             log(f"prior success {prior:.3f} over {args.eval_episodes} episodes")
             state = {
                 "task": args.task, "seed": args.seed, "eval_episodes": args.eval_episodes,
-                "prior_success": prior, "env_steps": 0, "grad_steps": 0,
-                "finetuned_success": None,
+                "final_eval_episodes": final_eval, "prior_success": prior, "env_steps": 0,
+                "grad_steps": 0, "finetuned_success": None, "preset": preset,
+                "config_hash": hash_, "demos": len(demos),
+                "demo_noise": None if args.demos else args.demo_noise, "segments": segments,
+                "prior_checkpoints": checkpoints,
+                "prior_step": next((c["step"] for c in checkpoints if c["chosen"]), p.chosen_step),
             }  # fmt: skip
             _checkpoint(agent, state, out, args, t0, wall0)
         _finetune(args, agent, train_envs, eval_envs, state, out, log, t0, wall0)
@@ -361,6 +494,16 @@ def run(args: argparse.Namespace) -> int:
     }
     print(json.dumps(summary), flush=True)
     return 0
+
+
+def _write_config(agent: Agent, out: Path, log: _Log) -> str:
+    """Writes the agent's resolved config to `out/config.toml` and log.txt; its hash."""
+    toml = agent.info.config_toml
+    (out / "config.toml").write_text(toml)
+    hash_ = config_hash(toml)
+    log(f"resolved config {hash_} in {out / 'config.toml'}")
+    log(f"resolved config:\n{toml}", file_only=True)
+    return hash_
 
 
 def _finetune(
@@ -403,32 +546,37 @@ def _finetune(
     with bar:
         while done < args.env_steps:
             target = min((done // args.eval_every + 1) * args.eval_every, args.env_steps)
-            first = len(runner.episodes)
-            before = runner.env_steps
+            first, before = len(runner.episodes), runner.env_steps
             for _ in range(math.ceil((target - done) / chunk)):
                 steps = runner.env_steps
                 runner.run(1, seed=train_seed if runner.act_calls == 0 else None)
                 bar.update(runner.env_steps - steps)
             done += runner.env_steps - before
-            ended = runner.episodes[first:]
-            train_success = float(np.mean([e["success"] for e in ended])) if ended else None
+            train_success, train_episodes = train_window(runner.episodes[first:], before)
             agent.set_background_training(False)
-            success = evaluate(agent, eval_envs, "best_of_n", args.eval_episodes)
+            episodes = args.final_eval_episodes if done >= args.env_steps else args.eval_episodes
+            success = evaluate(agent, eval_envs, "best_of_n", episodes)
             state.update(env_steps=done, finetuned_success=success)
             counters = _checkpoint(agent, state, out, args, t0, wall0)
             record = {
                 "env_steps": done, "grad_steps": int(counters.grad_steps), "success": success,
-                "prior_success": state["prior_success"], "train_success": train_success,
-                "wall_s": state["wall_s"], "policy_version": int(counters.policy_version),
-                "checkpoint": state["checkpoint"],
+                "eval_episodes": episodes, "prior_success": state["prior_success"],
+                "train_success": train_success, "train_episodes": train_episodes,
+                "wall_s": state["wall_s"], "segment_wall_s": state["segments"][-1]["wall_s"],
+                "segments": [dict(seg) for seg in state["segments"]],
+                "policy_version": int(counters.policy_version),
+                "checkpoint": state["checkpoint"], "demos": state.get("demos"),
+                "demo_noise": state.get("demo_noise"), "preset": state["preset"],
+                "config_hash": state["config_hash"],
             }  # fmt: skip
             records.append(record)
             with (out / "metrics.jsonl").open("a") as f:
                 f.write(json.dumps(record) + "\n")
             plot_curve(out, records, state["prior_success"], title)
             log(
-                f"eval @ {done} env steps: success {success:.3f} (prior "
-                f"{state['prior_success']:.3f}, train {_fmt(train_success)}), "
+                f"eval @ {done} env steps: success {success:.3f} over {episodes} episodes "
+                f"(prior {state['prior_success']:.3f}, train {_fmt(train_success)} over "
+                f"{train_episodes}), "
                 f"{record['grad_steps']} grad steps, {state['wall_s']:.0f} s, "
                 f"checkpoint {state['checkpoint']}"
             )

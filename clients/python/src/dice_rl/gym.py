@@ -1,11 +1,13 @@
-"""Driving Gymnasium envs with an `Agent`: one act call per action chunk.
+"""Driving Gymnasium envs with an `Agent`: each env executes whole action chunks.
 
-`VectorRunner` drives a `gymnasium.vector.VectorEnv`: it asks the agent once per chunk for
-all envs, executes the chunk step by step (`horizon` steps), sums each env's rewards over
-the chunk, ends an env's episode on success (`info["success"]` or `info["is_success"]`),
-pushes every real transition to the agent (never an autoreset pseudo-step) and reports
-finished episodes like Gymnasium's `RecordEpisodeStatistics`. `EnvRunner` does the same
-for one plain `gymnasium.Env`.
+`VectorRunner` drives a `gymnasium.vector.VectorEnv`: every env keeps a queue of the rest of
+its current chunk; before each vector step one act call refills the envs whose queue is
+empty, on their current real observations. An env's episode ends on termination,
+truncation or success (`info["success"]` or `info["is_success"]`); its queue is then
+dropped, so every episode starts with index 0 of a chunk chosen on its first observation.
+Every real transition is pushed (the action as executed, clipped to the action space), and
+finished episodes are reported like Gymnasium's `RecordEpisodeStatistics`. `EnvRunner` does
+the same for one plain `gymnasium.Env`.
 """
 
 from __future__ import annotations
@@ -60,6 +62,13 @@ def _mask_of(infos: dict[str, Any], key: str, n: int) -> Array:
     return values
 
 
+def _bounds(space: gym.Space[Any]) -> tuple[Array, Array] | None:
+    """The float32 `(low, high)` of a `Box` action space (None for any other space)."""
+    if not isinstance(space, gym.spaces.Box):
+        return None
+    return space.low.astype(np.float32), space.high.astype(np.float32)
+
+
 def _vector_success(infos: dict[str, Any], n: int) -> Array:
     out = np.zeros(n, dtype=bool)
     for key in _SUCCESS_KEYS:
@@ -68,17 +77,26 @@ def _vector_success(infos: dict[str, Any], n: int) -> Array:
 
 
 class VectorRunner:
-    """Runs a `VectorEnv` with an `Agent`, one act call per chunk for all envs.
+    """Runs a `VectorEnv` with an `Agent`; each env executes its chunks from index 0.
 
-    Every real step is pushed with its true `next_obs` (`final_obs` in SAME_STEP mode) and
-    `terminated` (env termination or success) / `truncated` (time limit, not a success)
-    flags. An env whose episode ends inside a chunk starts its next episode and executes
-    the rest of the chunk there (those steps are real and pushed); a NEXT_STEP autoreset
-    pseudo-step inside a chunk is executed by the vector env but never pushed, and an env
-    still waiting for its autoreset at a chunk boundary is reset at once (`reset_mask`), so
-    every chunk is chosen on a real observation. Success ends an episode by resetting that
-    env with `reset_mask`. All three `autoreset_mode`s work (DISABLED resets every ended
-    env that way).
+    Each env has a queue of the actions left of its current chunk. A round is one vector
+    step: when some queues are empty, ONE act call is made on exactly those envs' current
+    observations (the act's obs has only their rows, in env order) and refills their queues
+    with the fresh chunks; then every env executes the next action of its queue (clipped to
+    `single_action_space` with `clip_actions`). When an env's episode ends (termination,
+    truncation, or success with `end_on_success`) its queue is dropped, so its next episode
+    starts with index 0 of a fresh chunk chosen on that episode's first observation. Queues
+    therefore drift out of phase across envs; `step()` runs `horizon` rounds whatever the
+    phases. Act call j (counted over the runner's life, `act_calls`) uses seed
+    `act_seed + j`.
+
+    Every real step is pushed with the executed action, its true `next_obs` (`final_obs`
+    in SAME_STEP mode) and `terminated` (env termination or success) / `truncated` (time
+    limit, not a success) flags. An env whose episode ended is reset at once: by the
+    vector env itself in SAME_STEP mode, with `reset_mask` in NEXT_STEP mode (so its
+    autoreset pseudo-step never runs) and DISABLED mode, and with `reset_mask` in every
+    mode when a success ended an episode the env itself did not end. So every act is made
+    on a real observation and every executed step is a real one, pushed.
 
     Args:
         envs: The vector env (`Box` observation [obs_dim] and action [act_dim] spaces).
@@ -90,6 +108,8 @@ class VectorRunner:
         end_on_success: End an env's episode at its success step.
         env_id_offset: Env ids pushed are `env_id_offset + i` (keep runners sharing an
             agent apart).
+        clip_actions: Clip every executed (and pushed) action to the bounds of
+            `single_action_space` (a `Box`).
 
     Example:
         >>> import gymnasium as gym, dice_rl
@@ -113,6 +133,7 @@ class VectorRunner:
         push: bool = True,
         end_on_success: bool = True,
         env_id_offset: int = 0,
+        clip_actions: bool = True,
     ) -> None:
         self.envs, self.agent = envs, agent
         self.num_envs = envs.num_envs
@@ -134,54 +155,59 @@ class VectorRunner:
         )
         self.mode, self.k, self.act_seed = mode, k, act_seed
         self.push_transitions, self.end_on_success = push, end_on_success
+        self._bounds = _bounds(self.single_action_space) if clip_actions else None
         self.env_ids = np.arange(env_id_offset, env_id_offset + self.num_envs, dtype=np.int64)
         self.env_steps = 0
-        """Real env steps executed (autoreset pseudo-steps excluded)."""
+        """Real env steps executed (all pushed with `push`)."""
         self.pushed_steps = 0
         """Steps pushed to the agent."""
         self.act_calls = 0
         """Act calls made."""
-        self.autoreset_steps = 0
-        """NEXT_STEP autoreset pseudo-steps executed inside chunks (never pushed)."""
         self.episodes: list[dict[str, Any]] = []
-        """Every finished episode: `env`, `r` (return), `l` (length), `success`."""
+        """Every finished episode: `env`, `r` (return), `l` (length), `t` (seconds),
+        `success`, `start_env_steps` (`env_steps` when it began)."""
         self._obs: Array | None = None
-        self._pending = np.zeros(self.num_envs, dtype=bool)
+        # Per env: its current chunk and how many of its actions are left (0: act).
+        self._chunks = np.zeros((self.num_envs, self.horizon, agent.act_dim), np.float32)
+        self._left = np.zeros(self.num_envs, dtype=np.int64)
         self._closed = False
         self._reset_stats(np.ones(self.num_envs, dtype=bool))
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Array, dict[str, Any]]:
-        """Resets every env (Gymnasium `VectorEnv.reset`).
+        """Resets every env (Gymnasium `VectorEnv.reset`) and drops every queued action.
 
         Episodes in progress are dropped from the statistics (their pushed steps stay staged
         on the server).
         """
         obs, info = self.envs.reset(seed=seed, options=options)  # type: ignore[arg-type]
         self._obs = np.array(obs, dtype=np.float32)
-        self._pending[:] = False
+        self._left[:] = 0
         self._reset_stats(np.ones(self.num_envs, dtype=bool))
         return np.array(self._obs), info
 
     def step(self) -> tuple[Array, Array, Array, Array, dict[str, Any]]:
-        """Chooses one chunk per env and executes it.
+        """Runs `horizon` rounds: acts for the envs whose queue is empty, steps every env.
+
+        Every env executes exactly `horizon` env steps per call; where queues are out of
+        phase, an env may finish a chunk chosen in an earlier call and start a new one.
 
         Returns:
-            `(obs, rewards, terminations, truncations, infos)` for the chunk: `obs` is each
-            env's current observation (the next episode's first one where an episode
-            ended); `rewards` sums each env's rewards over the chunk within the episode
-            that was running at its start; terminations / truncations say how that episode
-            ended in this chunk; `infos["episode"]` has `r`, `l`, `t`, `success` arrays with
-            the `_episode` mask, and `infos["final_obs"]` (mask `_final_obs`) the last
-            observation of those episodes. `infos["q"]` is the chosen chunks' Q.
+            `(obs, rewards, terminations, truncations, infos)`: `obs` is each env's current
+            observation (the next episode's first one where an episode ended); `rewards`
+            sums each env's rewards over the `horizon` env steps of this call that belong to
+            the episode running at its start; terminations / truncations say whether and
+            how that episode ended in this call (later episodes started and ended in the
+            same call are only in `episodes`); `infos["episode"]` has `r`, `l`, `t`,
+            `success` arrays of that episode with the `_episode` mask, and
+            `infos["final_obs"]` (mask `_final_obs`) its last observation. `infos["q"]`
+            (mask `_q`) is the Q of the chunk each env got from an act call in this call
+            (its last one when it got several).
         """
         if self._obs is None:
             raise RuntimeError("VectorRunner.step() before reset(): call reset(seed=...) first")
-        n = self.num_envs
-        if self._pending.any():  # NEXT_STEP autoreset due: act on the real first obs
-            self._reset_envs(self._pending)
-        result = self._act(self._obs)
+        n, rows_of_env = self.num_envs, np.arange(self.num_envs)
         rewards = np.zeros(n, dtype=np.float64)
         terms, truncs, ended = (np.zeros(n, dtype=bool) for _ in range(3))
         final_obs = np.zeros_like(self._obs)
@@ -191,34 +217,42 @@ class VectorRunner:
             "t": np.zeros(n),
             "success": np.zeros(n, dtype=bool),
         }
-        rows = _Rows()
-        for t in range(self.horizon):
-            actions = np.asarray(result.chunks[:, t], dtype=np.float32)
+        q, got_chunk = np.zeros(n), np.zeros(n, dtype=bool)
+        rows, everyone = _Rows(), np.ones(n, dtype=bool)
+        for _ in range(self.horizon):
+            need = self._left == 0
+            if need.any():
+                result = self._act(self._obs[need])
+                self._chunks[need] = np.asarray(result.chunks, dtype=np.float32)
+                self._left[need] = self.horizon
+                q[need], got_chunk[need] = np.asarray(result.q), True
+            actions = self._chunks[rows_of_env, self.horizon - self._left]
+            self._left -= 1
+            if self._bounds is not None:
+                actions = np.clip(actions, *self._bounds).astype(np.float32)
             obs, rew, term, trunc, infos = self.envs.step(actions)
             obs = np.array(obs, dtype=np.float32)
             rew = np.asarray(rew, dtype=np.float64)
             env_done = np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool)
-            real = ~self._pending
-            self.autoreset_steps += int(self._pending.sum())
-            success = self._success(infos, env_done) & real
+            success = self._success(infos, env_done)
             done_term = np.asarray(term, dtype=bool) | (success & self.end_on_success)
             done_trunc = np.asarray(trunc, dtype=bool) & ~done_term
-            done = real & (done_term | done_trunc)
+            done = done_term | done_trunc
             next_obs = np.array(obs)
             if self.autoreset_mode == AutoresetMode.SAME_STEP and env_done.any():
                 fin = np.asarray(infos.get("_final_obs", np.zeros(n, bool)), bool) & env_done
                 for i in np.flatnonzero(fin):
                     next_obs[i] = np.asarray(infos["final_obs"][i], dtype=np.float32)
             rows.add(
-                real, env_ids=self.env_ids, obs=self._obs, actions=actions,
+                everyone, env_ids=self.env_ids, obs=self._obs, actions=actions,
                 rewards=rew.astype(np.float32), terminated=done_term, truncated=done_trunc,
                 next_obs=next_obs,
             )  # fmt: skip
-            self.env_steps += int(real.sum())
-            self._ep_return[real] += rew[real]
-            self._ep_length[real] += 1
+            self.env_steps += n
+            self._ep_return += rew
+            self._ep_length += 1
             self._ep_success |= success
-            rewards[real & ~ended] += rew[real & ~ended]
+            rewards[~ended] += rew[~ended]
             for i in np.flatnonzero(done):
                 record = self._finish(int(i))
                 if not ended[i]:
@@ -227,20 +261,16 @@ class VectorRunner:
                     for key in ep:
                         ep[key][i] = record[key]
             self._obs = obs
-            if self.autoreset_mode == AutoresetMode.NEXT_STEP:
-                self._pending = env_done & real
-                forced = done & ~env_done
-            elif self.autoreset_mode == AutoresetMode.SAME_STEP:
-                forced = done & ~env_done
-            else:
-                forced = done
+            self._left[done] = 0  # the next episode starts with a fresh chunk
+            # SAME_STEP has already reset the envs that ended themselves.
+            forced = done & ~env_done if self.autoreset_mode == AutoresetMode.SAME_STEP else done
             if forced.any():
                 self._reset_envs(forced)
         if self.push_transitions:
             self.pushed_steps += rows.push(self.agent)
         infos_out: dict[str, Any] = {
             "episode": ep, "_episode": ended, "final_obs": final_obs, "_final_obs": ended,
-            "q": np.array(result.q), "_q": np.ones(n, dtype=bool),
+            "q": q, "_q": got_chunk,
         }  # fmt: skip
         return np.array(self._obs), rewards, terms, truncs, infos_out
 
@@ -251,7 +281,7 @@ class VectorRunner:
         num_episodes: int | None = None,
         seed: int | None = None,
     ) -> dict[str, Any]:
-        """Steps until `num_chunks` chunks ran or `num_episodes` episodes finished.
+        """Calls `step()` `num_chunks` times, or until `num_episodes` episodes finished.
 
         Resets first when `seed` is given or nothing has run yet.
 
@@ -295,7 +325,7 @@ class VectorRunner:
     def _act(self, obs: Array) -> ActResult:
         seed = None if self.act_seed is None else self.act_seed + self.act_calls
         self.act_calls += 1
-        return self.agent.act(obs.reshape(self.num_envs, -1), mode=self.mode, k=self.k, seed=seed)
+        return self.agent.act(obs.reshape(len(obs), -1), mode=self.mode, k=self.k, seed=seed)
 
     def _success(self, infos: dict[str, Any], env_done: Array) -> Array:
         success = _vector_success(infos, self.num_envs)
@@ -309,7 +339,6 @@ class VectorRunner:
         obs, _ = self.envs.reset(options={"reset_mask": np.array(mask, dtype=bool)})
         assert self._obs is not None
         self._obs[mask] = np.asarray(obs, dtype=np.float32)[mask]
-        self._pending[mask] = False
 
     def _reset_stats(self, mask: Array) -> None:
         if not hasattr(self, "_ep_return"):
@@ -317,10 +346,12 @@ class VectorRunner:
             self._ep_length = np.zeros(self.num_envs, dtype=np.int64)
             self._ep_success = np.zeros(self.num_envs, dtype=bool)
             self._ep_start = np.full(self.num_envs, time.perf_counter())
+            self._ep_start_steps = np.zeros(self.num_envs, dtype=np.int64)
         self._ep_return[mask] = 0.0
         self._ep_length[mask] = 0
         self._ep_success[mask] = False
         self._ep_start[mask] = time.perf_counter()
+        self._ep_start_steps[mask] = self.env_steps
 
     def _finish(self, i: int) -> dict[str, Any]:
         record = {
@@ -329,6 +360,7 @@ class VectorRunner:
             "l": int(self._ep_length[i]),
             "t": round(time.perf_counter() - float(self._ep_start[i]), 6),
             "success": bool(self._ep_success[i]),
+            "start_env_steps": int(self._ep_start_steps[i]),
         }
         self.episodes.append(record)
         mask = np.zeros(self.num_envs, dtype=bool)
@@ -341,7 +373,8 @@ class EnvRunner:
     """Runs one plain `gymnasium.Env` with an `Agent`, one act call per chunk.
 
     A chunk stops early at the end of the episode (termination, truncation, or success
-    with `end_on_success`); every executed step is pushed.
+    with `end_on_success`), so every episode starts with a fresh chunk; every executed step
+    is pushed with the executed action (clipped to `action_space` with `clip_actions`).
 
     Args:
         env: The env (`Box` observation [obs_dim] and action [act_dim] spaces).
@@ -352,6 +385,8 @@ class EnvRunner:
         push: Push the transitions (False for evaluation).
         end_on_success: End the episode at its success step.
         env_id: Env id of the pushed steps.
+        clip_actions: Clip every executed (and pushed) action to the bounds of
+            `action_space` (a `Box`).
 
     Example:
         >>> runner = EnvRunner(dice_rl.RemoteEnv(addr), agent)         # doctest: +SKIP
@@ -370,9 +405,11 @@ class EnvRunner:
         push: bool = True,
         end_on_success: bool = True,
         env_id: int = 0,
+        clip_actions: bool = True,
     ) -> None:
         self.env, self.agent = env, agent
         self.observation_space, self.action_space = env.observation_space, env.action_space
+        self._bounds = _bounds(self.action_space) if clip_actions else None
         self.horizon = agent.horizon
         self.mode, self.k, self.act_seed = mode, k, act_seed
         self.push_transitions, self.end_on_success, self.env_id = push, end_on_success, env_id
@@ -408,7 +445,10 @@ class EnvRunner:
         total, terminated, truncated = 0.0, False, False
         info: dict[str, Any] = {}
         steps = 0
-        for action in np.asarray(result.chunks[0], dtype=np.float32):
+        chunk = np.asarray(result.chunks[0], dtype=np.float32)
+        if self._bounds is not None:
+            chunk = np.clip(chunk, *self._bounds).astype(np.float32)
+        for action in chunk:
             obs, reward, term, trunc, info = self.env.step(action)
             steps += 1
             next_obs = np.asarray(obs, dtype=np.float32).ravel()

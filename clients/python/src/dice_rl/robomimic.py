@@ -22,7 +22,10 @@ for external-prior episodes.
 Reading concatenates the low-dimensional keys ([T] or [T, d]) into the flat observation,
 in the order asked for, else the `dice_obs_keys` order, else sorted by name (image keys
 are left out unless named, and then refused). Row T is `next_obs[T-1]`; `terminated` is
-`dones[-1]`. Float32 values pass exactly through the float64 datasets.
+`dones[-1]`. Float32 values pass exactly through the float64 datasets. Demos are read as
+stored: robomimic's own datasets may go on for steps after the first reward (the dice-rl
+adapters end an episode at its success step); the server cuts every demo at its first
+reward when `replay.demos_end_at_success` is on (the default).
 
 Example:
     >>> import numpy as np, tempfile, os

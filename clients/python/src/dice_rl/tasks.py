@@ -9,6 +9,9 @@ Ids are `family/name`:
   sparse reward (`dice_rl.envs.metaworld`), experts from Meta-World's shipped policies;
 - `gym/<id>`: any registered Gymnasium env that reports success in `info`.
 
+`default_preset(task)` names the server's config preset of a task (`lift`, `can`, `square`,
+`pick-place`; `default` for the others).
+
 Example:
     >>> from dice_rl.tasks import parse_task
     >>> parse_task("robosuite/can")
@@ -23,9 +26,16 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Expert", "make_env", "make_expert", "parse_task"]
+__all__ = ["Expert", "default_preset", "make_env", "make_expert", "parse_task"]
 
 FAMILIES = ("robosuite", "metaworld", "gym")
+PRESETS: dict[str, str] = {
+    "robosuite/lift": "lift",
+    "robosuite/can": "can",
+    "robosuite/square": "square",
+    "metaworld/pick-place-v3": "pick-place",
+}
+"""Task id -> the server's config preset of that task (`default_preset`)."""
 
 
 class Expert(Protocol):
@@ -44,6 +54,17 @@ def parse_task(task: str) -> tuple[str, str]:
     if not sep or not name or family not in FAMILIES:
         raise ValueError(f"task: expected one of {[f + '/<name>' for f in FAMILIES]}, got {task!r}")
     return family, name
+
+
+def default_preset(task: str) -> str:
+    """The server's config preset of `task`: `PRESETS[task]`, else `"default"`.
+
+    Example:
+        >>> default_preset("metaworld/pick-place-v3"), default_preset("gym/Reach-v0")
+        ('pick-place', 'default')
+    """
+    parse_task(task)
+    return PRESETS.get(task, "default")
 
 
 def make_env(task: str, **kwargs: Any) -> gym.Env[Any, Any]:

@@ -129,7 +129,8 @@ async fn episode(
             act.act_dim,
             run.act_dim
         );
-        let mut out = env.step(act.chunk(0), act.horizon).await?;
+        let chunk = env.spec().clip_actions(act.chunk(0));
+        let mut out = env.step(&chunk, act.horizon).await?;
         steps += out.executed() as u64;
         solved |= out.success;
         if out.done() {

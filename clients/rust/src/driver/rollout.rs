@@ -239,11 +239,11 @@ async fn drive_env(
             run.horizon,
             run.act_dim
         );
-        let chunk = act.chunk(0);
-        let out = timed(&mut w.env_s, env.step(chunk, claim as usize)).await?;
+        let chunk = env.spec().clip_actions(act.chunk(0));
+        let out = timed(&mut w.env_s, env.step(&chunk, claim as usize)).await?;
         let k = out.executed() as u64;
         shared.give_back(claim - k);
-        let tr = chunk_transitions(e as i64, &obs, chunk, &out, run.act_dim);
+        let tr = chunk_transitions(e as i64, &obs, &chunk, &out, run.act_dim);
         let ack = timed(&mut w.push_s, client.push(&run.agent_id, &tr)).await?;
         ensure!(
             ack.accepted == k && !ack.duplicate,

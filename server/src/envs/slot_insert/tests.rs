@@ -105,7 +105,11 @@ fn jam_is_judged_at_the_floor_crossing_not_the_end_point() {
 
 #[test]
 fn insertion_gives_reward_then_terminates_next_step() {
-    let mut e = env();
+    let mut e = SlotInsert::new(SlotInsertConfig {
+        end_one_step_after_success: true,
+        ..Default::default()
+    })
+    .expect("valid");
     e.reset_to(0.01, -0.45, 0.0).expect("free start");
     let rewards: Vec<_> = (0..2).map(|_| e.step(&[0.0, -1.0])).collect();
     assert!(rewards.iter().all(|o| o.reward == 0.0 && !o.success));
@@ -123,12 +127,8 @@ fn insertion_gives_reward_then_terminates_next_step() {
 }
 
 #[test]
-fn insertion_terminates_on_success_step_when_switch_is_off() {
-    let cfg = SlotInsertConfig {
-        end_one_step_after_success: false,
-        ..Default::default()
-    };
-    let mut e = SlotInsert::new(cfg).expect("valid");
+fn insertion_terminates_on_success_step_by_default() {
+    let mut e = env();
     e.reset_to(0.0, -0.45, 0.0).expect("free start");
     let outs: Vec<_> = (0..3).map(|_| e.step(&[0.0, -1.0])).collect();
     assert!(outs[2].terminated && outs[2].reward == 1.0, "{:?}", outs[2]);

@@ -292,3 +292,23 @@ fn config_validation_rejects_zero_horizon_and_bad_gamma() {
         ReplayError::InvalidConfig { field: "gamma", .. }
     ));
 }
+
+#[test]
+fn demos_end_at_their_first_reward() {
+    let mut ep = counting_episode(&[0.0, 0.0, 1.0, 0.0, 1.0], false);
+    let m = 2;
+    ep.proposals = Some((0..6 * m).map(|i| i as f32).collect());
+    let cut = ep.ended_at_first_reward();
+    assert_eq!(cut.rewards, vec![0.0, 0.0, 1.0]);
+    assert!(cut.terminated);
+    assert_eq!(cut.obs, vec![0.0, 1.0, 2.0, 3.0]);
+    assert_eq!(cut.actions, vec![10.0, 11.0, 12.0]);
+    assert_eq!(
+        cut.proposals.unwrap(),
+        (0..4 * m).map(|i| i as f32).collect::<Vec<_>>()
+    );
+    let never = counting_episode(&[0.0, 0.0], false);
+    assert_eq!(never.ended_at_first_reward(), never);
+    let last = counting_episode(&[0.0, 1.0], false).ended_at_first_reward();
+    assert!(last.terminated && last.len() == 2);
+}

@@ -1,9 +1,10 @@
 """The sparse-reward episode contract every real-simulator adapter shares.
 
-Reward 1.0 on the first step at which the task succeeds and 0.0 otherwise; that success step
-is not terminal, the next one is (`terminated`), so the success state is seen as a
-non-terminal observation; `truncated` on step `horizon` unless the step is terminal;
-`info["success"]` is True from the success step on; stepping an ended episode is an error.
+The episode ends at the first step at which the task succeeds: that step has reward 1.0,
+`terminated=True` and `info["success"]` True; every other step has reward 0.0 and
+`info["success"]` False. `truncated` on step `horizon` unless the step is terminal; stepping
+an ended episode is an error. So the return is the success indicator, and the success state
+is the terminal observation.
 """
 
 from __future__ import annotations
@@ -38,13 +39,12 @@ class SparseEpisode:
         """Counts one simulator step: `(reward, terminated, truncated, info)`.
 
         Args:
-            succeeded: The task's success check; called only until the first success.
+            succeeded: The task's success check, called once per step.
         """
         self.t += 1
-        terminated = self.success_t is not None
-        reward = 0.0
-        if not terminated and succeeded():
-            self.success_t, reward = self.t, 1.0
+        terminated = bool(succeeded())
+        if terminated:
+            self.success_t = self.t
         truncated = not terminated and self.t >= self.horizon
         self.over = terminated or truncated
-        return reward, terminated, truncated, {"success": self.success_t is not None}
+        return float(terminated), terminated, truncated, {"success": terminated}

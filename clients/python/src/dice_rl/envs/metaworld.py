@@ -25,13 +25,12 @@ slice        meaning
 The observation Box is unbounded, as for the robosuite adapter (Meta-World clips some
 entries to its own bounds).
 
-Episodes: reward is 1.0 on the first step at which Meta-World's `info["success"]` is set
-and 0.0 on every other step (Meta-World's dense reward is dropped), so the return is the
-success indicator. That success step is not terminal; the next step is (`terminated=True`),
-so the success state is seen as a non-terminal observation. `info["success"]` is True from
-the success step on (the only info key, as for the robosuite adapter). `truncated` is True
-on step `horizon` unless the step is terminal. Actions are clipped to [-1, 1] (Meta-World
-clips the arm part itself).
+Episodes (`dice_rl.envs._episode`): the episode ends at the first step at which
+Meta-World's `info["success"]` is set, with reward 1.0 and `terminated=True`; every other
+step has reward 0.0 (Meta-World's dense reward is dropped), so the return is the success
+indicator. `info["success"]` is True on that success step only (the only info key, as for
+the robosuite adapter). `truncated` is True on step `horizon` unless the step is terminal.
+Actions are clipped to [-1, 1] (Meta-World clips the arm part itself).
 
 Seeding: Meta-World v3 draws a task's object and goal positions (its `rand_vec`, with
 rejection of too-close draws) at reset; with `seeded_rand_vec` on, which the adapter sets,
@@ -195,8 +194,8 @@ class MetaworldEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             action: Delta hand position and gripper effort, shape (4,), clipped to [-1, 1].
 
         Returns:
-            `(obs, reward, terminated, truncated, info)`: reward 1.0 on the first success
-            step, `terminated` on the step after it, `truncated` on step `horizon`.
+            `(obs, reward, terminated, truncated, info)`: reward 1.0 and `terminated` on
+            the first success step, `truncated` on step `horizon` unless it succeeds.
         """
         self._episode.check_can_step()
         act = np.asarray(action, dtype=np.float64)

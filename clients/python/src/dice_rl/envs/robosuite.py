@@ -27,11 +27,10 @@ relative terms are computed here from the same step's poses, with robosuite's fo
 robosuite 1.5.2's own `*_to_robot0_eef_*` observables read zero right after a reset (they
 run before the object's pose is in the observation cache).
 
-Episodes: reward is 1.0 on the first step at which the task succeeds and 0.0 on every other
-step, so the return is the success indicator. That success step is not terminal; the next
-step is (`terminated=True`), so the success state is seen as a non-terminal observation.
-`info["success"]` is True from the success step on. `truncated` is True on step `horizon`
-(`HORIZONS`) unless the step is terminal.
+Episodes (`dice_rl.envs._episode`): the episode ends at the first step at which the task
+succeeds, with reward 1.0 and `terminated=True`; every other step has reward 0.0, so the
+return is the success indicator. `info["success"]` is True on that success step only.
+`truncated` is True on step `horizon` (`HORIZONS`) unless the step is terminal.
 
 Seeding: robosuite 1.5.2 draws object placements and the arm's initial-joint noise from one
 `numpy.random.Generator` (`env.rng`) that its placement samplers share by reference.
@@ -258,8 +257,8 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             action: OSC_POSE delta pose and gripper, shape (7,), within `action_space`.
 
         Returns:
-            `(obs, reward, terminated, truncated, info)`: reward 1.0 on the first success
-            step, `terminated` on the step after it, `truncated` on step `horizon`.
+            `(obs, reward, terminated, truncated, info)`: reward 1.0 and `terminated` on
+            the first success step, `truncated` on step `horizon` unless it succeeds.
         """
         self._episode.check_can_step()
         act = np.asarray(action, dtype=np.float64)

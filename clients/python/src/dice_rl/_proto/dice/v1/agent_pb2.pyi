@@ -60,18 +60,20 @@ class CreateAgentRequest(_message.Message):
     def __init__(self, agent_id: _Optional[str] = ..., preset: _Optional[str] = ..., overrides: _Optional[_Iterable[str]] = ..., checkpoint: _Optional[str] = ..., background_training: _Optional[bool] = ...) -> None: ...
 
 class Counters(_message.Message):
-    __slots__ = ("grad_steps", "actor_updates", "env_steps", "episodes", "policy_version")
+    __slots__ = ("grad_steps", "actor_updates", "env_steps", "episodes", "policy_version", "vector_steps")
     GRAD_STEPS_FIELD_NUMBER: _ClassVar[int]
     ACTOR_UPDATES_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
+    VECTOR_STEPS_FIELD_NUMBER: _ClassVar[int]
     grad_steps: int
     actor_updates: int
     env_steps: int
     episodes: int
     policy_version: int
-    def __init__(self, grad_steps: _Optional[int] = ..., actor_updates: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., policy_version: _Optional[int] = ...) -> None: ...
+    vector_steps: float
+    def __init__(self, grad_steps: _Optional[int] = ..., actor_updates: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., policy_version: _Optional[int] = ..., vector_steps: _Optional[float] = ...) -> None: ...
 
 class AgentInfo(_message.Message):
     __slots__ = ("agent_id", "config_toml", "obs_spec", "chunk_spec", "prior_kind", "counters", "policy_version", "ready", "max_k", "default_k", "background_training", "pending_demos", "critic_heads")
@@ -161,8 +163,16 @@ class PretrainRequest(_message.Message):
     steps: int
     def __init__(self, agent_id: _Optional[str] = ..., steps: _Optional[int] = ...) -> None: ...
 
+class SelectPriorRequest(_message.Message):
+    __slots__ = ("agent_id", "step")
+    AGENT_ID_FIELD_NUMBER: _ClassVar[int]
+    STEP_FIELD_NUMBER: _ClassVar[int]
+    agent_id: str
+    step: int
+    def __init__(self, agent_id: _Optional[str] = ..., step: _Optional[int] = ...) -> None: ...
+
 class PretrainProgress(_message.Message):
-    __slots__ = ("step", "total", "train_loss", "val_loss", "done", "chosen_step", "demo_transitions")
+    __slots__ = ("step", "total", "train_loss", "val_loss", "done", "chosen_step", "demo_transitions", "checkpoint_steps")
     STEP_FIELD_NUMBER: _ClassVar[int]
     TOTAL_FIELD_NUMBER: _ClassVar[int]
     TRAIN_LOSS_FIELD_NUMBER: _ClassVar[int]
@@ -170,6 +180,7 @@ class PretrainProgress(_message.Message):
     DONE_FIELD_NUMBER: _ClassVar[int]
     CHOSEN_STEP_FIELD_NUMBER: _ClassVar[int]
     DEMO_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    CHECKPOINT_STEPS_FIELD_NUMBER: _ClassVar[int]
     step: int
     total: int
     train_loss: float
@@ -177,7 +188,8 @@ class PretrainProgress(_message.Message):
     done: bool
     chosen_step: int
     demo_transitions: int
-    def __init__(self, step: _Optional[int] = ..., total: _Optional[int] = ..., train_loss: _Optional[float] = ..., val_loss: _Optional[float] = ..., done: _Optional[bool] = ..., chosen_step: _Optional[int] = ..., demo_transitions: _Optional[int] = ...) -> None: ...
+    checkpoint_steps: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, step: _Optional[int] = ..., total: _Optional[int] = ..., train_loss: _Optional[float] = ..., val_loss: _Optional[float] = ..., done: _Optional[bool] = ..., chosen_step: _Optional[int] = ..., demo_transitions: _Optional[int] = ..., checkpoint_steps: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class ActRequest(_message.Message):
     __slots__ = ("agent_id", "request_id", "obs", "mode", "k", "seed", "return_candidates", "base_chunks", "noise")

@@ -70,6 +70,11 @@ class AgentStub:
                 request_serializer=dice_dot_v1_dot_agent__pb2.PretrainRequest.SerializeToString,
                 response_deserializer=dice_dot_v1_dot_agent__pb2.PretrainProgress.FromString,
                 _registered_method=True)
+        self.SelectPrior = channel.unary_unary(
+                '/dice.v1.Agent/SelectPrior',
+                request_serializer=dice_dot_v1_dot_agent__pb2.SelectPriorRequest.SerializeToString,
+                response_deserializer=dice_dot_v1_dot_agent__pb2.AgentInfo.FromString,
+                _registered_method=True)
         self.Act = channel.unary_unary(
                 '/dice.v1.Agent/Act',
                 request_serializer=dice_dot_v1_dot_agent__pb2.ActRequest.SerializeToString,
@@ -167,6 +172,17 @@ class AgentServicer:
     def Pretrain(self, request, context):
         """Fits the normaliser on the uploaded demos, pretrains the prior by BC, fills the demo
         buffer. Streams progress; the last message has `done` set.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def SelectPrior(self, request, context):
+        """Makes the EMA weights of one of the agent's pretraining checkpoints
+        (`PretrainProgress.checkpoint_steps`) its frozen prior and rebuilds the demo buffer,
+        so a checkpoint can be chosen by measured success (evaluate with `ACT_MODE_PRIOR_ONLY`
+        after each). Only after `Pretrain` in this server process and before any pushed step
+        or gradient step (FAILED_PRECONDITION); an unknown step is NOT_FOUND.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -273,6 +289,11 @@ def add_AgentServicer_to_server(servicer, server):
                     servicer.Pretrain,
                     request_deserializer=dice_dot_v1_dot_agent__pb2.PretrainRequest.FromString,
                     response_serializer=dice_dot_v1_dot_agent__pb2.PretrainProgress.SerializeToString,
+            ),
+            'SelectPrior': grpc.unary_unary_rpc_method_handler(
+                    servicer.SelectPrior,
+                    request_deserializer=dice_dot_v1_dot_agent__pb2.SelectPriorRequest.FromString,
+                    response_serializer=dice_dot_v1_dot_agent__pb2.AgentInfo.SerializeToString,
             ),
             'Act': grpc.unary_unary_rpc_method_handler(
                     servicer.Act,
@@ -510,6 +531,33 @@ class Agent:
             '/dice.v1.Agent/Pretrain',
             dice_dot_v1_dot_agent__pb2.PretrainRequest.SerializeToString,
             dice_dot_v1_dot_agent__pb2.PretrainProgress.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def SelectPrior(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/dice.v1.Agent/SelectPrior',
+            dice_dot_v1_dot_agent__pb2.SelectPriorRequest.SerializeToString,
+            dice_dot_v1_dot_agent__pb2.AgentInfo.FromString,
             options,
             channel_credentials,
             insecure,
