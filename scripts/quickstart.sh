@@ -2,7 +2,7 @@
 # The main job: set-up, then the end-to-end finetune on a real MuJoCo task (robosuite Lift,
 # Panda + OSC_POSE, state observations) with `dice-rl finetune`'s defaults: scripted demos
 # -> `dice serve` -> pretrain a flow prior -> DICE-RL online with parallel envs ->
-# evaluations of the prior and the policy on the same fixed seeds. 18 minutes on 2 idle
+# evaluations of the prior and the policy on the same fixed seeds. About 21 minutes on 2
 # CPU cores. Files (metrics.jsonl, curve.png, checkpoints) go to $QUICKSTART_OUT
 # (default runs/quickstart-<time>); extra args go to `dice-rl finetune`. The last line is
 # JSON: {"prior_success":..., "finetuned_success":..., "env_steps":..., "wall_s":..., ...}

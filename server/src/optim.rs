@@ -5,6 +5,17 @@
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
+/// The trainable variables of `vs` sorted by name: the parameter order of [`Adam`].
+pub fn trainable_by_name(vs: &VarStore) -> Vec<(String, Tensor)> {
+    let mut named: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named
+}
+
 /// Adam over the trainable variables of one var store, keyed by their paths.
 #[derive(Debug)]
 pub struct Adam {
@@ -24,13 +35,7 @@ pub struct Adam {
 impl Adam {
     /// An optimiser over every trainable variable of `vs` (betas 0.9/0.999, eps 1e-8).
     pub fn new(vs: &VarStore, lr: f64, weight_decay: f64) -> Self {
-        let mut named: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .filter(|(_, t)| t.requires_grad())
-            .collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let (names, params): (Vec<_>, Vec<_>) = named.into_iter().unzip();
+        let (names, params): (Vec<_>, Vec<_>) = trainable_by_name(vs).into_iter().unzip();
         let m = params.iter().map(|p| p.zeros_like()).collect();
         let v = params.iter().map(|p| p.zeros_like()).collect();
         Self {

@@ -1,6 +1,7 @@
 //! Learning on fixed seeds: DICE-RL lifts the built-in task's success at least 25 points
-//! above the pretrained prior within a few CPU minutes, with fresh prior samples and with
-//! the proposal cache, and both reach the same success (within 15 points). Prior and finetuned policy are
+//! above the pretrained prior within a few CPU minutes, in f32 with fresh prior samples and
+//! with the proposal cache in bf16 (where the CPU has native bf16; f32 elsewhere), and both
+//! reach the same success (within 15 points, 3 sigma). Prior and finetuned policy are
 //! evaluated on the same 200 fixed seeds.
 
 use dice_server::train::{run_demo, DemoOptions, DemoReport};
@@ -16,13 +17,14 @@ fn finetune(extra: &[&str]) -> DemoReport {
 }
 
 #[test]
-fn finetuning_lifts_success_by_25_points_with_and_without_the_proposal_cache() {
+fn finetuning_lifts_success_by_25_points_in_f32_and_in_bf16_with_the_cache() {
     // One libtorch thread per learner, the two learners side by side on two cores. All
     // their randomness comes from per-agent seeded streams, so threads do not interfere.
     tch::set_num_threads(1);
     let (fresh, cached) = std::thread::scope(|s| {
         let fresh = s.spawn(|| finetune(&[]));
-        let cached = s.spawn(|| finetune(&["replay.proposal_cache=32"]));
+        let cached =
+            s.spawn(|| finetune(&["replay.proposal_cache=32", "learner.precision=\"bf16\""]));
         (fresh.join().unwrap(), cached.join().unwrap())
     });
     assert_eq!(
@@ -34,7 +36,10 @@ fn finetuning_lifts_success_by_25_points_with_and_without_the_proposal_cache() {
         "the prior should succeed sometimes, not always: {}",
         fresh.prior_success
     );
-    for (name, r) in [("fresh samples", &fresh), ("proposal cache", &cached)] {
+    for (name, r) in [
+        ("f32, fresh samples", &fresh),
+        ("bf16, proposal cache", &cached),
+    ] {
         assert!(
             r.finetuned_success >= r.prior_success + 0.25,
             "{name}: prior {:.3} -> finetuned {:.3}",

@@ -104,7 +104,8 @@ fn pretraining_writes_periodic_checkpoints() {
     let report = agent.pretrain(&demos, Some(&dir), false).unwrap();
     assert!(dir.join("prior_step100.safetensors").exists());
     assert!(dir.join("prior_step200.safetensors").exists());
-    assert!(dir.join("prior_raw_step200.safetensors").exists());
+    let steps = dice_server::agent::pretrain_checkpoint_steps(&dir);
+    assert_eq!(steps, vec![100, 200]);
     assert!([100, 200].contains(&report.chosen_step));
     std::fs::remove_dir_all(&dir).ok();
 }

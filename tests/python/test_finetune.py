@@ -86,7 +86,7 @@ def test_preset_is_the_tasks_with_the_size_overlay_and_cpu_overrides_go_first() 
     assert overrides[: len(cpu)] == cpu
     assert "task.obs_dim=23" in overrides and "task.act_dim=7" in overrides
     assert overrides[-2:] == ["learner.batch_size=64", "pretrain.steps=7"]  # -s wins
-    assert "act.warmup_vector_steps=62" in overrides and "learner.ratio_steps" not in str(cpu)
+    assert "act.warmup_vector_steps=62" in overrides and "learner.ratio_steps=20000" in cpu
 
     paper = parse("--size", "none", "--preset", "square")
     assert ft.preset_of(paper) == "square"
@@ -128,15 +128,16 @@ def test_finetune_then_resume(
         assert (r["train_success"] is None) == (r["train_episodes"] == 0)
         assert len(r["segments"]) == 1 and r["segments"][0]["started_env_steps"] == 0
         assert r["segment_wall_s"] == r["segments"][-1]["wall_s"] == r["wall_s"]
-    assert len({r["prior_success"] for r in first}) == 1
-    assert first[-1]["prior_success"] == summary["prior_success"]
+    state = json.loads((out / "state.json").read_text())
+    # Every point compares with the prior on its own episodes: 2, and 3 at the last.
+    assert first[0]["prior_success"] == state["prior_success"]
+    assert first[-1]["prior_success"] == state["prior_success_final"] == summary["prior_success"]
     assert first[-1]["success"] == summary["finetuned_success"]
     assert first[-1]["grad_steps"] == summary["grad_steps"] > 0
     assert summary["checkpoint"] == first[-1]["checkpoint"]
     assert (out / "server" / "checkpoints" / summary["checkpoint"]).is_dir()
     png = (out / "curve.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
-    state = json.loads((out / "state.json").read_text())
     assert (state["checkpoint"], state["env_steps"]) == (summary["checkpoint"], 160)
     assert (state["preset"], state["config_hash"]) == ("lift+cpu-small", config_hash)
     assert "pretrained 30 steps" in (out / "log.txt").read_text()
@@ -159,7 +160,7 @@ def test_finetune_then_resume(
     assert segments[0] == first[-1]["segments"][0]
     assert later[-1]["segment_wall_s"] == segments[1]["wall_s"] > 0
     assert later[-1]["wall_s"] == pytest.approx(sum(s["wall_s"] for s in segments), abs=0.01)
-    assert len({r["prior_success"] for r in later}) == 1
+    assert [r["prior_success"] for r in later[1:]] == [state["prior_success_final"]] * 2
     log = (out / "log.txt").read_text()
     assert log.count("pretrained") == 1 and log.count("demos:") == 1  # nothing redone
     assert f"resumed {summary['checkpoint']} at 160 env steps" in log

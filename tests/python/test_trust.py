@@ -150,7 +150,14 @@ def test_kill_9_during_training_then_resume_stores_every_acked_push_exactly_once
             break
         time.sleep(0.2)
     assert saved > 0, "a periodic snapshot with training in it"
-    time.sleep(0.5)
+    # Kill once a push was acknowledged after the newest snapshot, so the resume must replay
+    # log records (the rate limiter can hold pushes for a while when the learner lags).
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        newest, acked = snapshots(data)[-1], sum(len(p.acked) for p in pushers)
+        time.sleep(0.3)
+        if sum(len(p.acked) for p in pushers) > acked and snapshots(data)[-1] == newest:
+            break
     server.proc.send_signal(signal.SIGKILL)
     server.proc.wait(timeout=30)
     stop.set()

@@ -16,7 +16,7 @@ pub mod schedule;
 use crate::config::{Config, Precision, PriorKind, ResidualBound};
 use crate::error::{DiceError, Result};
 use crate::nets::{EnsembleMlp, Mlp};
-use crate::optim::Adam;
+use crate::optim::{trainable_by_name, Adam};
 use crate::prior::pretrain::{pretrain, BcData, PretrainModels, PretrainReport, PretrainTick};
 use crate::prior::{build_prior, Prior};
 use crate::replay::{
@@ -138,13 +138,7 @@ fn build_critic(vs: &VarStore, cfg: &Config) -> EnsembleMlp {
 /// Gradients of `loss` with respect to the trainable variables of `vs`, in name order (the
 /// order of [`Adam::params`]), as f32.
 fn grads_in_f32(loss: &Tensor, vs: &VarStore) -> Vec<Tensor> {
-    let mut named: Vec<(String, Tensor)> = vs
-        .variables()
-        .into_iter()
-        .filter(|(_, t)| t.requires_grad())
-        .collect();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    let params: Vec<Tensor> = named.into_iter().map(|(_, t)| t).collect();
+    let params: Vec<Tensor> = trainable_by_name(vs).into_iter().map(|(_, t)| t).collect();
     Tensor::run_backward(&[loss], &params, false, false)
         .into_iter()
         .map(|g| g.to_kind(Kind::Float))

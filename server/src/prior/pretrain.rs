@@ -97,9 +97,9 @@ pub fn validation_loss(prior: &dyn Prior, data: &BcData, seed: u64) -> Result<f6
 }
 
 /// Trains `models.train` on `train`, tracks EMA weights in `models.ema_vs`, evaluates on
-/// `val` every `cfg.checkpoint_every` steps, writes `prior_step{N}.safetensors` (EMA) and
-/// `prior_raw_step{N}.safetensors` (trained weights) files into
-/// `ckpt_dir` when given, and leaves the selected EMA weights in `models.ema_vs`.
+/// `val` every `cfg.checkpoint_every` steps, writes the EMA weights of each checkpoint to
+/// `prior_step{N}.safetensors` in `ckpt_dir` when given (what `SelectPrior` loads), and
+/// leaves the selected EMA weights in `models.ema_vs`.
 #[allow(clippy::too_many_arguments)]
 pub fn pretrain(
     cfg: &PretrainConfig,
@@ -173,10 +173,6 @@ pub fn pretrain(
                 save_var_store(
                     models.ema_vs,
                     &dir.join(crate::agent::prior_checkpoint_file(step)),
-                )?;
-                save_var_store(
-                    models.train_vs,
-                    &dir.join(format!("prior_raw_step{step}.safetensors")),
                 )?;
             }
             let keep = if cfg.select_step > 0 {

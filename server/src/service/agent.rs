@@ -87,9 +87,16 @@ impl AgentService {
         } else {
             handle.quota.try_acquire(job.states)?
         };
-        let reply = handle.batcher.submit(job).await.map_err(|_| {
-            Status::unavailable("the act queue of this agent is gone (agent deleted)")
-        })?;
+        let submitted = handle.batcher.submit(job);
+        let reply = match deadline {
+            // Answered here when the queue holds the request past its deadline; the batcher
+            // then drops it unrun (its reply channel is closed).
+            Some(d) => tokio::time::timeout_at(d.into(), submitted)
+                .await
+                .map_err(|_| Status::deadline_exceeded("act: the deadline passed in the queue"))?,
+            None => submitted.await,
+        }
+        .map_err(|_| Status::unavailable("the act queue of this agent is gone (agent deleted)"))?;
         let (out, t) = reply.map_err(status_of)?;
         let cfg = handle.config();
         let (h, a) = (cfg.task.horizon as i64, cfg.task.act_dim as i64);

@@ -81,7 +81,13 @@ pub fn status_of(e: impl Borrow<DiceError>) -> Status {
     Status::new(code, e.to_string())
 }
 
-/// The deadline a client set with the `grpc-timeout` header (e.g. `250m`), if any.
+/// How long before a client's deadline the service answers DEADLINE_EXCEEDED itself: the
+/// transport's own `grpc-timeout` timer, started a little earlier, would otherwise cancel
+/// the call with CANCELLED ("Timeout expired").
+pub const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
+
+/// The deadline a client set with the `grpc-timeout` header (e.g. `250m`), if any, less
+/// [`DEADLINE_MARGIN`].
 pub fn deadline_of(meta: &MetadataMap) -> Option<Instant> {
     let v = meta.get("grpc-timeout")?.to_str().ok()?;
     let (num, unit) = v.split_at(v.len().checked_sub(1)?);
@@ -95,7 +101,7 @@ pub fn deadline_of(meta: &MetadataMap) -> Option<Instant> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     };
-    Instant::now().checked_add(d)
+    Instant::now().checked_add(d.saturating_sub(DEADLINE_MARGIN))
 }
 
 /// The Stats RPC's view of an agent.

@@ -18,7 +18,7 @@ overrides, which win. The resolved config is written to `OUT/config.toml` and lo
 `config_hash` (sha256, 12 hex digits) goes into `state.json` and every record.
 
 Files under OUT: `metrics.jsonl` (one record per evaluation: env_steps, grad_steps,
-success, eval_episodes, prior_success, train_success, train_episodes, wall_s,
+success, eval_episodes, prior_success (on the same episodes), train_success, train_episodes, wall_s,
 segment_wall_s, segments, policy_version, checkpoint, demos, demo_noise, preset,
 config_hash), `state.json` (what `--resume` needs, and `segments`: the env steps each
 invocation started at and its wall seconds), `config.toml`, `curve.png`, `demos.pb`,
@@ -51,6 +51,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 from tqdm.auto import tqdm
 
 from dice_rl import tasks
@@ -88,9 +89,14 @@ CPU_OVERRIDES: dict[str, Any] = {
     "learner.k_actor": 8,
     "learner.k_target": 2,
     "finetune.utd": 4,
-    # The warm-ups scaled to a 20k-env-step budget: 2k and 1k env steps at 4 envs x h=4.
+    # The schedules scaled to a 20k-env-step budget (the presets' are sized for 160k+):
+    # warm-ups of 2k and 1k env steps at 4 envs x h=4, the demo ratio's decay over 20k.
     "learner.filter_warmup_vector_steps": 125,
     "act.warmup_vector_steps": 62,
+    "learner.ratio_steps": 20000,
+    # The residual starts at exactly the prior (measured on Lift seed 0 with the ratio
+    # above: 0.57 -> 0.85 at 15k env steps, against 0.60 -> 0.78 without both).
+    "actor.zero_init": True,
 }
 """Applied before the `-s` overrides with `--size cpu-small` (what 2 CPU cores force)."""
 
@@ -215,8 +221,25 @@ def evaluate(
 ) -> float:
     """Success rate over episodes starting from seeds `seed + i`, i < `episodes`, no push.
 
+    Args:
+        agent: The agent to act with.
+        envs: Evaluation envs (a SAME_STEP autoreset vector env).
+        mode: Act mode, e.g. "prior_only" or "best_of_n".
+        episodes: Number of episodes.
+        seed: Seed of episode 0.
+    """
+    return float(evaluate_episodes(agent, envs, mode, episodes, seed).mean())
+
+
+def evaluate_episodes(
+    agent: Agent, envs: gym.vector.VectorEnv, mode: ActMode, episodes: int, seed: int = EVAL_SEED
+) -> npt.NDArray[np.int64]:
+    """Success (0 / 1) of each episode from seed `seed + i`, i < `episodes`, no push.
+
     Rounds of `envs.num_envs` episodes: a seeded reset, then chunks until every env has
-    finished its first episode (later episodes of an env are ignored).
+    finished its first episode (later episodes of an env are ignored). Act calls are seeded
+    in order, so the first `m` outcomes of a longer evaluation are those of an `m`-episode
+    one whenever `m` is a multiple of `envs.num_envs`.
 
     Args:
         agent: The agent to act with.
@@ -226,7 +249,7 @@ def evaluate(
         seed: Seed of episode 0.
     """
     runner = VectorRunner(envs, agent, mode=mode, push=False, act_seed=0)
-    n, wins = envs.num_envs, 0
+    n, outcomes = envs.num_envs, []
     for start in range(0, episodes, n):
         want = min(n, episodes - start)
         runner.reset(seed=[seed + start + j for j in range(n)])
@@ -235,8 +258,8 @@ def evaluate(
             _, _, _, _, infos = runner.step()
             for i in np.flatnonzero(infos["_episode"][:want] & (result < 0)):
                 result[i] = int(infos["episode"]["success"][i])
-        wins += int(result.sum())
-    return wins / episodes
+        outcomes.append(result)
+    return np.concatenate(outcomes) if outcomes else np.zeros(0, np.int64)
 
 
 def train_window(episodes: Sequence[dict[str, Any]], started: int) -> tuple[float | None, int]:
@@ -461,11 +484,19 @@ def run(args: argparse.Namespace) -> int:
             checkpoints = select_prior(
                 agent, eval_envs, p.checkpoint_steps, args.select_prior_episodes, log
             )
-            prior = evaluate(agent, eval_envs, "prior_only", args.eval_episodes)
+            # The prior on the final evaluation's seeds too, so the last point compares both
+            # on the same episodes.
+            n_prior = max(args.eval_episodes, final_eval)
+            outcomes = evaluate_episodes(agent, eval_envs, "prior_only", n_prior)
+            prior = float(outcomes[: args.eval_episodes].mean())
+            prior_final = float(outcomes[:final_eval].mean())
             log(f"prior success {prior:.3f} over {args.eval_episodes} episodes")
+            if final_eval != args.eval_episodes:
+                log(f"prior success {prior_final:.3f} over {final_eval} episodes (final)")
             state = {
                 "task": args.task, "seed": args.seed, "eval_episodes": args.eval_episodes,
-                "final_eval_episodes": final_eval, "prior_success": prior, "env_steps": 0,
+                "final_eval_episodes": final_eval, "prior_success": prior,
+                "prior_success_final": prior_final, "env_steps": 0,
                 "grad_steps": 0, "finetuned_success": None, "preset": preset,
                 "config_hash": hash_, "demos": len(demos),
                 "demo_noise": None if args.demos else args.demo_noise, "segments": segments,
@@ -484,7 +515,8 @@ def run(args: argparse.Namespace) -> int:
             server.close()
     summary = {
         "task": args.task,
-        "prior_success": state["prior_success"],
+        # The prior on the final evaluation's episodes, as `finetuned_success`.
+        "prior_success": state.get("prior_success_final", state["prior_success"]),
         "finetuned_success": state["finetuned_success"],
         "env_steps": state["env_steps"],
         "grad_steps": state["grad_steps"],
@@ -554,13 +586,17 @@ def _finetune(
             done += runner.env_steps - before
             train_success, train_episodes = train_window(runner.episodes[first:], before)
             agent.set_background_training(False)
-            episodes = args.final_eval_episodes if done >= args.env_steps else args.eval_episodes
+            last = done >= args.env_steps
+            episodes = args.final_eval_episodes if last else args.eval_episodes
             success = evaluate(agent, eval_envs, "best_of_n", episodes)
+            # The last point compares with the prior on the final evaluation's episodes.
+            prior_here = state.get("prior_success_final") if last else None
+            prior_here = state["prior_success"] if prior_here is None else prior_here
             state.update(env_steps=done, finetuned_success=success)
             counters = _checkpoint(agent, state, out, args, t0, wall0)
             record = {
                 "env_steps": done, "grad_steps": int(counters.grad_steps), "success": success,
-                "eval_episodes": episodes, "prior_success": state["prior_success"],
+                "eval_episodes": episodes, "prior_success": prior_here,
                 "train_success": train_success, "train_episodes": train_episodes,
                 "wall_s": state["wall_s"], "segment_wall_s": state["segments"][-1]["wall_s"],
                 "segments": [dict(seg) for seg in state["segments"]],
@@ -575,7 +611,7 @@ def _finetune(
             plot_curve(out, records, state["prior_success"], title)
             log(
                 f"eval @ {done} env steps: success {success:.3f} over {episodes} episodes "
-                f"(prior {state['prior_success']:.3f}, train {_fmt(train_success)} over "
+                f"(prior {prior_here:.3f}, train {_fmt(train_success)} over "
                 f"{train_episodes}), "
                 f"{record['grad_steps']} grad steps, {state['wall_s']:.0f} s, "
                 f"checkpoint {state['checkpoint']}"
