@@ -157,15 +157,6 @@ impl Agent {
         ])
     }
 
-    /// Whether the actor and the target critics update on this gradient step.
-    pub fn actor_due(&self) -> bool {
-        actor_due(
-            &self.cfg.learner,
-            self.counters.grad_steps,
-            self.cfg.finetune.utd,
-        )
-    }
-
     /// The DICE-RL step: target, actor (with the pre-update critic), critic, Polyak.
     /// Each learning-rate schedule advances with the updates of its own network.
     fn update(&mut self, batch: &DeviceBatch) -> Result<UpdateInfo> {
@@ -193,7 +184,7 @@ impl Agent {
 
         // 2. Actor step against the PRE-update critic: the filter and the RL term must score
         // the same critic that produced the TD error this step.
-        let actor_due = self.actor_due();
+        let actor_due = actor_due(&cfg, self.counters.grad_steps, self.cfg.finetune.utd);
         if actor_due {
             stats.extend(self.actor_update(batch, &p, &q_buffer, red)?);
         }

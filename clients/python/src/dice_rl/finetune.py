@@ -219,15 +219,7 @@ def _load_demos(args: argparse.Namespace, log: _Log) -> list[Episode]:
 def evaluate(
     agent: Agent, envs: gym.vector.VectorEnv, mode: ActMode, episodes: int, seed: int = EVAL_SEED
 ) -> float:
-    """Success rate over episodes starting from seeds `seed + i`, i < `episodes`, no push.
-
-    Args:
-        agent: The agent to act with.
-        envs: Evaluation envs (a SAME_STEP autoreset vector env).
-        mode: Act mode, e.g. "prior_only" or "best_of_n".
-        episodes: Number of episodes.
-        seed: Seed of episode 0.
-    """
+    """The success rate of `evaluate_episodes` (same arguments)."""
     return float(evaluate_episodes(agent, envs, mode, episodes, seed).mean())
 
 
