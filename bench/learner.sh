@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Side by side on CPU: one DICE-RL gradient step of the Rust learner (`dice bench
 # learner`) against the plain-PyTorch reference (bench/torch_reference.py), in the
-# authors' style and the batched style, each with and without the proposal cache.
+# authors' style and the batched style, each with and without the proposal cache; and
+# the Rust learner's bf16 columns (bf16 over f32 on the same inputs, best-of-16 in bf16,
+# bf16 FLOP efficiency against this machine's bf16 GEMM, weight publishing).
 #
 #   bash bench/learner.sh [--quick]     # --quick: cpu-small only, fewer steps
 #
@@ -132,6 +134,15 @@ for cfg in configs:
         "authors_prior_share": get(a, "prior_share"),
         "torch_act_ms_1": get(b, "act_ms_1"),
         "torch_act_ms_64": get(b, "act_ms_64"),
+        # bf16 (same engine, same inputs; 0 where this machine has no native bf16)
+        "bf16_vs_f32": get(r, "bf16_vs_f32"),
+        "best_of_16_1_ms": get(r, "best_of_16_1_ms"),
+        "best_of_16_64_ms": get(r, "best_of_16_64_ms"),
+        "bf16_step_gflops": get(r, "bf16_step_gflops"),
+        "bf16_gemm_gflops": get(r, "bf16_gemm_gflops"),
+        "bf16_efficiency": ratio(get(r, "bf16_step_gflops"), get(r, "bf16_gemm_gflops")),
+        "publish_f32_ms": get(r, "publish_f32_ms"),
+        "publish_bf16_ms": get(r, "publish_bf16_ms"),
     }
 
 
@@ -149,6 +160,14 @@ for cfg, s in summary.items():
             s["batched_cached_steps_per_s"], s["ratio_vs_authors"], s["ratio_vs_batched"],
             s["cached_ratio_vs_authors"], s["act_ms_1"], s["act_ms_64"],
             s["torch_act_ms_1"], s["torch_act_ms_64"]]
+    print(f"{cfg:>9} " + " ".join(f"{f(v):>9}" for v in vals))
+cols = ["config", "bf16/f32", "bo16-1 ms", "bo16-64", "bf16 eff", "pub f32", "pub bf16"]
+print("bf16 (cached step, bf16 over f32; best-of-16 all bf16; step GFLOP/s over bf16 GEMM;"
+      " publishing weights to the acting snapshot, ms)")
+print(" ".join(f"{c:>9}" for c in cols))
+for cfg, s in summary.items():
+    vals = [s["bf16_vs_f32"], s["best_of_16_1_ms"], s["best_of_16_64_ms"],
+            s["bf16_efficiency"], s["publish_f32_ms"], s["publish_bf16_ms"]]
     print(f"{cfg:>9} " + " ".join(f"{f(v):>9}" for v in vals))
 print(json.dumps({"configs": summary}))
 EOF

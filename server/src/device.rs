@@ -68,11 +68,15 @@ impl Bf16Support {
     }
 }
 
-/// bf16 support of `device`, from the CPU flags of `/proc/cpuinfo` on x86 (Linux).
+/// bf16 support of `device`, from the CPU flags of `/proc/cpuinfo` on x86 (Linux; read
+/// once per process).
 pub fn bf16_support(device: Device) -> Bf16Support {
+    static CPU: std::sync::OnceLock<Bf16Support> = std::sync::OnceLock::new();
     match device {
         Device::Cuda(_) => Bf16Support::Cuda,
-        _ => cpu_bf16_support(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default()),
+        _ => *CPU.get_or_init(|| {
+            cpu_bf16_support(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default())
+        }),
     }
 }
 
@@ -99,16 +103,28 @@ pub fn effective_precision(
     device: Device,
     what: &str,
 ) -> crate::config::Precision {
-    use crate::config::Precision;
-    if requested == Precision::Bf16 && !bf16_support(device).native() {
+    let runs = runs_precision(requested, device);
+    if runs != requested {
         tracing::warn!(
             "{what} = \"bf16\" asked, but {} has no native bf16 (no AMX or AVX512-BF16): \
              running f32, which is faster than emulated bf16",
             name(device)
         );
-        return Precision::F32;
     }
-    requested
+    runs
+}
+
+/// [`effective_precision`] without the log line.
+pub fn runs_precision(
+    requested: crate::config::Precision,
+    device: Device,
+) -> crate::config::Precision {
+    use crate::config::Precision;
+    if requested == Precision::Bf16 && !bf16_support(device).native() {
+        Precision::F32
+    } else {
+        requested
+    }
 }
 
 #[cfg(test)]

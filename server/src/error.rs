@@ -22,6 +22,9 @@ pub enum DiceError {
     /// Something that should exist does not (an agent, a checkpoint).
     #[error("not found: {0}")]
     NotFound(String),
+    /// What a create would make exists already (an agent id in use).
+    #[error("already exists: {0}")]
+    AlreadyExists(String),
     /// A limit was hit (queue full, too many agents, message too large).
     #[error("resource exhausted: {0}")]
     ResourceExhausted(String),

@@ -381,9 +381,10 @@ fn main() -> Result<()> {
                     println!("{}", serde_json::to_string(&r)?);
                 } else {
                     println!(
-                        "{:<10} step {:8.1} ms ({:6.2}/s, prior {:4.0}%)  cached {:7.1} ms  act1 {:6.2} ms  act64 {:7.2} ms  {:5.1} GFLOP/s of {:5.1}",
+                        "{:<10} step {:8.1} ms ({:6.2}/s, prior {:4.0}%)  cached {:7.1} ms (bf16 {:7.1} ms, {:4.2}x)  act1 {:6.2} ms  act64 {:7.2} ms (bf16 {:6.2} / {:7.2})  {:5.1} GFLOP/s of {:5.1}",
                         r.config, r.step_ms_median, r.steps_per_s, r.prior_share * 100.0, r.cached_step_ms_median,
-                        r.act_ms_1, r.act_ms_64, r.step_gflops, r.sgemm_gflops
+                        r.cached_bf16_step_ms_median, r.bf16_vs_f32, r.act_ms_1, r.act_ms_64,
+                        r.best_of_16_1_ms, r.best_of_16_64_ms, r.step_gflops, r.sgemm_gflops
                     );
                 }
             }

@@ -436,3 +436,58 @@ def test_env_runner_pushes_every_step_of_an_episode(builtin_envs, server, demos)
     finally:
         runner.close()
         agent.delete()
+
+
+# -- Step needs a running episode, on both Env servers ----------------------------------
+
+
+def _step_needs_a_running_episode(address: str, act_dim: int, horizon: int) -> int:
+    """Step before Reset, after the episode ended and after Close: FAILED_PRECONDITION
+    naming Reset; a Reset afterwards starts a new episode. Returns the env steps the
+    accepted Step calls executed."""
+    import grpc
+
+    from dice_rl.pb import env_pb2, env_pb2_grpc
+    from dice_rl.tensor import to_tensor
+
+    def refused(stub) -> None:
+        with pytest.raises(grpc.RpcError) as exc:
+            stub.Step(env_pb2.StepRequest(actions=to_tensor(np.zeros((1, act_dim)))))
+        assert exc.value.code() == grpc.StatusCode.FAILED_PRECONDITION, exc.value.details()
+        assert "Reset" in exc.value.details()
+
+    with grpc.insecure_channel(address) as channel:
+        stub = env_pb2_grpc.EnvStub(channel)
+        refused(stub)  # before any Reset
+        stub.Reset(env_pb2.ResetRequest(seed=3))
+        # One Step of more actions than the horizon runs to the episode's end.
+        end = stub.Step(env_pb2.StepRequest(actions=to_tensor(np.zeros((horizon + 5, act_dim)))))
+        assert end.terminated or end.truncated
+        executed = end.observations.shape[0]
+        refused(stub)  # after the episode ended
+        stub.Reset(env_pb2.ResetRequest(seed=3))
+        ok = stub.Step(env_pb2.StepRequest(actions=to_tensor(np.zeros((1, act_dim)))))
+        assert ok.observations.shape[0] == 1
+        stub.Close(env_pb2.CloseRequest())
+        refused(stub)  # after Close
+        stub.Reset(env_pb2.ResetRequest(seed=3))
+        again = stub.Step(env_pb2.StepRequest(actions=to_tensor(np.zeros((1, act_dim)))))
+        assert again.observations.shape[0] == 1
+    return executed + 2
+
+
+def test_dice_serve_env_step_needs_a_running_episode():
+    proc, address = serve_builtin_env()  # fresh: no episode has run on it
+    try:
+        _step_needs_a_running_episode(address, act_dim=2, horizon=60)
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=20) is not None
+
+
+def test_python_serve_env_step_needs_a_running_episode_and_leaves_the_env_alone():
+    env = StepCounter(gym.make("InvertedPendulum-v5", max_episode_steps=100))
+    with dice_rl.serve_env(env) as server:
+        executed = _step_needs_a_running_episode(server.address, act_dim=1, horizon=100)
+    # Refused calls never reached the simulator: it ran exactly the accepted steps.
+    assert env.steps == executed

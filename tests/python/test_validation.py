@@ -170,6 +170,34 @@ def test_external_prior_requires_base_chunks(server, demos):
         ext.delete()
 
 
+def test_noise_on_a_server_side_prior_names_noise(agent, stub, demos):
+    before = _stored(agent)
+    z = np.zeros((1, 16, 4, 2))
+    req = act_request(agent.agent_id, demos[0].obs[:1], mode="best_of_n", k=16, noise=z)
+    msg = _refused(stub.Act, req, INVALID, "`noise`", "server-side")
+    assert "`base_chunks`" not in msg
+    req = act_request(agent.agent_id, demos[0].obs[:1], mode="best_of_n", k=16, base_chunks=z)
+    _refused(stub.Act, req, INVALID, "`base_chunks`", "server-side")
+    assert _stored(agent) == before
+
+
+def test_a_second_pretrain_while_one_runs_says_so(server, demos):
+    fresh = dice_rl.Agent.create(server.address, "builtin", {**SMALL, "pretrain.steps": 3000})
+    try:
+        fresh.upload_demos(demos[:4])
+        first = fresh.pretrain_iter()
+        next(first)  # the first progress message: pretraining is running
+        with pytest.raises(dice_rl.FailedPreconditionError) as exc:
+            fresh.pretrain(progress=False)
+        assert "is pretraining now" in exc.value.message, exc.value.message
+        assert "no demonstrations" not in exc.value.message
+        rest = list(first)
+        assert rest and rest[-1].done
+        fresh.act(demos[0].obs[:1], mode="prior_only", seed=0)  # the first one finished
+    finally:
+        fresh.delete()
+
+
 def test_unknown_agent_is_not_found(stub, server):
     req = act_request("no-such-agent", np.zeros((1, 6)))
     _refused(stub.Act, req, grpc.StatusCode.NOT_FOUND, "no-such-agent")
@@ -235,6 +263,67 @@ def test_push_seq_no_gap_fails_precondition(agent, stub, demos):
     assert _stored(agent) == before
     nxt = stub.PushTransitions(_push_req(agent.agent_id, rows, session, seq_no=11))
     assert nxt.accepted == 3
+
+
+def test_push_before_the_sessions_first_seq_no_is_refused_not_acknowledged(agent, stub, demos):
+    # seq_no 9 was never stored on a session that began at 10: answering it as a duplicate
+    # would tell the client its data is safe while it was dropped.
+    rows = _rows(demos)
+    session = uuid.uuid4().hex
+    assert stub.PushTransitions(_push_req(agent.agent_id, rows, session, seq_no=10)).accepted
+    assert stub.PushTransitions(_push_req(agent.agent_id, rows, session, seq_no=11)).accepted
+    before = _stored(agent)
+    msg = _refused(
+        stub.PushTransitions,
+        _push_req(agent.agent_id, rows, session, seq_no=9),
+        grpc.StatusCode.FAILED_PRECONDITION,
+        "seq_no",
+        "10..=11",
+        "got 9",
+    )
+    assert "12" in msg  # the next expected value
+    assert _stored(agent) == before
+    # Every stored value is still a duplicate, the next one is stored.
+    for seq in (10, 11):
+        dup = stub.PushTransitions(_push_req(agent.agent_id, rows, session, seq_no=seq))
+        assert dup.duplicate and dup.accepted == 0
+    assert stub.PushTransitions(_push_req(agent.agent_id, rows, session, seq_no=12)).accepted == 3
+
+
+def _agent_ids(stub):
+    return sorted(a.agent_id for a in stub.ListAgents(agent_pb2.ListAgentsRequest()).agents)
+
+
+def test_duplicate_agent_id_is_already_exists(server, agent, stub):
+    before = _agent_ids(stub)
+    with pytest.raises(dice_rl.AlreadyExistsError) as exc:
+        dice_rl.Agent.create(server.address, "builtin", SMALL, agent_id=agent.agent_id)
+    assert exc.value.code == grpc.StatusCode.ALREADY_EXISTS
+    assert agent.agent_id in exc.value.message and "agent_id" in exc.value.message
+    assert isinstance(exc.value, ValueError)
+    assert _agent_ids(stub) == before
+    agent.stats()  # the existing agent is untouched
+
+
+def test_missing_checkpoint_is_not_found_without_server_paths(server, agent, stub, demos):
+    before = _stored(agent)
+    for call, req, field in [
+        (
+            stub.CreateAgent,
+            agent_pb2.CreateAgentRequest(agent_id="from-nothing", checkpoint="no-such-ckpt"),
+            "checkpoint",
+        ),
+        (
+            stub.LoadCheckpoint,
+            agent_pb2.LoadCheckpointRequest(agent_id=agent.agent_id, name="no-such-ckpt"),
+            "name",
+        ),
+    ]:
+        msg = _refused(call, req, grpc.StatusCode.NOT_FOUND, field, "no-such-ckpt", "saved:")
+        assert "/" not in msg, f"a server path leaked: {msg!r}"
+    assert _stored(agent) == before
+    assert "from-nothing" not in _agent_ids(stub)
+    _still_serves(agent, demos[0].obs[:2])
 
 
 def test_duplicate_push_is_acknowledged_and_not_stored(agent, demos):

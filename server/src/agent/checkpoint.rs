@@ -86,10 +86,11 @@ pub fn save_var_store(vs: &VarStore, path: &Path) -> Result<()> {
 
 fn read_tensors(path: &Path) -> Result<Vec<(String, Tensor)>> {
     if !path.exists() {
-        return Err(DiceError::NotFound(format!(
-            "checkpoint file {}",
-            path.display()
-        )));
+        // A manifest names this file, so its absence is damage, not a wrong name.
+        return Err(DiceError::Corrupt {
+            path: path.display().to_string(),
+            reason: "missing (the manifest lists it)".into(),
+        });
     }
     Tensor::read_safetensors(path).map_err(|e| DiceError::Corrupt {
         path: path.display().to_string(),

@@ -369,7 +369,8 @@ struct StepProposals {
 mod tests {
     use super::*;
     use crate::agent::normalize::Normalizer;
-    use crate::config::Config;
+    use crate::agent::Nets;
+    use crate::config::{Config, Precision};
     use crate::replay::Episode;
 
     fn small_agent(extra: &[&str]) -> Agent {
@@ -525,6 +526,54 @@ mod tests {
         }
         assert!(max_change(&masters, &bf16_agent.nets.critic_vs) > 0.0);
         assert!(max_change(&actor, &bf16_agent.nets.actor_vs) > 0.0);
+    }
+
+    #[test]
+    fn a_bf16_acting_snapshot_holds_bf16_weights_and_matches_the_learners_copies() {
+        if !crate::device::bf16_support(tch::Device::Cpu).native() {
+            return; // bf16 runs as f32 here: nothing bf16 to compare.
+        }
+        let both = ["learner.precision=\"bf16\"", "act.precision=\"bf16\""];
+        let mut learner = small_agent(&both);
+        learner.train_step().unwrap();
+        let weights = learner.acting_weights(false);
+        for (key, t) in &weights {
+            assert_eq!(
+                t.kind(),
+                Kind::BFloat16,
+                "{key} published as {:?}",
+                t.kind()
+            );
+        }
+        let mut snap = Nets::for_acting(&learner.cfg, tch::Device::Cpu, Precision::Bf16);
+        snap.load_acting_weights(&weights).unwrap();
+        for (key, t) in snap.critic_vs.variables() {
+            assert_eq!(
+                t.kind(),
+                Kind::BFloat16,
+                "snapshot keeps {key} as {:?}",
+                t.kind()
+            );
+        }
+        let obs = Tensor::rand([32, 6], (Kind::Float, tch::Device::Cpu));
+        let chunk = Tensor::rand([32, 8], (Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0;
+        // Same bf16 weights, same ops: the snapshot's Q and residual equal the learner's.
+        let dq = (snap.q(&obs, &chunk) - learner.nets.q(&obs, &chunk))
+            .abs()
+            .max();
+        assert_eq!(f64::try_from(dq).unwrap(), 0.0);
+        let dr = (snap.residual(&obs, &chunk, &chunk)
+            - learner.nets.residual(&obs, &chunk, &chunk))
+        .abs()
+        .max();
+        assert_eq!(f64::try_from(dr).unwrap(), 0.0);
+        // An f32 snapshot of the same learner receives f32 masters.
+        let mut f32_learner = small_agent(&["learner.precision=\"bf16\""]);
+        f32_learner.train_step().unwrap();
+        assert!(f32_learner
+            .acting_weights(false)
+            .iter()
+            .all(|(_, t)| t.kind() == Kind::Float));
     }
 
     #[test]

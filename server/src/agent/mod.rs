@@ -69,8 +69,11 @@ pub struct Nets {
     target: EnsembleMlp,
     bound: ResidualBound,
     sees_base_chunk: bool,
-    /// bf16 compute copies of the actor, critic and target (`Precision::Bf16`).
+    /// bf16 compute copies of the actor, critic and target (a bf16 learner).
     bf16: Option<Bf16Copies>,
+    /// dtype of the actor, critic and target stores: f32, or bf16 in an acting snapshot
+    /// (which keeps no f32 masters, only what it computes with).
+    kind: Kind,
 }
 
 /// bf16 compute copies of the trainable networks. Forward and backward run on them (bf16
@@ -145,6 +148,13 @@ fn grads_in_f32(loss: &Tensor, vs: &VarStore) -> Vec<Tensor> {
         .collect()
 }
 
+/// Q of every head of `net` (computing in `kind`): `obs` `[N, obs_dim]`, `chunk` `[N, C]`
+/// -> `[E, N]` in f32.
+fn ensemble_q(net: &EnsembleMlp, kind: Kind, obs: &Tensor, chunk: &Tensor) -> Tensor {
+    net.forward(&Tensor::cat(&[obs, chunk], -1).to_kind(kind))
+        .to_kind(Kind::Float)
+}
+
 /// Copies `src`'s values into `dst` (same variable names; the dtype converts).
 fn refresh_copy(dst: &mut VarStore, src: &VarStore) {
     dst.copy(src)
@@ -155,6 +165,24 @@ impl Nets {
     /// Builds fresh networks for `cfg` on `device` (seeded by `cfg.seed`); with `compute`
     /// bf16, also their bf16 compute copies.
     pub fn new(cfg: &Config, device: Device, compute: Precision) -> Self {
+        Self::build(cfg, device, compute == Precision::Bf16)
+    }
+
+    /// Networks for an acting snapshot: with `compute` bf16 the actor, critic and target
+    /// stores themselves are bf16 (half the memory, and published weights land without a
+    /// second copy); weights come from [`Nets::load_acting_weights`].
+    pub fn for_acting(cfg: &Config, device: Device, compute: Precision) -> Self {
+        let mut nets = Self::build(cfg, device, false);
+        if compute == Precision::Bf16 {
+            for vs in [&mut nets.actor_vs, &mut nets.critic_vs, &mut nets.target_vs] {
+                vs.set_kind(Kind::BFloat16);
+            }
+            nets.kind = Kind::BFloat16;
+        }
+        nets
+    }
+
+    fn build(cfg: &Config, device: Device, bf16_copies: bool) -> Self {
         // A poisoned lock only means another thread panicked while initialising.
         let _guard = noise::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(cfg.seed as i64);
@@ -169,7 +197,7 @@ impl Nets {
         refresh_copy(&mut target_vs, &critic_vs);
         target_vs.freeze();
         // Built last, so the f32 networks' initialisation does not depend on the precision.
-        let bf16 = (compute == Precision::Bf16).then(|| Bf16Copies::new(cfg, device));
+        let bf16 = bf16_copies.then(|| Bf16Copies::new(cfg, device));
         let mut nets = Self {
             prior_vs,
             prior,
@@ -182,6 +210,7 @@ impl Nets {
             bound: cfg.actor.bound,
             sees_base_chunk: cfg.actor.sees_base_chunk,
             bf16,
+            kind: Kind::Float,
         };
         nets.prior_vs.freeze();
         nets.refresh_copies();
@@ -245,13 +274,11 @@ impl Nets {
         } else {
             Tensor::cat(&[obs, z], -1)
         };
-        let r = match &self.bf16 {
-            Some(b) => b
-                .actor
-                .forward(&input.to_kind(Kind::BFloat16))
-                .to_kind(Kind::Float),
-            None => self.actor.forward(&input),
+        let (actor, kind) = match &self.bf16 {
+            Some(b) => (&b.actor, Kind::BFloat16),
+            None => (&self.actor, self.kind),
         };
+        let r = actor.forward(&input.to_kind(kind)).to_kind(Kind::Float);
         match self.bound {
             ResidualBound::None => r,
             ResidualBound::Tanh { scale } => r.tanh() * scale,
@@ -260,26 +287,20 @@ impl Nets {
 
     /// Q of every head: `obs` `[N, obs_dim]`, `chunk` `[N, C]` -> `[E, N]` (f32).
     pub fn q(&self, obs: &Tensor, chunk: &Tensor) -> Tensor {
-        let x = Tensor::cat(&[obs, chunk], -1);
-        match &self.bf16 {
-            Some(b) => b
-                .critic
-                .forward(&x.to_kind(Kind::BFloat16))
-                .to_kind(Kind::Float),
-            None => self.critic.forward(&x),
-        }
+        let (critic, kind) = match &self.bf16 {
+            Some(b) => (&b.critic, Kind::BFloat16),
+            None => (&self.critic, self.kind),
+        };
+        ensemble_q(critic, kind, obs, chunk)
     }
 
     /// Target-critic Q of every head, `[E, N]` (f32).
     pub fn q_target(&self, obs: &Tensor, chunk: &Tensor) -> Tensor {
-        let x = Tensor::cat(&[obs, chunk], -1);
-        match &self.bf16 {
-            Some(b) => b
-                .target
-                .forward(&x.to_kind(Kind::BFloat16))
-                .to_kind(Kind::Float),
-            None => self.target.forward(&x),
-        }
+        let (target, kind) = match &self.bf16 {
+            Some(b) => (&b.target, Kind::BFloat16),
+            None => (&self.target, self.kind),
+        };
+        ensemble_q(target, kind, obs, chunk)
     }
 
     /// Number of critic heads.
@@ -287,20 +308,25 @@ impl Nets {
         self.critic.heads()
     }
 
-    /// Deep copies of the weights acting reads (actor, critic and, with `with_prior`, the
-    /// prior), keyed by store and variable name, for publishing to an acting snapshot.
-    pub fn acting_weights(&self, with_prior: bool) -> Vec<(String, Tensor)> {
-        let mut stores = vec![("actor", &self.actor_vs), ("critic", &self.critic_vs)];
+    /// Copies of the weights acting reads, keyed by store and variable name, for publishing
+    /// to an acting snapshot: the actor and critic in `kind` (the snapshot's dtype, so a
+    /// bf16 snapshot receives half the bytes and stores them as they come) and, with
+    /// `with_prior`, the prior as it is.
+    pub fn acting_weights(&self, with_prior: bool, kind: Kind) -> Vec<(String, Tensor)> {
+        let mut stores = vec![
+            ("actor", &self.actor_vs, kind),
+            ("critic", &self.critic_vs, kind),
+        ];
         if with_prior {
-            stores.push(("prior", &self.prior_vs));
+            stores.push(("prior", &self.prior_vs, self.prior_vs.kind()));
         }
         tch::no_grad(|| {
             stores
                 .into_iter()
-                .flat_map(|(store, vs)| {
+                .flat_map(|(store, vs, kind)| {
                     vs.variables()
                         .into_iter()
-                        .map(move |(k, t)| (format!("{store}:{k}"), t.copy()))
+                        .map(move |(k, t)| (format!("{store}:{k}"), t.to_dtype(kind, false, true)))
                 })
                 .collect()
         })
@@ -417,6 +443,16 @@ impl Agent {
             clock: EnvClock::default(),
             batch,
         })
+    }
+
+    /// The weights an acting snapshot of this agent reads ([`Nets::acting_weights`]), in
+    /// the dtype the snapshot computes in (`act.precision` where the device runs it).
+    pub fn acting_weights(&self, with_prior: bool) -> Vec<(String, Tensor)> {
+        let kind = match crate::device::runs_precision(self.cfg.act.precision, self.device) {
+            Precision::Bf16 => Kind::BFloat16,
+            Precision::F32 => Kind::Float,
+        };
+        self.nets.acting_weights(with_prior, kind)
     }
 
     /// Pretrains the prior by BC on raw (unnormalised) demonstration episodes, keeps the

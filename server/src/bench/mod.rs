@@ -7,7 +7,7 @@ pub mod serve;
 
 use crate::agent::act::{ActMode, ActRequest};
 use crate::agent::normalize::Normalizer;
-use crate::agent::Agent;
+use crate::agent::{Agent, Nets};
 use crate::config::Config;
 use crate::error::Result;
 use crate::replay::ChunkTransitions;
@@ -91,6 +91,10 @@ pub struct LearnerBench {
     pub best_of_16_1_ms: f64,
     /// Best-of-16 for 64 states, everything in bf16 (ms, median).
     pub best_of_16_64_ms: f64,
+    /// Publishing the actor and critic to an f32 acting snapshot (copy out, copy in; ms).
+    pub publish_f32_ms: f64,
+    /// The same to a bf16 acting snapshot (bf16 weights both ways; ms).
+    pub publish_bf16_ms: f64,
     /// Matmul GFLOP of one cached step (no prior ODE).
     pub cached_step_gflop: f64,
     /// Achieved GFLOP/s of the cached bf16 step.
@@ -145,7 +149,7 @@ pub fn gemm_gflops(kind: Kind) -> Result<f64> {
 }
 
 /// The bench agent config for a case (Can shapes), optionally with the proposal cache;
-/// `precision` is the prior's, `learner` the actor's and critics'.
+/// `precision` is the prior's, `learner` the actor's and critics' (learning and acting).
 pub fn case_config(
     case: LearnerCase,
     cache: usize,
@@ -167,6 +171,7 @@ pub fn case_config(
         format!("replay.proposal_cache={cache}"),
         format!("prior.precision=\"{precision}\""),
         format!("learner.precision=\"{learner}\""),
+        format!("act.precision=\"{learner}\""),
     ];
     Config::resolve("default", &ov)
 }
@@ -214,6 +219,16 @@ fn bench_agent(cfg: Config, n: usize) -> Result<Agent> {
     Ok(agent)
 }
 
+/// Median time to publish `agent`'s acting weights into an acting snapshot of its
+/// `act.precision` (what the background learner does after its steps; ms).
+fn publish_ms(agent: &Agent) -> Result<f64> {
+    let compute = crate::device::runs_precision(agent.cfg.act.precision, agent.device);
+    let mut snap = Nets::for_acting(&agent.cfg, agent.device, compute);
+    time_ms(10, || {
+        snap.load_acting_weights(&agent.acting_weights(false))
+    })
+}
+
 /// Runs one learner case: `steps` timed gradient steps each way, acting latencies.
 pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBench> {
     let cfg = case_config(case, 0, "f32", "f32")?;
@@ -242,6 +257,7 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
     let act_ms_64 = time_ms(10, || act(&mut agent, &obs64))?;
     let mut cached = bench_agent(case_config(case, 32, "f32", "f32")?, 2048)?;
     let cached_ms = time_ms(steps, || cached.train_step().map(|_| ()))?;
+    let publish_f32_ms = publish_ms(&cached)?;
     drop(cached);
     let mut cached_bf16 = bench_agent(case_config(case, 32, "f32", "bf16")?, 2048)?;
     let native = cached_bf16.nets.bf16();
@@ -255,6 +271,7 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
     let mut all_bf16 = bench_agent(case_config(case, 0, "bf16", "bf16")?, 256)?;
     let best_of_16_1_ms = time_ms(20, || act(&mut all_bf16, &obs1))?;
     let best_of_16_64_ms = time_ms(10, || act(&mut all_bf16, &obs64))?;
+    let publish_bf16_ms = publish_ms(&all_bf16)?;
     let gflop = step_gflop(&cfg, prior_params);
     let cached_gflop = step_gflop(&cfg, 0);
     Ok(LearnerBench {
@@ -282,6 +299,8 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
         },
         best_of_16_1_ms,
         best_of_16_64_ms,
+        publish_f32_ms,
+        publish_bf16_ms,
         cached_step_gflop: cached_gflop,
         bf16_step_gflops: cached_gflop / (cached_bf16_ms * 1e-3),
         bf16_gemm_gflops: gemm_gflops(Kind::BFloat16)?,

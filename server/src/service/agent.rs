@@ -167,12 +167,18 @@ fn act_job(
     let external = cfg.prior.kind == PriorKind::External;
     let external = match (&req.base_chunks, &req.noise, external) {
         (None, None, false) => None,
-        (Some(_), _, false) | (_, Some(_), false) => {
+        (base, _, false) => {
+            // Name the field that was sent (base_chunks first when both were).
             return Err(DiceError::invalid(
-                "base_chunks",
-                "none (this agent's prior is server-side)",
+                if base.is_some() {
+                    "base_chunks"
+                } else {
+                    "noise"
+                },
+                "none (this agent's prior is server-side: only an external prior takes \
+                 base_chunks and noise)",
                 "a tensor",
-            ))
+            ));
         }
         (base, z, true) => {
             let (nb, base) = f32_rows("base_chunks", base.as_ref(), &[k, h, a], states == 1)?;
@@ -555,15 +561,12 @@ impl agent_server::Agent for AgentService {
         _: Request<pb::ListCheckpointsRequest>,
     ) -> Res<pb::ListCheckpointsResponse> {
         let _work = self.admit()?;
-        let root = self.registry.checkpoints_root();
-        let mut checkpoints = Vec::new();
-        for entry in std::fs::read_dir(&root).into_iter().flatten().flatten() {
-            let name = entry.file_name().to_string_lossy().to_string();
-            if !name.starts_with('.') && entry.path().join("manifest.json").exists() {
-                checkpoints.push(checkpoint_info(&entry.path())?);
-            }
-        }
-        checkpoints.sort_by(|a, b| a.name.cmp(&b.name));
+        let checkpoints = self
+            .registry
+            .saved_checkpoints()
+            .iter()
+            .map(|dir| checkpoint_info(dir))
+            .collect::<Result<_, _>>()?;
         Ok(Response::new(pb::ListCheckpointsResponse { checkpoints }))
     }
 

@@ -223,7 +223,7 @@ impl Worker {
                     self.device,
                     "act.precision",
                 );
-                let nets = Nets::new(&cfg, self.device, compute);
+                let nets = Nets::for_acting(&cfg, self.device, compute);
                 self.snapshot = Some(Snapshot {
                     cfg,
                     norm: u.norm.clone(),
@@ -357,7 +357,7 @@ mod tests {
         b.publish(PolicyUpdate {
             rebuild: Some(agent.cfg.clone()),
             norm: agent.norm.clone(),
-            weights: agent.nets.acting_weights(true),
+            weights: agent.acting_weights(true),
             version: 3,
         });
         b
@@ -445,7 +445,7 @@ mod tests {
         b.publish(PolicyUpdate {
             rebuild: None,
             norm: agent.norm.clone(),
-            weights: agent.nets.acting_weights(false),
+            weights: agent.acting_weights(false),
             version: 9,
         });
         let after = b.submit(job(0, None)).blocking_recv().unwrap().unwrap().0;

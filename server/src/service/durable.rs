@@ -15,7 +15,7 @@
 //! its checks is reported (naming the file) and the next older one is used instead.
 
 use super::convert::{self, Dims};
-use super::handle::AgentHandle;
+use super::handle::{AgentHandle, PushSession};
 use super::settings::{DurabilitySettings, FsyncPolicy};
 use super::wal::{dir_entries, Wal, WalOptions};
 use crate::agent::Agent;
@@ -33,7 +33,9 @@ pub const KIND_DEMOS: u8 = 1;
 /// Log record: one `PushTransitionsRequest`, encoded.
 pub const KIND_PUSH: u8 = 2;
 
-const STATE_VERSION: u32 = 1;
+/// `state.json` version: 2 keeps each push session's first and last seq_no (version 1
+/// kept the last only, and still loads).
+const STATE_VERSION: u32 = 2;
 
 /// `agent.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -52,8 +54,8 @@ struct SnapshotState {
     version: u32,
     /// Records below this lsn are in the snapshot.
     lsn: u64,
-    /// Last stored seq_no per push session.
-    sessions: BTreeMap<String, u64>,
+    /// Stored seq_nos per push session.
+    sessions: BTreeMap<String, PushSession>,
     pushed_steps: u64,
     duplicate_pushes: u64,
     /// CRC-32 and size of staging.bin.
@@ -177,7 +179,7 @@ impl Journal {
     pub fn snapshot(
         &mut self,
         agent: &Agent,
-        sessions: &std::collections::HashMap<String, u64>,
+        sessions: &std::collections::HashMap<String, PushSession>,
         pushed_steps: u64,
         duplicate_pushes: u64,
     ) -> Result<PathBuf> {
@@ -404,8 +406,8 @@ pub fn restore_agent(dir: &Path, meta: &AgentMeta, device: tch::Device) -> Resul
 /// Push de-duplication state restored from a snapshot.
 #[derive(Debug, Clone, Default)]
 pub struct RestoredSessions {
-    /// Last stored seq_no per session.
-    pub sessions: std::collections::HashMap<String, u64>,
+    /// Stored seq_nos per session.
+    pub sessions: std::collections::HashMap<String, PushSession>,
     /// Steps accepted by pushes.
     pub pushed_steps: u64,
     /// Pushes acknowledged as duplicates.

@@ -12,9 +12,16 @@ use tonic::{Request, Response, Status};
 /// One built-in environment instance behind the Env service.
 pub struct EnvService {
     task: String,
-    env: Mutex<Box<dyn Env + Send>>,
+    env: Mutex<Served>,
     /// Seed for resets that give none: continues from the last seeded one.
     next_seed: Mutex<u64>,
+}
+
+/// The simulator and whether an episode is running (Step needs one, as a Gymnasium env
+/// under the passive checker does).
+struct Served {
+    env: Box<dyn Env + Send>,
+    in_episode: bool,
 }
 
 impl EnvService {
@@ -22,12 +29,15 @@ impl EnvService {
     pub fn new(task: &str) -> crate::error::Result<Self> {
         Ok(Self {
             task: task.into(),
-            env: Mutex::new(make_env(task)?),
+            env: Mutex::new(Served {
+                env: make_env(task)?,
+                in_episode: false,
+            }),
             next_seed: Mutex::new(0),
         })
     }
 
-    fn env(&self) -> std::sync::MutexGuard<'_, Box<dyn Env + Send>> {
+    fn served(&self) -> std::sync::MutexGuard<'_, Served> {
         self.env.lock().unwrap_or_else(|e| e.into_inner())
     }
 }
@@ -38,7 +48,8 @@ impl env_server::Env for EnvService {
         &self,
         _: Request<pb::GetSpecRequest>,
     ) -> Result<Response<pb::EnvSpec>, Status> {
-        let env = self.env();
+        let served = self.served();
+        let env = &served.env;
         let b = env.action_bounds();
         let mut action = spec("action", &[env.act_dim()], Some((&b.lo, &b.hi)));
         action.shape.remove(0);
@@ -62,7 +73,9 @@ impl env_server::Env for EnvService {
             *next = seed.wrapping_add(1);
             seed
         };
-        let obs = self.env().reset(seed);
+        let mut served = self.served();
+        let obs = served.env.reset(seed);
+        served.in_episode = true;
         Ok(Response::new(pb::ResetResponse {
             obs: Some(f32_tensor(&obs, &[obs.len() as i64])),
             info: Default::default(),
@@ -73,11 +86,11 @@ impl env_server::Env for EnvService {
         &self,
         req: Request<pb::StepRequest>,
     ) -> Result<Response<pb::StepResponse>, Status> {
-        let mut env = self.env();
+        let mut served = self.served();
         let (n, actions) = f32_rows(
             "actions",
             req.get_ref().actions.as_ref(),
-            &[env.act_dim()],
+            &[served.env.act_dim()],
             true,
         )
         .map_err(status_of)?;
@@ -88,6 +101,13 @@ impl env_server::Env for EnvService {
                 0,
             )));
         }
+        if !served.in_episode {
+            return Err(Status::failed_precondition(
+                "Step: no episode is running (call Reset first; the last one ended or the env \
+                 was closed)",
+            ));
+        }
+        let Served { env, in_episode } = &mut *served;
         let (mut obs, mut rewards) = (Vec::new(), Vec::new());
         let mut reply = pb::StepResponse::default();
         for a in actions.chunks_exact(env.act_dim()) {
@@ -97,6 +117,7 @@ impl env_server::Env for EnvService {
             reply.success |= r.success;
             (reply.terminated, reply.truncated) = (r.terminated, r.truncated);
             if r.terminated || r.truncated {
+                *in_episode = false;
                 break;
             }
         }
@@ -113,6 +134,7 @@ impl env_server::Env for EnvService {
         &self,
         _: Request<pb::CloseRequest>,
     ) -> Result<Response<pb::CloseResponse>, Status> {
+        self.served().in_episode = false;
         Ok(Response::new(pb::CloseResponse {}))
     }
 }

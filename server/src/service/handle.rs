@@ -21,6 +21,57 @@ use std::time::Instant;
 /// Recent gradient steps whose losses the Stats RPC averages.
 const LOSS_WINDOW: usize = 100;
 
+/// The seq_nos a push session has stored: every value from `first` to `last` (pushes of a
+/// session are consecutive), which is exactly the de-duplication window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(from = "StoredSession")]
+pub struct PushSession {
+    /// The first stored seq_no.
+    pub first: u64,
+    /// The last stored seq_no.
+    pub last: u64,
+}
+
+/// How a session is kept in a snapshot: the window, or (snapshots before the window was
+/// kept) the last seq_no alone, read as a window from 0.
+#[derive(serde::Deserialize)]
+#[serde(untagged)]
+enum StoredSession {
+    Window { first: u64, last: u64 },
+    Last(u64),
+}
+
+impl From<StoredSession> for PushSession {
+    fn from(s: StoredSession) -> Self {
+        match s {
+            StoredSession::Window { first, last } => Self { first, last },
+            StoredSession::Last(last) => Self { first: 0, last },
+        }
+    }
+}
+
+/// What a push's `seq_no` is for its session: new (to store) or a repeat of a stored one.
+/// A value before the session's first stored one, or past the next expected one, is an
+/// error naming the window: it was never stored, so acknowledging it would lose data.
+pub fn check_seq_no(name: &str, session: Option<&PushSession>, seq_no: u64) -> Result<bool> {
+    let Some(w) = session else {
+        return Ok(false);
+    };
+    if (w.first..=w.last).contains(&seq_no) {
+        return Ok(true);
+    }
+    if seq_no == w.last + 1 {
+        return Ok(false);
+    }
+    Err(DiceError::FailedPrecondition(format!(
+        "seq_no of session {name:?}: expected {} (the next) or a stored one in {}..={} \
+         (a repeat, answered as a duplicate), got {seq_no}",
+        w.last + 1,
+        w.first,
+        w.last
+    )))
+}
+
 /// One environment step, raw, as pushed by a client.
 #[derive(Debug, Clone)]
 pub struct PushedStep {
@@ -79,8 +130,8 @@ pub struct Engine {
     /// The demonstrations pretraining used, kept so `SelectPrior` can rebuild the demo
     /// buffer with another prior checkpoint's proposals.
     pretrain_demos: Vec<Episode>,
-    /// Last stored seq_no per session.
-    sessions: HashMap<String, u64>,
+    /// Stored seq_nos per push session.
+    sessions: HashMap<String, PushSession>,
     /// Steps accepted by pushes.
     pub pushed_steps: u64,
     /// Pushes acknowledged as duplicates.
@@ -210,7 +261,7 @@ impl AgentHandle {
             self.batcher.publish(PolicyUpdate {
                 rebuild: Some(agent.cfg.clone()),
                 norm: agent.norm.clone(),
-                weights: agent.nets.acting_weights(true),
+                weights: agent.acting_weights(true),
                 version: agent.counters.policy_version,
             });
         }
@@ -283,7 +334,7 @@ impl AgentHandle {
         self.batcher.publish(PolicyUpdate {
             rebuild: None,
             norm: agent.norm.clone(),
-            weights: agent.nets.acting_weights(false),
+            weights: agent.acting_weights(false),
             version: agent.counters.policy_version,
         });
     }
@@ -323,15 +374,20 @@ impl AgentHandle {
                     self.id
                 )));
             }
+            // The pending demos move into a running pretraining, so check for one first.
+            let Some(agent) = eng.agent.take() else {
+                return Err(DiceError::FailedPrecondition(format!(
+                    "agent {:?} is pretraining now: wait for that Pretrain call to finish",
+                    self.id
+                )));
+            };
             if eng.pending_demos.is_empty() {
+                eng.agent = Some(agent);
                 return Err(DiceError::FailedPrecondition(format!(
                     "agent {:?} has no demonstrations: upload some with UploadDemos first",
                     self.id
                 )));
             }
-            let agent = eng.agent.take().ok_or_else(|| {
-                DiceError::FailedPrecondition(format!("agent {:?} is already pretraining", self.id))
-            })?;
             (agent, std::mem::take(&mut eng.pending_demos))
         };
         let result = (|| {
@@ -392,7 +448,7 @@ impl AgentHandle {
             self.batcher.publish(PolicyUpdate {
                 rebuild: Some(agent.cfg.clone()),
                 norm: agent.norm.clone(),
-                weights: agent.nets.acting_weights(true),
+                weights: agent.acting_weights(true),
                 version: agent.counters.policy_version,
             });
             Ok(())
@@ -413,18 +469,13 @@ impl AgentHandle {
         self.require_ready()?;
         self.flags.push_waiters.fetch_add(1, Ordering::AcqRel);
         let ack = self.with_agent(|agent, eng| {
-            match eng.sessions.get(session) {
-                Some(&last) if seq_no <= last => {
-                    eng.duplicate_pushes += 1;
-                    return Ok(PushAck { duplicate: true, env_steps: agent.counters.env_steps, ..Default::default() });
-                }
-                Some(&last) if seq_no != last + 1 => {
-                    return Err(DiceError::FailedPrecondition(format!(
-                        "seq_no of session {session:?}: expected {} (the last stored was {last}), got {seq_no}",
-                        last + 1
-                    )))
-                }
-                _ => {}
+            if check_seq_no(session, eng.sessions.get(session), seq_no)? {
+                eng.duplicate_pushes += 1;
+                return Ok(PushAck {
+                    duplicate: true,
+                    env_steps: agent.counters.env_steps,
+                    ..Default::default()
+                });
             }
             let (staged, after) = (agent.staged_steps(), staged_after(agent, steps));
             let max_staged = self.quota.limits().max_staged_steps;
@@ -438,7 +489,9 @@ impl AgentHandle {
             }
             for (i, s) in steps.iter().enumerate() {
                 agent.check_step(&as_step(s)).map_err(|e| match e {
-                    DiceError::Replay(e) => DiceError::invalid(format!("steps[{i}]"), "a valid step", e),
+                    DiceError::Replay(e) => {
+                        DiceError::invalid(format!("steps[{i}]"), "a valid step", e)
+                    }
                     e => e,
                 })?;
             }
@@ -449,7 +502,13 @@ impl AgentHandle {
             for s in steps {
                 committed += agent.observe_step(s.env_id, &as_step(s))?;
             }
-            eng.sessions.insert(session.to_string(), seq_no);
+            eng.sessions
+                .entry(session.to_string())
+                .and_modify(|w| w.last = seq_no)
+                .or_insert(PushSession {
+                    first: seq_no,
+                    last: seq_no,
+                });
             eng.pushed_steps += steps.len() as u64;
             Ok(PushAck {
                 accepted: steps.len() as u64,
@@ -624,4 +683,43 @@ pub(super) fn train_once(agent: &mut Agent, eng: &mut Engine) -> Result<Vec<(&'s
     }
     eng.losses.push_back(named.clone());
     Ok(named)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_stored_seq_nos_are_duplicates() {
+        // The first push of a session may use any value.
+        assert!(!check_seq_no("s", None, 10).unwrap());
+        let w = PushSession {
+            first: 10,
+            last: 12,
+        };
+        for stored in 10..=12 {
+            assert!(check_seq_no("s", Some(&w), stored).unwrap(), "{stored}");
+        }
+        assert!(!check_seq_no("s", Some(&w), 13).unwrap());
+        for never in [0, 9, 14, u64::MAX] {
+            let e = check_seq_no("s", Some(&w), never).unwrap_err();
+            assert!(matches!(e, DiceError::FailedPrecondition(_)), "{e}");
+            let msg = e.to_string();
+            assert!(
+                msg.contains("10..=12") && msg.contains("expected 13"),
+                "{msg}"
+            );
+            assert!(msg.contains(&format!("got {never}")), "{msg}");
+        }
+    }
+
+    #[test]
+    fn push_sessions_load_from_both_snapshot_formats() {
+        let w = PushSession { first: 3, last: 7 };
+        let text = serde_json::to_string(&w).unwrap();
+        assert_eq!(serde_json::from_str::<PushSession>(&text).unwrap(), w);
+        // Snapshots before the window was kept hold the last seq_no only.
+        let old: PushSession = serde_json::from_str("7").unwrap();
+        assert_eq!(old, PushSession { first: 0, last: 7 });
+    }
 }

@@ -66,19 +66,54 @@ impl ServeOptions {
     }
 }
 
-/// Maps an engine error onto its gRPC status; the message keeps field, expected, actual.
+/// Maps an engine error onto its gRPC status; the message keeps field, expected, actual,
+/// and never a server filesystem path: files are named by their last component only (an
+/// INTERNAL error is logged in full server-side).
 pub fn status_of(e: impl Borrow<DiceError>) -> Status {
     let e = e.borrow();
     let code = match e {
         DiceError::InvalidArgument { .. } => Code::InvalidArgument,
         DiceError::FailedPrecondition(_) => Code::FailedPrecondition,
         DiceError::NotFound(_) => Code::NotFound,
+        DiceError::AlreadyExists(_) => Code::AlreadyExists,
         DiceError::ResourceExhausted(_) => Code::ResourceExhausted,
         DiceError::DeadlineExceeded(_) => Code::DeadlineExceeded,
         DiceError::Io { .. } | DiceError::Corrupt { .. } | DiceError::Torch(_) => Code::Internal,
         DiceError::Replay(_) | DiceError::Env(_) => Code::InvalidArgument,
     };
-    Status::new(code, e.to_string())
+    if code == Code::Internal {
+        tracing::error!("answering INTERNAL: {e}");
+    }
+    Status::new(code, without_paths(&e.to_string()))
+}
+
+/// `msg` with every absolute path (a word starting with `/` that holds another `/`)
+/// replaced by its last component: `io error on /srv/data/x/manifest.json: ...` becomes
+/// `io error on manifest.json: ...`.
+pub fn without_paths(msg: &str) -> String {
+    let is_end = |c: char| c.is_whitespace() || "\"'`),;]".contains(c);
+    let mut out = String::with_capacity(msg.len());
+    let mut rest = msg;
+    while let Some(i) = rest.find('/') {
+        let starts_word = rest[..i]
+            .chars()
+            .next_back()
+            .is_none_or(|c| c.is_whitespace() || "\"'`(=[".contains(c));
+        let len = rest[i..].find(is_end).unwrap_or(rest.len() - i);
+        let word = &rest[i..i + len];
+        out.push_str(&rest[..i]);
+        if starts_word && word[1..].contains('/') {
+            let word = word.trim_end_matches(['.', ':']);
+            let tail = &rest[i + word.len()..i + len];
+            out.push_str(word.rsplit('/').find(|c| !c.is_empty()).unwrap_or("/"));
+            out.push_str(tail);
+        } else {
+            out.push_str(word);
+        }
+        rest = &rest[i + len..];
+    }
+    out.push_str(rest);
+    out
 }
 
 /// How long before a client's deadline the service answers DEADLINE_EXCEEDED itself: the
@@ -415,5 +450,36 @@ pub fn shutdown_signal() -> std::io::Result<impl Future<Output = ()> + Send> {
         Ok(async {
             let _ = tokio::signal::ctrl_c().await;
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn client_messages_name_files_without_server_paths() {
+        let e = DiceError::io(
+            "/srv/dice/data/checkpoints/x/manifest.json",
+            std::io::Error::from(std::io::ErrorKind::NotFound),
+        );
+        let s = status_of(e);
+        assert_eq!(s.code(), Code::Internal);
+        assert!(
+            s.message().starts_with("io error on manifest.json: "),
+            "{}",
+            s.message()
+        );
+        assert!(!s.message().contains("/srv"), "{}", s.message());
+        assert_eq!(
+            without_paths("corrupt file (/a/b/critic.safetensors), expected 1/2 at /x"),
+            "corrupt file (critic.safetensors), expected 1/2 at /x"
+        );
+        assert_eq!(
+            without_paths("bad `/tmp/d/f.bin`; see /var/log/a/"),
+            "bad `f.bin`; see a"
+        );
+        let dup = status_of(DiceError::AlreadyExists("agent_id: \"a\"".into()));
+        assert_eq!(dup.code(), Code::AlreadyExists);
     }
 }

@@ -90,12 +90,15 @@ impl Registry {
             .collect()
     }
 
-    /// Reserves `id` for a create, or INVALID_ARGUMENT when it is in use.
+    /// Reserves `id` for a create, or ALREADY_EXISTS when it is in use.
     fn reserve(&self, id: &str) -> Result<Reservation<'_>> {
         let agents = self.agents.read().unwrap_or_else(|e| e.into_inner());
         let mut creating = self.creating.lock().unwrap_or_else(|e| e.into_inner());
         if agents.contains_key(id) || creating.contains(id) {
-            return Err(DiceError::invalid("agent_id", "an id not in use", id));
+            return Err(DiceError::AlreadyExists(format!(
+                "agent_id: an agent {id:?} already exists on this server (delete it first, or \
+                 pick another id)"
+            )));
         }
         if agents.len() + creating.len() >= self.opts.max_agents {
             return Err(DiceError::ResourceExhausted(format!(
@@ -136,7 +139,10 @@ impl Registry {
                 (Agent::new(*cfg, self.opts.device, norm)?, false)
             }
             AgentSource::Checkpoint(name) => (
-                Agent::load(&self.checkpoint_dir(&name)?, self.opts.device)?,
+                Agent::load(
+                    &self.saved_checkpoint_dir("checkpoint", &name)?,
+                    self.opts.device,
+                )?,
                 true,
             ),
         };
@@ -263,6 +269,42 @@ impl Registry {
         self.opts.data_dir.join("checkpoints")
     }
 
+    /// The folders of every saved checkpoint (those with a manifest), sorted by name.
+    pub fn saved_checkpoints(&self) -> Vec<PathBuf> {
+        let mut dirs: Vec<PathBuf> = std::fs::read_dir(self.checkpoints_root())
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
+            .map(|e| e.path())
+            .filter(|p| p.join("manifest.json").exists())
+            .collect();
+        dirs.sort();
+        dirs
+    }
+
+    /// The folder of saved checkpoint `name` (sent as `field`), or NOT_FOUND naming the
+    /// saved ones (never a server path).
+    pub fn saved_checkpoint_dir(&self, field: &str, name: &str) -> Result<PathBuf> {
+        let dir = self.checkpoints_root().join(check_name(field, name)?);
+        if dir.join("manifest.json").exists() {
+            return Ok(dir);
+        }
+        let saved: Vec<String> = self
+            .saved_checkpoints()
+            .iter()
+            .filter_map(|p| Some(p.file_name()?.to_string_lossy().to_string()))
+            .collect();
+        Err(DiceError::NotFound(format!(
+            "{field}: no saved checkpoint {name:?} on this server (saved: {})",
+            if saved.is_empty() {
+                "none".to_string()
+            } else {
+                saved.join(", ")
+            }
+        )))
+    }
+
     /// Saves `handle` as checkpoint `name`: written to a temporary folder, then renamed
     /// over any old one, so a checkpoint is never half-written.
     pub fn save(&self, handle: &AgentHandle, name: &str) -> Result<PathBuf> {
@@ -288,7 +330,7 @@ impl Registry {
 
     /// Replaces `handle`'s state with checkpoint `name`.
     pub fn load(&self, handle: &AgentHandle, name: &str) -> Result<()> {
-        let agent = Agent::load(&self.checkpoint_dir(name)?, self.opts.device)?;
+        let agent = Agent::load(&self.saved_checkpoint_dir("name", name)?, self.opts.device)?;
         handle.with_agent(|_, _| Ok(()))?;
         handle.install(agent, true);
         handle.snapshot(false)?;

@@ -28,6 +28,7 @@ from dice_rl.credentials import Credentials
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.env_server import EnvServer, RemoteEnv, serve_env
 from dice_rl.errors import (
+    AlreadyExistsError,
     DiceError,
     FailedPreconditionError,
     InvalidArgumentError,
@@ -45,6 +46,7 @@ __all__ = [
     "ActResult",
     "ActTimings",
     "Agent",
+    "AlreadyExistsError",
     "Credentials",
     "DiceError",
     "EnvRunner",

@@ -114,7 +114,8 @@ class _EnvServicer(env_pb2_grpc.EnvServicer):
             if not self.in_episode:
                 context.abort(
                     grpc.StatusCode.FAILED_PRECONDITION,
-                    "Step: no episode is running (call Reset first; the last one ended)",
+                    "Step: no episode is running (call Reset first; the last one ended or the env "
+                    "was closed)",
                 )
             for action in actions:
                 obs, reward, terminated, truncated, info = self.env.step(

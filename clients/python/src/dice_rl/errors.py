@@ -46,6 +46,10 @@ class NotFoundError(DiceError, LookupError):
     """The agent or checkpoint does not exist (NOT_FOUND)."""
 
 
+class AlreadyExistsError(DiceError, ValueError):
+    """What a create would make exists already, e.g. an agent id in use (ALREADY_EXISTS)."""
+
+
 class FailedPreconditionError(DiceError, RuntimeError):
     """The agent is not in a state to serve the call (FAILED_PRECONDITION)."""
 
@@ -57,6 +61,7 @@ class ResourceExhaustedError(DiceError, RuntimeError):
 _BY_CODE: dict[grpc.StatusCode, type[DiceError]] = {
     grpc.StatusCode.INVALID_ARGUMENT: InvalidArgumentError,
     grpc.StatusCode.NOT_FOUND: NotFoundError,
+    grpc.StatusCode.ALREADY_EXISTS: AlreadyExistsError,
     grpc.StatusCode.FAILED_PRECONDITION: FailedPreconditionError,
     grpc.StatusCode.RESOURCE_EXHAUSTED: ResourceExhaustedError,
 }
