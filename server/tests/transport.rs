@@ -109,10 +109,18 @@ fn serve_reports_health_and_lists_its_services_by_reflection() {
         let Some(MessageResponse::ListServicesResponse(list)) = reply.message_response else {
             panic!("expected a service list, got {:?}", reply.message_response);
         };
-        let names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
-        for want in ["dice.v1.Agent", "grpc.health.v1.Health"] {
-            assert!(names.contains(&want), "{want} missing from {names:?}");
-        }
+        let mut names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
+        names.sort_unstable();
+        // Exactly what is served: not the Env service, whose descriptor is compiled in too.
+        assert_eq!(
+            names,
+            [
+                "dice.v1.Agent",
+                "grpc.health.v1.Health",
+                "grpc.reflection.v1.ServerReflection",
+                "grpc.reflection.v1alpha.ServerReflection"
+            ]
+        );
     });
 }
 

@@ -11,6 +11,7 @@ pub mod env;
 pub mod gate;
 pub mod handle;
 mod learner;
+pub mod reflection;
 pub mod registry;
 pub mod settings;
 pub mod stats;
@@ -228,6 +229,7 @@ pub async fn serve_agents(
         gate.open();
         set_health(ServingStatus::Serving).await;
     }
+    let reflection = reflection_for("dice.v1.Agent")?;
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = tls {
         builder = builder.tls_config(tls).context("TLS configuration")?;
@@ -237,7 +239,8 @@ pub async fn serve_agents(
         .layer(tower::util::MapResponseLayer::new(size_limit_code))
         .layer(auth::AuthLayer::new(auth))
         .add_service(health)
-        .add_service(reflection()?)
+        .add_service(reflection.v1())
+        .add_service(reflection.v1alpha())
         .add_service(
             AgentServer::new(svc)
                 .max_decoding_message_size(limit)
@@ -397,24 +400,33 @@ pub async fn serve_env(
     use pb::env_server::EnvServer;
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<EnvServer<env::EnvService>>().await;
+    let reflection = reflection_for("dice.v1.Env")?;
     tonic::transport::Server::builder()
         .add_service(health)
-        .add_service(reflection()?)
+        .add_service(reflection.v1())
+        .add_service(reflection.v1alpha())
         .add_service(EnvServer::new(env::EnvService::new(task)?))
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
         .await?;
     Ok(())
 }
 
-fn reflection() -> anyhow::Result<
-    tonic_reflection::server::v1::ServerReflectionServer<
-        impl tonic_reflection::server::v1::ServerReflection,
-    >,
-> {
-    Ok(tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?)
+/// Reflection (v1 and v1alpha) listing `service`, health and reflection itself.
+fn reflection_for(service: &str) -> anyhow::Result<reflection::Reflection> {
+    reflection::Reflection::new(
+        &[
+            service,
+            "grpc.health.v1.Health",
+            "grpc.reflection.v1.ServerReflection",
+            "grpc.reflection.v1alpha.ServerReflection",
+        ],
+        &[
+            pb::FILE_DESCRIPTOR_SET,
+            tonic_health::pb::FILE_DESCRIPTOR_SET,
+            tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET,
+            tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
+        ],
+    )
 }
 
 /// tonic refuses an oversize message with OUT_OF_RANGE; gRPC's convention (and every
