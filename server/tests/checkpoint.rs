@@ -38,6 +38,90 @@ fn checkpoint_round_trip_gives_identical_actions() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Pushes `episodes` as online steps of envs 0 and 1, alternating step by step.
+fn push_online(agent: &mut Agent, episodes: &[dice_server::replay::Episode]) {
+    let (o, a) = (agent.cfg.task.obs_dim, agent.cfg.task.act_dim);
+    for (env, ep) in episodes.iter().enumerate() {
+        let t = ep.rewards.len();
+        for i in 0..t {
+            let last = i + 1 == t;
+            let step = dice_server::replay::Step {
+                obs: &ep.obs[i * o..(i + 1) * o],
+                action: &ep.actions[i * a..(i + 1) * a],
+                reward: ep.rewards[i],
+                terminated: last && ep.terminated,
+                truncated: last && !ep.terminated,
+                next_obs: &ep.obs[(i + 1) * o..(i + 2) * o],
+                proposals: None,
+                next_proposals: None,
+            };
+            agent.observe_step(env as u64 % 2, &step).unwrap();
+        }
+    }
+}
+
+fn weights(agent: &Agent) -> Vec<(String, Vec<f32>)> {
+    let mut out = Vec::new();
+    for (store, vs) in [
+        ("actor", &agent.nets.actor_vs),
+        ("critic", &agent.nets.critic_vs),
+        ("target", &agent.nets.target_vs),
+    ] {
+        let mut vars: Vec<_> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, t) in vars {
+            let v = Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+            out.push((format!("{store}:{name}"), v));
+        }
+    }
+    out
+}
+
+#[test]
+fn training_after_a_checkpoint_continues_bit_identically() {
+    // The same inputs into an agent that never stopped and into one saved and loaded
+    // mid-run give the same weights, bit for bit: the random stream (batch indices,
+    // latents, head pairs, unseeded acts) and the vector-step clock are in the checkpoint.
+    tch::set_num_threads(1);
+    let cfg = tiny_config(&["learner.filter_warmup_vector_steps=0"]);
+    let demos = demos(8, 3);
+    let mut agent = pretrained_agent(&cfg, &demos[..4], Device::Cpu, false, None).unwrap();
+    push_online(&mut agent, &demos[4..6]);
+    for _ in 0..4 {
+        agent.train_step().unwrap();
+    }
+    let dir = tempdir("bit-identical");
+    agent.save(&dir).unwrap();
+    let mut resumed = Agent::load(&dir, Device::Cpu).unwrap();
+    for a in [&mut agent, &mut resumed] {
+        push_online(a, &demos[6..8]);
+        for _ in 0..5 {
+            a.train_step().unwrap();
+        }
+    }
+    assert_eq!(agent.counters.vector_steps, resumed.counters.vector_steps);
+    let (w, r) = (weights(&agent), weights(&resumed));
+    assert_eq!(w.len(), r.len());
+    for ((name, a), (_, b)) in w.iter().zip(&r) {
+        assert!(a == b, "{name} differs after the resume");
+    }
+    // An unseeded act draws its seed from the same stream, so it matches too.
+    let obs = start_obs(3);
+    let unseeded = |agent: &mut Agent| {
+        let req = dice_server::agent::act::ActRequest {
+            obs: &obs,
+            mode: ActMode::BestOfN,
+            k: None,
+            seed: None,
+            return_candidates: false,
+            external: None,
+        };
+        agent.act(&req).unwrap().chunks
+    };
+    assert_eq!(unseeded(&mut agent), unseeded(&mut resumed));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn truncated_checkpoint_file_is_reported_by_name() {
     tch::set_num_threads(1);

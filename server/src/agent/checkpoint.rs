@@ -1,13 +1,18 @@
 //! Checkpoints: one folder of safetensors files (prior EMA weights, actor, critics, target
-//! critics, both optimisers), the replay buffers (`replay_*.bin`) and `manifest.json` (config, normaliser, counters, versions).
+//! critics, both optimisers), the replay buffers (`replay_*.bin`) and `manifest.json`
+//! (config, normaliser, counters, versions, the random stream's position and the vector-step
+//! clock, so training continues exactly where it stopped).
 //! Every file is written to a temporary name and renamed; the manifest goes last, so a
 //! folder with a manifest is always complete.
 
+use super::clock::EnvClock;
 use super::normalize::Normalizer;
 use super::{Agent, Counters};
 use crate::config::Config;
 use crate::error::{DiceError, Result};
 use crate::replay::{MixedReplay, ReplayBuffer};
+use rand::SeedableRng;
+use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
@@ -40,6 +45,56 @@ pub struct Manifest {
     /// CRC-32 of every file (format version 2; empty in version 1).
     #[serde(default)]
     pub checksums: Vec<(String, u32)>,
+    /// Position of the agent's random stream (absent before it was kept: a loaded agent
+    /// then starts a fresh stream from its seed).
+    #[serde(default)]
+    pub rng: Option<RngState>,
+    /// The vector-step clock's view of the envs pushing (absent: empty).
+    #[serde(default)]
+    pub clock: Option<EnvClock>,
+}
+
+/// Where a ChaCha stream stands: seed, stream id and word position (as a decimal string,
+/// since JSON numbers stop at 2^53).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RngState {
+    /// The 32-byte key, hex.
+    pub seed: String,
+    /// The stream id.
+    pub stream: u64,
+    /// The position in 32-bit words.
+    pub word_pos: String,
+}
+
+impl RngState {
+    /// The state of `rng`.
+    pub fn of(rng: &ChaCha12Rng) -> Self {
+        Self {
+            seed: rng.get_seed().iter().map(|b| format!("{b:02x}")).collect(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    /// The generator at this state, or why the state is unreadable.
+    pub fn restore(&self) -> std::result::Result<ChaCha12Rng, String> {
+        let bytes: Vec<u8> = (0..self.seed.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(self.seed.get(i..i + 2).unwrap_or("?"), 16))
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| format!("rng.seed: expected 64 hex digits: {e}"))?;
+        let seed: [u8; 32] = bytes
+            .try_into()
+            .map_err(|b: Vec<u8>| format!("rng.seed: expected 32 bytes, got {}", b.len()))?;
+        let pos: u128 = self
+            .word_pos
+            .parse()
+            .map_err(|e| format!("rng.word_pos: expected a decimal integer: {e}"))?;
+        let mut rng = ChaCha12Rng::from_seed(seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(pos);
+        Ok(rng)
+    }
 }
 
 /// CRC-32 of a file's bytes.
@@ -192,6 +247,8 @@ impl Agent {
             counters: self.counters.clone(),
             files,
             checksums,
+            rng: Some(RngState::of(&self.rng)),
+            clock: Some(self.clock.clone()),
         };
         let path = dir.join("manifest.json");
         let tmp = dir.join("manifest.json.tmp");
@@ -279,6 +336,13 @@ impl Agent {
         }
         agent.counters = m.counters;
         agent.counters.policy_version += 1;
+        if let Some(state) = &m.rng {
+            agent.rng = state.restore().map_err(|reason| DiceError::Corrupt {
+                path: dir.join("manifest.json").display().to_string(),
+                reason,
+            })?;
+        }
+        agent.clock = m.clock.unwrap_or_default();
         Ok(agent)
     }
 }

@@ -11,7 +11,7 @@ use std::collections::HashMap;
 pub const ENV_IDLE_AFTER_STEPS: u64 = 50_000;
 
 /// Env ids seen pushing, with the env-step counter at their last push.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EnvClock {
     last_push: HashMap<u64, u64>,
     /// Smallest last-push value present, so idle ids are swept only when one may be idle.

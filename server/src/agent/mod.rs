@@ -25,8 +25,8 @@ use crate::replay::{
 };
 use clock::EnvClock;
 use normalize::Normalizer;
-use rand::rngs::StdRng;
 use rand::SeedableRng;
+use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tch::nn::{Module, VarStore};
@@ -388,7 +388,9 @@ pub struct Agent {
     pub replay: MixedReplay,
     stager: EpisodeStager,
     clock: EnvClock,
-    rng: StdRng,
+    /// Every draw of the learner and of unseeded acts (the same stream as `StdRng`; its
+    /// position is saved in checkpoints, so training resumes bit-identically).
+    rng: ChaCha12Rng,
     batch: Batch,
 }
 
@@ -430,7 +432,7 @@ impl Agent {
         })?;
         let batch = Batch::new(&rcfg, l.batch_size);
         Ok(Self {
-            rng: StdRng::seed_from_u64(cfg.seed ^ 0x5eed),
+            rng: ChaCha12Rng::seed_from_u64(cfg.seed ^ 0x5eed),
             cfg,
             device,
             norm,
