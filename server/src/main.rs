@@ -10,6 +10,7 @@ use dice_server::bench::{bench_learner_case, CASES};
 use dice_server::config::Config;
 use dice_server::device::{describe, DeviceChoice};
 use dice_server::service::batcher::BatchLimits;
+use dice_server::service::env::EnvService;
 use dice_server::service::{
     serve_agents, serve_env, settings::ServerSettings, shutdown_signal, ServeOptions,
 };
@@ -88,6 +89,10 @@ enum Cmd {
         /// Address to listen on (port 0 picks a free one; the bound address is printed).
         #[arg(long, default_value = "127.0.0.1:50061")]
         addr: String,
+        /// Server settings TOML, as for `dice serve`: its [auth] tokens (any valid token may
+        /// step the env) and [tls] apply; the other sections do not concern an env.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Write expert demonstrations of a built-in task to a demo file.
     Demos {
@@ -140,6 +145,12 @@ enum Cmd {
         /// PEM CA of a TLS `--server` (connects with TLS when given).
         #[arg(long, value_name = "PEM")]
         tls_ca: Option<PathBuf>,
+        /// Bearer token for every `--env-endpoint` (default: $DICE_ENV_TOKEN).
+        #[arg(long, env = "DICE_ENV_TOKEN", hide_env_values = true)]
+        env_token: Option<String>,
+        /// PEM CA of TLS env endpoints (connects to them with TLS when given).
+        #[arg(long, value_name = "PEM")]
+        env_tls_ca: Option<PathBuf>,
         /// Data folder of the in-process server.
         #[arg(long, default_value = "dice-data")]
         data_dir: PathBuf,
@@ -492,11 +503,21 @@ fn main() -> Result<()> {
                 serve_agents(listener, opts, shutdown).await
             })?;
         }
-        Cmd::ServeEnv { task, addr } => {
+        Cmd::ServeEnv { task, addr, config } => {
+            let settings = match &config {
+                Some(path) => ServerSettings::from_file(path)
+                    .with_context(|| format!("--config {}", path.display()))?,
+                None => ServerSettings::default(),
+            };
+            // Checked before binding: an unknown task or bad settings fail before
+            // `listening on` is printed.
+            let env = EnvService::new(&task).context("--task")?;
+            settings.auth().context("[auth] settings")?;
+            settings.tls_config().context("[tls] settings")?;
             runtime()?.block_on(async {
                 let shutdown = shutdown_signal()?;
                 let listener = bind(&addr).await?;
-                serve_env(listener, &task, shutdown).await
+                serve_env(listener, env, &settings, shutdown).await
             })?;
         }
         Cmd::Demos {
@@ -534,6 +555,8 @@ fn main() -> Result<()> {
             server,
             token,
             tls_ca,
+            env_token,
+            env_tls_ca,
             data_dir,
             checkpoint,
             json,
@@ -572,6 +595,13 @@ fn main() -> Result<()> {
                             .map(dice_client::TlsOptions::with_ca_file)
                             .transpose()
                             .context("--tls-ca")?,
+                    },
+                    env_connect: dice_client::ConnectOptions {
+                        token: env_token,
+                        tls: env_tls_ca
+                            .map(dice_client::TlsOptions::with_ca_file)
+                            .transpose()
+                            .context("--env-tls-ca")?,
                     },
                 })
                 .await

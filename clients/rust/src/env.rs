@@ -3,8 +3,7 @@
 
 use std::collections::HashMap;
 
-use tonic::transport::Channel;
-
+use crate::client::{AuthChannel, Bearer, ConnectOptions};
 use crate::error::{connect_channel, ClientError, Result};
 use crate::pb;
 use crate::pb::env_client::EnvClient;
@@ -85,7 +84,7 @@ impl StepOutcome {
 /// Cloning shares the connection, but an env is one instance: drive it from one task.
 #[derive(Debug, Clone)]
 pub struct RemoteEnv {
-    inner: EnvClient<Channel>,
+    inner: EnvClient<AuthChannel>,
     addr: String,
     spec: EnvSpecInfo,
 }
@@ -179,8 +178,14 @@ fn parse_step(spec: &EnvSpecInfo, reply: pb::StepResponse, n: usize) -> Result<S
 impl RemoteEnv {
     /// Connects to the Env service at `addr` (`host:port` or a URI) and reads its spec.
     pub async fn connect(addr: &str) -> Result<Self> {
-        let channel = connect_channel(addr, None).await?;
-        let mut inner = EnvClient::new(channel)
+        Self::connect_with(addr, &ConnectOptions::default()).await
+    }
+
+    /// [`RemoteEnv::connect`] with a bearer token and/or TLS (`dice serve-env --config`,
+    /// `dice_rl.serve_env(..., tokens=..., tls=...)`).
+    pub async fn connect_with(addr: &str, opts: &ConnectOptions) -> Result<Self> {
+        let channel = connect_channel(addr, opts.tls.as_ref()).await?;
+        let mut inner = EnvClient::with_interceptor(channel, Bearer::new(opts.token.as_deref())?)
             .max_decoding_message_size(MAX_ENV_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_ENV_MESSAGE_BYTES);
         let spec = inner

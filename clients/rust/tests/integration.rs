@@ -267,6 +267,7 @@ async fn run_finetune_against_two_env_services() {
         checkpoint: Some("ft-ckpt".into()),
         progress: false,
         connect: Default::default(),
+        env_connect: Default::default(),
     };
     let report = run_finetune(&opts).await.expect("run_finetune");
     println!("{}", serde_json::to_string(&report).unwrap_or_default());

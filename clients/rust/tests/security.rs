@@ -376,3 +376,79 @@ async fn tls_connects_with_trust_and_refuses_without() {
         );
     }
 }
+
+/// `dice serve-env --task builtin --config <dir>/env.toml`.
+fn serve_env_with(dir: &Path, config: &str) -> Service {
+    let path = dir.join("env.toml");
+    std::fs::write(&path, config).expect("write config");
+    std::env::set_var("DICE_TEST_TRAINER", TRAINER);
+    let args = [
+        "serve-env",
+        "--task",
+        "builtin",
+        "--addr",
+        "127.0.0.1:0",
+        "--config",
+        path.to_str().expect("utf-8 path"),
+    ];
+    spawn_service(&args, &dir.join("serve-env.log"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_env_service_takes_the_same_tokens_and_tls() {
+    use dice_client::RemoteEnv;
+    let dir = Scratch::new("env-auth");
+    let server = serve_env_with(&dir.0, &tokens_toml(&dir.0));
+    let err = RemoteEnv::connect(&server.addr)
+        .await
+        .expect_err("no token must not connect");
+    let msg = format!("{err:#}").to_lowercase();
+    assert!(
+        msg.contains("unauthenticated") || msg.contains("token"),
+        "{msg}"
+    );
+    let wrong = ConnectOptions {
+        token: Some("not-a-token-0123456789".into()),
+        tls: None,
+    };
+    assert!(RemoteEnv::connect_with(&server.addr, &wrong).await.is_err());
+    // Any valid token may step an env, the actor's included.
+    let actor = ConnectOptions {
+        token: Some(ACTOR.into()),
+        tls: None,
+    };
+    let env = RemoteEnv::connect_with(&server.addr, &actor)
+        .await
+        .expect("an actor token connects");
+    assert_eq!(env.reset(Some(1)).await.expect("reset").len(), 6);
+    // Health stays open for probes.
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let health = tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await;
+    assert!(health.is_ok(), "{health:?}");
+    drop(server);
+
+    let dir = Scratch::new("env-tls");
+    let pki = make_pki("env");
+    let server = serve_env_with(&dir.0, &tls_toml(&dir.0, &pki, false));
+    let env = RemoteEnv::connect_with(&server.addr, &tls_opts(Some(&pki.ca), None))
+        .await
+        .expect("TLS with the right CA");
+    assert_eq!(env.spec().obs_dim, 6);
+    for (what, opts) in [
+        ("plaintext", ConnectOptions::default()),
+        ("no trusted CA", tls_opts(None, None)),
+    ] {
+        assert!(
+            RemoteEnv::connect_with(&server.addr, &opts).await.is_err(),
+            "{what} must not connect"
+        );
+    }
+}

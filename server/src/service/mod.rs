@@ -391,21 +391,31 @@ async fn durability_loop(registry: Arc<Registry>, s: settings::DurabilitySetting
     }
 }
 
-/// Serves a built-in task as the Env service on `listener` until `shutdown` resolves.
+/// Serves a built-in task as the Env service on `listener` until `shutdown` resolves,
+/// with the `[auth]` tokens (any valid one may call the Env service; health stays open)
+/// and `[tls]` of `settings`.
 pub async fn serve_env(
     listener: TcpListener,
-    task: &str,
+    env: env::EnvService,
+    settings: &ServerSettings,
     shutdown: impl Future<Output = ()> + Send,
 ) -> anyhow::Result<()> {
     use pb::env_server::EnvServer;
+    let auth = Arc::new(settings.auth().context("[auth] settings")?);
+    let tls = settings.tls_config().context("[tls] settings")?;
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<EnvServer<env::EnvService>>().await;
     let reflection = reflection_for("dice.v1.Env")?;
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls).context("TLS configuration")?;
+    }
+    builder
+        .layer(auth::AuthLayer::new(auth))
         .add_service(health)
         .add_service(reflection.v1())
         .add_service(reflection.v1alpha())
-        .add_service(EnvServer::new(env::EnvService::new(task)?))
+        .add_service(EnvServer::new(env))
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
         .await?;
     Ok(())

@@ -58,6 +58,8 @@ pub struct FinetuneOptions {
     pub progress: bool,
     /// Token and TLS for the agent service.
     pub connect: crate::ConnectOptions,
+    /// Token and TLS for every env endpoint (`dice serve-env --config`).
+    pub env_connect: crate::ConnectOptions,
 }
 
 /// What a finetuning run did, as printed by `dice finetune --json`.

@@ -21,13 +21,16 @@ pub(crate) struct SetupInfo {
 }
 
 /// Connects every endpoint concurrently; the error names the endpoint that failed.
-async fn connect_envs(endpoints: &[String]) -> anyhow::Result<Vec<RemoteEnv>> {
+async fn connect_envs(
+    endpoints: &[String],
+    opts: &crate::ConnectOptions,
+) -> anyhow::Result<Vec<RemoteEnv>> {
     ensure!(
         !endpoints.is_empty(),
         "no env endpoint given (--env-endpoint ADDR)"
     );
     futures::future::try_join_all(endpoints.iter().map(|addr| async move {
-        RemoteEnv::connect(addr)
+        RemoteEnv::connect_with(addr, opts)
             .await
             .with_context(|| format!("env endpoint {addr}"))
     }))
@@ -156,11 +159,14 @@ async fn pretrain(client: &AgentClient, agent_id: &str, show: bool) -> anyhow::R
 
 /// Everything before the first evaluation.
 pub(crate) async fn setup(opts: &FinetuneOptions) -> anyhow::Result<(Run, SetupInfo)> {
-    let (envs, client) = tokio::join!(connect_envs(&opts.env_endpoints), async {
-        AgentClient::connect_with(&opts.server, &opts.connect)
-            .await
-            .with_context(|| format!("agent service at {}", opts.server))
-    });
+    let (envs, client) = tokio::join!(
+        connect_envs(&opts.env_endpoints, &opts.env_connect),
+        async {
+            AgentClient::connect_with(&opts.server, &opts.connect)
+                .await
+                .with_context(|| format!("agent service at {}", opts.server))
+        }
+    );
     let (envs, client) = (envs?, client?);
     let spec = agree_specs(&envs)?;
     let demos = read_demos(&opts.demos, &spec, envs[0].addr())?;
@@ -230,6 +236,7 @@ mod tests {
             checkpoint: None,
             progress: false,
             connect: Default::default(),
+            env_connect: Default::default(),
         };
         assert_eq!(
             overrides(&opts, &spec()),
