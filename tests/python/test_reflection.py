@@ -54,14 +54,16 @@ def test_a_client_built_from_reflection_alone_acts(server, agent, demos):
         assert tensor.file.name == "dice/v1/tensor.proto"
         obs = np.asarray(demos[0].obs[:2], dtype=np.float32)
         req = request_cls(agent_id=agent.agent_id, seed=0)
-        req.obs.dtype = tensor.fields_by_name["dtype"].enum_type.values_by_name[
-            "DTYPE_FLOAT32"
-        ].number
+        req.obs.dtype = (
+            tensor.fields_by_name["dtype"].enum_type.values_by_name["DTYPE_FLOAT32"].number
+        )
         req.obs.shape.extend(obs.shape)
         req.obs.data = obs.tobytes()
-        req.mode = act.input_type.fields_by_name["mode"].enum_type.values_by_name[
-            "ACT_MODE_PRIOR_ONLY"
-        ].number
+        req.mode = (
+            act.input_type.fields_by_name["mode"]
+            .enum_type.values_by_name["ACT_MODE_PRIOR_ONLY"]
+            .number
+        )
         call = channel.unary_unary(
             f"/{act.containing_service.full_name}/{act.name}",
             request_serializer=lambda m: m.SerializeToString(),

@@ -541,3 +541,86 @@ def test_an_act_past_its_deadline_is_dropped_from_the_batch(
         assert a.act(np.zeros((1, OBS), np.float32)).chunks.shape == (1, 4, ACT)
         hasty.close()
         a.close()
+
+
+# -- the Env service: the same tokens and TLS on both servers -------------------------------
+
+
+def _env_refuses_and_admits(address: str, ok: dice_rl.Credentials, bad: list) -> None:
+    """`ok` connects and steps; each of `bad` (credentials, expected code) is refused."""
+    env = dice_rl.RemoteEnv(address, credentials=ok, timeout=10)
+    obs, _ = env.reset(seed=0)
+    assert env.step(env.action_space.sample())[0].shape == obs.shape
+    env.close()
+    for creds, code in bad:
+        with pytest.raises(dice_rl.DiceError) as err:
+            dice_rl.RemoteEnv(address, credentials=creds, timeout=10)
+        assert err.value.code == code, (creds, err.value)
+
+
+def test_dice_serve_env_takes_tokens_and_tls(tmp_path: Path) -> None:
+    from dice_rl.server import read_listening_line
+
+    pki = make_pki(tmp_path)
+    token = "env-secret-0123456789"
+    cfg = config(
+        tmp_path,
+        f'[tls]\ncert = "{pki["server_cert"]}"\nkey = "{pki["server_key"]}"\n\n'
+        f'[[auth.tokens]]\nname = "sim"\nrole = "actor"\ntoken = "{token}"\n',
+    )
+    cmd = [str(dice_binary()), *GLOBAL_ARGS, "serve-env", "--task", "builtin"]
+    cmd += ["--addr", "127.0.0.1:0", "--config", cfg]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=CHILD_ENV)
+    try:
+        address, _ = read_listening_line(proc, 60, "dice serve-env")
+        tls = dice_rl.Credentials.from_files(ca=pki["ca"], server_name="localhost")
+        _env_refuses_and_admits(
+            address,
+            dataclasses.replace(tls, token=token),
+            [
+                (tls, grpc.StatusCode.UNAUTHENTICATED),
+                (dataclasses.replace(tls, token="wrong-secret-0123456789"),
+                 grpc.StatusCode.UNAUTHENTICATED),
+                (dice_rl.Credentials(token=token), grpc.StatusCode.UNAVAILABLE),  # plaintext
+            ],
+        )  # fmt: skip
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=20) is not None
+
+
+def test_python_serve_env_takes_tokens_and_tls(tmp_path: Path) -> None:
+    import gymnasium as gym
+
+    pki = make_pki(tmp_path)
+    token = "env-secret-0123456789"
+    with pytest.raises(ValueError, match=r"tokens\[0\]: expected at least 16 bytes"):
+        dice_rl.serve_env(gym.make("Pendulum-v1"), tokens=["short"])
+    tls = dice_rl.ServerTls(
+        certificate_chain=pki["server_cert"].read_bytes(),
+        private_key=pki["server_key"].read_bytes(),
+        client_ca=pki["ca"].read_bytes(),
+    )
+    assert "BEGIN" not in repr(tls)
+    with dice_rl.serve_env(gym.make("Pendulum-v1"), tokens=[token], tls=tls) as server:
+        client = dice_rl.Credentials.from_files(
+            ca=pki["ca"], cert=pki["client_cert"], key=pki["client_key"], server_name="localhost"
+        )
+        _env_refuses_and_admits(
+            server.address,
+            dataclasses.replace(client, token=token),
+            [
+                (client, grpc.StatusCode.UNAUTHENTICATED),
+                # No client certificate: the TLS handshake fails.
+                (dice_rl.Credentials.from_files(ca=pki["ca"], token=token,
+                                                server_name="localhost"),
+                 grpc.StatusCode.UNAVAILABLE),
+            ],
+        )  # fmt: skip
+        # Health stays open to probes that hold no token (TLS still applies).
+        channel = dice_rl.credentials.make_channel(server.address, credentials=client)
+        status = health_pb2_grpc.HealthStub(channel).Check(
+            health_pb2.HealthCheckRequest(service="dice.v1.Env"), timeout=10
+        )
+        assert status.status == health_pb2.HealthCheckResponse.SERVING
+        channel.close()

@@ -26,7 +26,7 @@ from dice_rl.client import (
 )
 from dice_rl.credentials import Credentials
 from dice_rl.demos import Episode, load_episodes, save_episodes
-from dice_rl.env_server import EnvServer, RemoteEnv, serve_env
+from dice_rl.env_server import EnvServer, RemoteEnv, ServerTls, serve_env
 from dice_rl.errors import (
     AlreadyExistsError,
     DiceError,
@@ -60,6 +60,7 @@ __all__ = [
     "RemoteEnv",
     "ResourceExhaustedError",
     "Server",
+    "ServerTls",
     "UploadResult",
     "VectorRunner",
     "box_from_spec",

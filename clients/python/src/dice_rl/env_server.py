@@ -16,8 +16,11 @@ Example:
 
 from __future__ import annotations
 
+import hmac
 import threading
+from collections.abc import Callable, Sequence
 from concurrent import futures
+from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import grpc
@@ -28,12 +31,73 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from gymnasium import spaces
 
 from dice_rl._proto.dice.v1 import env_pb2, env_pb2_grpc, tensor_pb2
+from dice_rl.credentials import Credentials, make_channel
 from dice_rl.errors import from_rpc_error
 from dice_rl.tensor import box_from_spec, spec_from_box, to_numpy, to_tensor
 
-__all__ = ["EnvServer", "RemoteEnv", "numeric_info", "serve_env"]
+__all__ = ["EnvServer", "RemoteEnv", "ServerTls", "numeric_info", "serve_env"]
 
 _SUCCESS_KEYS = ("success", "is_success")
+
+_MIN_TOKEN_BYTES = 16
+
+
+@dataclass(frozen=True)
+class ServerTls:
+    """TLS material of a served env (PEM bytes), as `[tls]` of `dice serve --config`.
+
+    Attributes:
+        certificate_chain: The server's certificate chain.
+        private_key: Its key.
+        client_ca: CA(s) whose client certificates are required; None: no client
+            certificates asked for.
+    """
+
+    certificate_chain: bytes
+    private_key: bytes
+    client_ca: bytes | None = None
+
+    def __repr__(self) -> str:  # never print the key
+        return f"ServerTls(client_ca={self.client_ca is not None})"
+
+
+class _RequireToken(grpc.ServerInterceptor):
+    """Refuses calls without a valid bearer token (UNAUTHENTICATED); health stays open.
+
+    A call must carry `authorization: Bearer <token>` with one of `tokens`, compared in
+    constant time with every one.
+    """
+
+    def __init__(self, tokens: Sequence[str]) -> None:
+        self._tokens = [t.encode() for t in tokens]
+
+    def _valid(self, metadata: Sequence[tuple[str, str | bytes]] | None) -> bool:
+        header = dict(metadata or ()).get("authorization")
+        if isinstance(header, bytes):
+            header = header.decode("latin-1")
+        if not header or not header.startswith("Bearer "):
+            return False
+        sent = header[len("Bearer ") :].encode()
+        # Compare with every token, so the time does not tell which one nearly matched.
+        return any([hmac.compare_digest(sent, t) for t in self._tokens])
+
+    def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
+        details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler | None:
+        if details.method.startswith("/grpc.health.v1.Health/") or self._valid(
+            details.invocation_metadata
+        ):
+            return continuation(details)
+
+        def refuse(request: Any, context: grpc.ServicerContext) -> None:
+            context.abort(
+                grpc.StatusCode.UNAUTHENTICATED,
+                "missing or unknown bearer token (send `authorization: Bearer <token>`)",
+            )
+
+        return grpc.unary_unary_rpc_method_handler(refuse)
 
 
 def numeric_info(info: dict[str, Any]) -> dict[str, float]:
@@ -222,6 +286,8 @@ def serve_env(
     env_id: str | None = None,
     max_workers: int = 4,
     max_message_bytes: int = 64 * 1024 * 1024,
+    tokens: Sequence[str] = (),
+    tls: ServerTls | None = None,
 ) -> EnvServer:
     """Serves `env` as the dice.v1 Env service (plus grpc.health.v1) in background threads.
 
@@ -236,6 +302,10 @@ def serve_env(
         env_id: Name in `GetSpec` (default: the env's spec id or class name).
         max_workers: gRPC worker threads (calls on the env are serialised anyway).
         max_message_bytes: Largest message sent and received.
+        tokens: Bearer tokens that may call the env (each at least 16 bytes); empty: no
+            authentication. Clients: `RemoteEnv(..., credentials=Credentials(token=...))`,
+            `dice finetune --env-token`.
+        tls: Serve TLS only (and require client certificates with `client_ca`).
 
     Example:
         >>> import gymnasium as gym
@@ -244,17 +314,36 @@ def serve_env(
         True
         >>> server.stop()
     """
+    short = [i for i, t in enumerate(tokens) if len(t.encode()) < _MIN_TOKEN_BYTES]
+    if short:
+        raise ValueError(
+            f"tokens[{short[0]}]: expected at least {_MIN_TOKEN_BYTES} bytes, "
+            f"got {len(tokens[short[0]].encode())}"
+        )
     servicer = _EnvServicer(env, env_id)
     options = [
         ("grpc.max_send_message_length", max_message_bytes),
         ("grpc.max_receive_message_length", max_message_bytes),
     ]
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=max_workers), options=options)
+    interceptors = [_RequireToken(tokens)] if tokens else []
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=max_workers),
+        options=options,
+        interceptors=interceptors,
+    )
     env_pb2_grpc.add_EnvServicer_to_server(servicer, server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     host = address.rpartition(":")[0]
-    bound = server.add_insecure_port(address)
+    if tls is None:
+        bound = server.add_insecure_port(address)
+    else:
+        creds = grpc.ssl_server_credentials(
+            [(tls.private_key, tls.certificate_chain)],
+            root_certificates=tls.client_ca,
+            require_client_auth=tls.client_ca is not None,
+        )
+        bound = server.add_secure_port(address, creds)
     if bound == 0:
         raise OSError(f"serve_env: could not bind {address}")
     server.start()
@@ -271,6 +360,7 @@ class RemoteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
     Args:
         address: `host:port` of the Env service (`dice serve-env`, `dice_rl.serve_env`).
         timeout: Deadline of each call in seconds.
+        credentials: Token and/or TLS for a served env that asks for them.
 
     Example:
         >>> import gymnasium as gym
@@ -284,10 +374,16 @@ class RemoteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Gymnasium's attribute)
 
-    def __init__(self, address: str, *, timeout: float | None = 60.0) -> None:
+    def __init__(
+        self,
+        address: str,
+        *,
+        timeout: float | None = 60.0,
+        credentials: Credentials | None = None,
+    ) -> None:
         self.address = address
         self.timeout = timeout
-        self._channel = grpc.insecure_channel(address)
+        self._channel = make_channel(address, credentials=credentials)
         self._stub = env_pb2_grpc.EnvStub(self._channel)
         self._closed = False
         self.env_spec: env_pb2.EnvSpec = self._call(self._stub.GetSpec, env_pb2.GetSpecRequest())

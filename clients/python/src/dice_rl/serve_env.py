@@ -1,7 +1,8 @@
 """`python -m dice_rl.serve_env --env-id ID --addr ADDR`: serve a Gymnasium env.
 
 Prints exactly one line, ``listening on HOST:PORT`` (flushed), once serving, and stops on
-SIGTERM or SIGINT.
+SIGTERM or SIGINT. ``--token-env NAME`` (repeatable) requires the bearer token held by that
+environment variable; ``--tls-cert/--tls-key`` (and ``--tls-client-ca``) serve TLS only.
 
 Example:
     .. code-block:: console
@@ -13,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -21,7 +23,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from dice_rl.env_server import EnvServer
+from dice_rl.env_server import EnvServer, ServerTls
 from dice_rl.env_server import serve_env as _serve_env
 
 __all__ = ["main"]
@@ -38,18 +40,43 @@ def main(argv: list[str] | None = None) -> int:
         "--kwarg", action="append", default=[], metavar="KEY=VALUE",
         help="keyword argument of gymnasium.make (value parsed as Python literal when it can be)",
     )  # fmt: skip
+    parser.add_argument(
+        "--token-env", action="append", default=[], metavar="NAME",
+        help="environment variable holding a bearer token that may call the env (repeatable)",
+    )  # fmt: skip
+    parser.add_argument("--tls-cert", help="PEM certificate chain: serve TLS only")
+    parser.add_argument("--tls-key", help="PEM key of --tls-cert")
+    parser.add_argument("--tls-client-ca", help="PEM CA: require client certificates it signed")
     args = parser.parse_args(argv)
+    missing = [name for name in args.token_env if not os.environ.get(name)]
+    if missing:
+        parser.error(f"--token-env {missing[0]}: the variable is unset or empty")
+    if (args.tls_cert is None) != (args.tls_key is None):
+        parser.error("--tls-cert and --tls-key: give both or neither")
+    tls = None
+    if args.tls_cert:
+        tls = ServerTls(
+            certificate_chain=_read(args.tls_cert),
+            private_key=_read(args.tls_key),
+            client_ca=_read(args.tls_client_ca) if args.tls_client_ca else None,
+        )
+    tokens = [os.environ[name] for name in args.token_env]
     env = gym.make(args.env_id, **dict(_kwarg(kv) for kv in args.kwarg))
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    server = _serve_env(env, args.addr, env_id=args.env_id)
+    server = _serve_env(env, args.addr, env_id=args.env_id, tokens=tokens, tls=tls)
     print(f"listening on {server.address}", flush=True)
     while not stop.wait(0.5):
         pass
     server.stop(grace=1.0)
     env.close()
     return 0
+
+
+def _read(path: str) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
 
 
 def _kwarg(kv: str) -> tuple[str, Any]:
