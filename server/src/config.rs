@@ -2,7 +2,7 @@
 //! defaults, and `section.key=value` overrides from the command line.
 //!
 //! Defaults follow the authors' reference code where it and the paper disagree
-//! (ALGORITHM.md); every such choice is a named enum switch.
+//! (docs/ALGORITHM.md); every such choice is a named enum switch.
 
 use crate::error::{DiceError, Result};
 use serde::{Deserialize, Serialize};
@@ -282,7 +282,7 @@ pub enum FilterVariant {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 #[serde(rename_all = "snake_case", tag = "type")]
 pub enum LrSchedule {
-    /// Constant learning rate (default).
+    /// Constant learning rate (`learner.lr`).
     Constant,
     /// Cosine annealing with warm restarts (reference code: cycle 1000, floor 1e-6),
     /// stepped once per update of the network it drives.
@@ -316,7 +316,7 @@ pub enum UpdateCadence {
     EveryStep,
 }
 
-/// The DICE-RL gradient step (ALGORITHM.md, "One gradient step").
+/// The DICE-RL gradient step (docs/ALGORITHM.md, "One gradient step").
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {

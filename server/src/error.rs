@@ -1,5 +1,5 @@
-//! One error type for the engine. Its kinds map one-to-one onto gRPC status codes in the
-//! service layer (`impl From<DiceError> for Status`), so the engine never sees proto types.
+//! One error type for the engine. Each kind maps onto one gRPC status code in the service
+//! layer (`service::status_of`), so the engine never sees proto types.
 
 use thiserror::Error;
 

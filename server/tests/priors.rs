@@ -133,3 +133,28 @@ fn select_step_keeps_that_intermediate_checkpoint() {
         .to_string()
         .contains("pretrain.select_step"));
 }
+
+#[test]
+fn early_stopping_reports_the_checkpoint_it_kept() {
+    // A zero learning rate leaves the validation loss flat, so patience 1 stops at the
+    // second checkpoint; the kept one (step 100) must stay the reported choice.
+    tch::set_num_threads(1);
+    let cfg = tiny_config(&[
+        "pretrain.steps=500",
+        "pretrain.checkpoint_every=100",
+        "pretrain.lr=0.0",
+        "pretrain.patience=1",
+        "pretrain.select_step=100",
+    ]);
+    let demos = demos(6, 8);
+    let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
+    let act: Vec<f32> = demos
+        .iter()
+        .flat_map(|d| d.actions.iter().copied())
+        .collect();
+    let norm = dice_server::agent::normalize::Normalizer::fit(&obs, 6, &act, 2).unwrap();
+    let mut agent = dice_server::Agent::new(cfg, Device::Cpu, norm).unwrap();
+    let report = agent.pretrain(&demos, None, false).unwrap();
+    assert_eq!(report.steps_run, 200, "{report:?}");
+    assert_eq!(report.chosen_step, 100, "{report:?}");
+}

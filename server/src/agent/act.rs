@@ -1,5 +1,5 @@
 //! Acting: prior only, prior + residual with one latent, best-of-N by the reduced Q, and
-//! seeded deterministic evaluation (ALGORITHM.md, "Acting").
+//! seeded deterministic evaluation (docs/ALGORITHM.md, "Acting").
 
 use super::dice::{self, HeadReduction};
 use super::noise;

@@ -1,4 +1,4 @@
-//! The equations of DICE-RL (ALGORITHM.md, "One gradient step" and "Acting"), one function
+//! The equations of DICE-RL (docs/ALGORITHM.md, "One gradient step" and "Acting"), one function
 //! each. Shapes: `E` heads, `B` states, `K` latents per state, `C = h*A` chunk width.
 //! No replay indexing, I/O or transport types belong here.
 

@@ -1,5 +1,5 @@
 //! One DICE-RL gradient step composed from the equations in `dice.rs`
-//! (ALGORITHM.md, "One gradient step").
+//! (docs/ALGORITHM.md, "One gradient step").
 
 use super::dice::{self, FilterInputs, HeadReduction};
 use super::schedule::learning_rate;

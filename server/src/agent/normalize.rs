@@ -1,5 +1,5 @@
 //! Min-max normalisation of observations and actions to [-1, 1] with statistics from the
-//! demonstrations (ALGORITHM.md, "Objects"); the statistics travel with every checkpoint.
+//! demonstrations (docs/ALGORITHM.md, "Objects"); the statistics travel with every checkpoint.
 
 use crate::error::{DiceError, Result};
 use serde::{Deserialize, Serialize};

@@ -1,5 +1,5 @@
 //! The state prior's network: a residual MLP with time-modulated blocks
-//! (ALGORITHM.md, "State network"; the authors' Can config is about 8.6M parameters).
+//! (docs/ALGORITHM.md, "Objects"; the authors' Can config is about 8.6M parameters).
 
 use super::ChunkNet;
 use crate::agent::noise;

@@ -1,5 +1,5 @@
 //! The MLP used by the residual actor: each hidden layer Linear -> LayerNorm -> GELU, then a
-//! linear output (ALGORITHM.md, "Residual actor").
+//! linear output (docs/ALGORITHM.md, "Objects").
 
 use tch::nn::{self, Module};
 use tch::Tensor;

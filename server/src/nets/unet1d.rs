@@ -1,5 +1,5 @@
 //! A 1D U-Net over the chunk axis with FiLM conditioning `h * (1 + scale) + shift` from
-//! `[time embedding, condition]` (ALGORITHM.md, "Pixel network"; Diffusion Policy's
+//! `[time embedding, condition]` (docs/ALGORITHM.md, "Objects"; Diffusion Policy's
 //! ConditionalUnet1D, one residual block per level).
 
 use super::{sinusoidal_embedding, ChunkNet};

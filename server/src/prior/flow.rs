@@ -1,6 +1,6 @@
 //! Rectified-flow prior: `x_t = t a + (1 - t) eps`, target velocity `a - eps`,
 //! `t ~ U(0, 1)`, MSE; sampling by forward Euler on a uniform grid 0 -> 1 (the same
-//! integrator in training-time sampling and inference, ALGORITHM.md).
+//! integrator in training-time sampling and inference, docs/ALGORITHM.md).
 
 use super::Prior;
 use crate::agent::noise;

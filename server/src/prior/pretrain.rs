@@ -208,7 +208,12 @@ pub fn pretrain(
             (tick_loss, tick_n) = (0.0, 0);
         }
         if stop {
-            (report.steps_run, report.chosen_step) = (step, step);
+            report.steps_run = step;
+            if best.is_none() {
+                // `select = last`: the weights at the stop are the chosen ones; a kept
+                // snapshot (best_val, select_step) stays chosen.
+                report.chosen_step = step;
+            }
             break;
         }
     }

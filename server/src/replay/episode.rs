@@ -1,5 +1,5 @@
 //! Finished episodes and the overlapping chunk transitions built from them, one per start
-//! step (ALGORITHM.md "Data"). Each return quantity is one small function below.
+//! step (docs/ALGORITHM.md "Data"). Each return quantity is one small function below.
 
 use super::{check_finite, check_len, check_proposals, ReplayConfig, ReplayError};
 

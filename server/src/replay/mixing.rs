@@ -1,5 +1,5 @@
 //! RLPD mixing: every batch holds `round(r(t) * B)` demo rows and the rest online rows, with
-//! `r(t)` falling linearly from `r_start` to `r_end` (ALGORITHM.md "Data").
+//! `r(t)` falling linearly from `r_start` to `r_end` (docs/ALGORITHM.md "Data").
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::{Batch, ReplayBuffer, ReplayError};
 
 /// Linear demo-ratio schedule: `start` at step 0, `end` from step `steps` on.
-/// The paper uses `start` 0.5-0.9 and `end` 0.1 (ALGORITHM.md "Data").
+/// The paper uses `start` 0.5-0.9 and `end` 0.1 (docs/ALGORITHM.md "Data").
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct RatioSchedule {
     /// Demo fraction at step 0.

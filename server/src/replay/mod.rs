@@ -1,5 +1,5 @@
 //! Replay: episode staging, overlapping chunk transitions, n-step and Monte-Carlo returns,
-//! a flat ring buffer and RLPD demo/online mixing (ALGORITHM.md, section "Data").
+//! a flat ring buffer and RLPD demo/online mixing (docs/ALGORITHM.md, section "Data").
 //!
 //! Everything here is plain Rust over compact `f32` columns; no tensors. Data entering this
 //! module is already normalised by the caller.
@@ -52,10 +52,10 @@ pub struct ReplayConfig {
     pub act_dim: usize,
     /// Chunk length `h` in env steps. No default.
     pub horizon: usize,
-    /// Discount per chunk, not per step; 0.99 (ALGORITHM.md "Data").
+    /// Discount per chunk, not per step; 0.99 (docs/ALGORITHM.md "Data").
     pub gamma: f32,
     /// n-step return length in chunks; 3 for Can/Square/Transport, 5 for Tool Hang
-    /// (ALGORITHM.md "Data").
+    /// (docs/ALGORITHM.md "Data").
     pub n_step: usize,
     /// Ring capacity in transitions; the oldest are evicted first.
     pub capacity: usize,
@@ -73,7 +73,7 @@ pub struct ReplayConfig {
 impl ReplayConfig {
     /// Config with the given shapes and the reference defaults: gamma 0.99, n = 3,
     /// time-outs as terminal, no stored proposals (each would be one `h * A` chunk)
-    /// (ALGORITHM.md "Data").
+    /// (docs/ALGORITHM.md "Data").
     pub fn new(obs_dim: usize, act_dim: usize, horizon: usize, capacity: usize) -> Self {
         Self {
             obs_dim,

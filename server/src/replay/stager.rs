@@ -1,5 +1,5 @@
 //! Per-environment episode staging: steps are held until their episode ends, because the
-//! overlapping chunk transitions and MC returns need the whole episode (ALGORITHM.md "Data").
+//! overlapping chunk transitions and MC returns need the whole episode (docs/ALGORITHM.md "Data").
 
 use std::collections::HashMap;
 
