@@ -78,14 +78,18 @@ class EnvServicer:
     def Step(self, request, context):
         """Executes one or more actions in order (Gymnasium `step` for each), stopping early
         when the episode ends. One action is exactly Gymnasium's `step`; an action chunk
-        costs one round trip.
+        costs one round trip. Without a running episode (before the first Reset, after the
+        episode terminated or was truncated, after Close) it answers FAILED_PRECONDITION
+        ("call Reset") and leaves the simulator untouched; invalid actions are
+        INVALID_ARGUMENT.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Close(self, request, context):
-        """Releases the simulator (Gymnasium `close()`); idempotent.
+        """Releases the simulator (Gymnasium `close()`); idempotent. A Reset afterwards starts
+        a new episode.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
