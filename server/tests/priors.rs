@@ -83,6 +83,20 @@ fn unet_flow_prior_pretrains() {
     pretrained_bc_loss_drops("flow", "unet1d");
 }
 
+/// A fresh agent with its normaliser fitted on `demos`, not pretrained yet.
+fn unpretrained_agent(
+    cfg: dice_server::Config,
+    demos: &[dice_server::replay::Episode],
+) -> dice_server::Agent {
+    let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
+    let act: Vec<f32> = demos
+        .iter()
+        .flat_map(|d| d.actions.iter().copied())
+        .collect();
+    let norm = dice_server::agent::normalize::Normalizer::fit(&obs, 6, &act, 2).unwrap();
+    dice_server::Agent::new(cfg, Device::Cpu, norm).unwrap()
+}
+
 #[test]
 fn pretraining_writes_periodic_checkpoints() {
     tch::set_num_threads(1);
@@ -92,13 +106,7 @@ fn pretraining_writes_periodic_checkpoints() {
         "pretrain.select=\"best_val\"",
     ]);
     let demos = demos(6, 6);
-    let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
-    let act: Vec<f32> = demos
-        .iter()
-        .flat_map(|d| d.actions.iter().copied())
-        .collect();
-    let norm = dice_server::agent::normalize::Normalizer::fit(&obs, 6, &act, 2).unwrap();
-    let mut agent = dice_server::Agent::new(cfg, Device::Cpu, norm).unwrap();
+    let mut agent = unpretrained_agent(cfg, &demos);
     let dir = std::env::temp_dir().join(format!("dice-pretrain-ckpt-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let report = agent.pretrain(&demos, Some(&dir), false).unwrap();
@@ -147,13 +155,7 @@ fn early_stopping_reports_the_checkpoint_it_kept() {
         "pretrain.select_step=100",
     ]);
     let demos = demos(6, 8);
-    let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
-    let act: Vec<f32> = demos
-        .iter()
-        .flat_map(|d| d.actions.iter().copied())
-        .collect();
-    let norm = dice_server::agent::normalize::Normalizer::fit(&obs, 6, &act, 2).unwrap();
-    let mut agent = dice_server::Agent::new(cfg, Device::Cpu, norm).unwrap();
+    let mut agent = unpretrained_agent(cfg, &demos);
     let report = agent.pretrain(&demos, None, false).unwrap();
     assert_eq!(report.steps_run, 200, "{report:?}");
     assert_eq!(report.chosen_step, 100, "{report:?}");
