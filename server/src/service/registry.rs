@@ -376,3 +376,61 @@ pub fn dir_bytes(dir: &Path) -> u64 {
         })
         .unwrap_or(0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn registry(dir: &Path) -> Registry {
+        Registry::new(RegistryOptions {
+            data_dir: dir.to_path_buf(),
+            device: Device::Cpu,
+            limits: BatchLimits {
+                max_rows: 64,
+                max_wait_us: 0,
+            },
+            quota: QuotaLimits {
+                max_concurrent_requests: 8,
+                max_queued_rows: 1024,
+                max_staged_steps: 10_000,
+            },
+            max_agents: 4,
+            durability: None,
+        })
+    }
+
+    #[test]
+    fn ids_in_use_and_missing_checkpoints_get_their_own_codes() {
+        let dir = std::env::temp_dir().join(format!("dice-registry-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("checkpoints/kept")).unwrap();
+        std::fs::write(dir.join("checkpoints/kept/manifest.json"), "{}").unwrap();
+        std::fs::create_dir_all(dir.join("checkpoints/no-manifest")).unwrap();
+        let reg = registry(&dir);
+        // A folder without a manifest is not a saved checkpoint.
+        let names: Vec<_> = reg
+            .saved_checkpoints()
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().to_string())
+            .collect();
+        assert_eq!(names, ["kept"]);
+        assert!(reg.saved_checkpoint_dir("name", "kept").is_ok());
+        let e = reg.saved_checkpoint_dir("name", "gone").unwrap_err();
+        assert!(matches!(e, DiceError::NotFound(_)), "{e}");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("\"gone\"") && msg.contains("saved: kept"),
+            "{msg}"
+        );
+        assert!(
+            !msg.contains(&dir.display().to_string()),
+            "a server path leaked: {msg}"
+        );
+        // A reserved id is taken until the reservation ends.
+        let held = reg.reserve("a").unwrap();
+        let e = reg.reserve("a").err().expect("the id is in use");
+        assert!(matches!(e, DiceError::AlreadyExists(_)), "{e}");
+        drop(held);
+        assert!(reg.reserve("a").is_ok());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
