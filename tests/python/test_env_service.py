@@ -491,3 +491,14 @@ def test_python_serve_env_step_needs_a_running_episode_and_leaves_the_env_alone(
         executed = _step_needs_a_running_episode(server.address, act_dim=1, horizon=100)
     # Refused calls never reached the simulator: it ran exactly the accepted steps.
     assert env.steps == executed
+
+
+def test_runners_refuse_envs_whose_spaces_do_not_match_the_agent(agent):
+    # Pendulum: obs (3,), act (1,); the agent: obs 6, act 2. A ValueError, not an assert
+    # (which `python -O` would drop), naming both shapes and a valid override.
+    envs = SyncVectorEnv([lambda: gym.make("Pendulum-v1")])
+    with pytest.raises(ValueError, match=r"expected \(6,\).*got \(3,\).*task\.obs_dim=3"):
+        dice_rl.VectorRunner(envs, agent)
+    envs.close()
+    with pytest.raises(ValueError, match=r"observation space shape"):
+        dice_rl.EnvRunner(gym.make("Pendulum-v1"), agent)

@@ -76,6 +76,24 @@ def _vector_success(infos: dict[str, Any], n: int) -> Array:
     return out
 
 
+def _check_spaces(obs_space: gym.Space[Any], act_space: gym.Space[Any], agent: Agent) -> None:
+    """Raises ValueError unless the env's flat spaces match the agent's dims."""
+    for what, space, dim, key in (
+        ("observation", obs_space, agent.obs_dim, "task.obs_dim"),
+        ("action", act_space, agent.act_dim, "task.act_dim"),
+    ):
+        if space.shape != (dim,):
+            hint = (
+                f"create the agent with -s {key}={space.shape[0]}"
+                if space.shape is not None and len(space.shape) == 1
+                else "flatten it to one dimension first"
+            )
+            raise ValueError(
+                f"{what} space shape: expected ({dim},) (the agent's {key}), got {space.shape}: "
+                f"{hint}"
+            )
+
+
 class VectorRunner:
     """Runs a `VectorEnv` with an `Agent`; each env executes its chunks from index 0.
 
@@ -143,16 +161,7 @@ class VectorRunner:
             envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         )
         self.horizon = agent.horizon
-        obs_shape = self.single_observation_space.shape
-        act_shape = self.single_action_space.shape
-        assert obs_shape == (agent.obs_dim,), (
-            f"observation shape {obs_shape} does not match the agent's obs_dim "
-            f"{agent.obs_dim}: create the agent with task.obs_dim={obs_shape}"
-        )
-        assert act_shape == (agent.act_dim,), (
-            f"action shape {act_shape} does not match the agent's act_dim {agent.act_dim}: "
-            "create the agent with the env's task.act_dim"
-        )
+        _check_spaces(self.single_observation_space, self.single_action_space, agent)
         self.mode, self.k, self.act_seed = mode, k, act_seed
         self.push_transitions, self.end_on_success = push, end_on_success
         self._bounds = _bounds(self.single_action_space) if clip_actions else None
@@ -409,6 +418,7 @@ class EnvRunner:
     ) -> None:
         self.env, self.agent = env, agent
         self.observation_space, self.action_space = env.observation_space, env.action_space
+        _check_spaces(self.observation_space, self.action_space, agent)
         self._bounds = _bounds(self.action_space) if clip_actions else None
         self.horizon = agent.horizon
         self.mode, self.k, self.act_seed = mode, k, act_seed
