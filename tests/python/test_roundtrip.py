@@ -32,9 +32,12 @@ def test_launch_server_is_healthy_and_stops_once(tmp_path):
     assert srv.running
     assert srv.close() == 0  # SIGTERM is a clean shutdown
     assert not srv.running and srv.close() == 0
-    with pytest.raises(dice_rl.DiceError) as exc:
+    with pytest.raises(ConnectionError) as exc:
         dice_rl.server_info(srv.address, timeout=5)
+    assert isinstance(exc.value, dice_rl.UnavailableError)
     assert exc.value.code == grpc.StatusCode.UNAVAILABLE
+    assert f"cannot reach {srv.address}" in exc.value.message
+    assert "is `dice serve` running there?" in exc.value.message
 
 
 def test_dice_demos_writes_a_file_python_reads(tmp_path):

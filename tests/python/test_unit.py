@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import doctest
 import importlib
+import pickle
 import signal
 import subprocess
 import sys
@@ -152,12 +153,21 @@ def test_status_codes_map_to_python_exceptions():
         5: (dice_rl.NotFoundError, LookupError),
         9: (dice_rl.FailedPreconditionError, RuntimeError),
         8: (dice_rl.ResourceExhaustedError, RuntimeError),
+        6: (dice_rl.AlreadyExistsError, ValueError),
+        14: (dice_rl.UnavailableError, ConnectionError),
+        4: (dice_rl.DeadlineExceededError, TimeoutError),
+        16: (dice_rl.UnauthenticatedError, PermissionError),
+        7: (dice_rl.PermissionDeniedError, PermissionError),
     }
     for code, (cls, builtin) in cases.items():
         err = from_code(code, "obs.shape: expected [-1, 6], got [1, 5]", "r1")
         assert type(err) is cls and isinstance(err, builtin)
         assert isinstance(err, dice_rl.DiceError) and err.code.value[0] == code
         assert "expected [-1, 6]" in str(err) and err.request_id == "r1"
+        # Picklable, as a worker process sending it to its parent needs.
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is cls and back.code == err.code and str(back) == str(err)
+        assert back.request_id == "r1"
     other = from_code(grpc.StatusCode.INTERNAL, "boom")
     assert type(other) is dice_rl.DiceError and other.code == grpc.StatusCode.INTERNAL
 

@@ -29,11 +29,15 @@ from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.env_server import EnvServer, RemoteEnv, ServerTls, serve_env
 from dice_rl.errors import (
     AlreadyExistsError,
+    DeadlineExceededError,
     DiceError,
     FailedPreconditionError,
     InvalidArgumentError,
     NotFoundError,
+    PermissionDeniedError,
     ResourceExhaustedError,
+    UnauthenticatedError,
+    UnavailableError,
 )
 from dice_rl.gym import EnvRunner, VectorRunner
 from dice_rl.server import Server, find_binary, launch_server
@@ -48,6 +52,7 @@ __all__ = [
     "Agent",
     "AlreadyExistsError",
     "Credentials",
+    "DeadlineExceededError",
     "DiceError",
     "EnvRunner",
     "EnvServer",
@@ -55,12 +60,15 @@ __all__ = [
     "FailedPreconditionError",
     "InvalidArgumentError",
     "NotFoundError",
+    "PermissionDeniedError",
     "PretrainProgress",
     "PushResult",
     "RemoteEnv",
     "ResourceExhaustedError",
     "Server",
     "ServerTls",
+    "UnauthenticatedError",
+    "UnavailableError",
     "UploadResult",
     "VectorRunner",
     "box_from_spec",

@@ -91,11 +91,13 @@ def open_channel(
     )
 
 
-def _call(fn: Callable[..., _T], request: Any, timeout: float | None = None) -> _T:
+def _call(
+    fn: Callable[..., _T], request: Any, timeout: float | None = None, address: str | None = None
+) -> _T:
     try:
         return fn(request, timeout=timeout)
     except grpc.RpcError as err:
-        raise from_rpc_error(err) from None
+        raise from_rpc_error(err, address) from None
 
 
 def server_info(
@@ -104,7 +106,7 @@ def server_info(
     """Version, limits and presets of the server at `address`."""
     with make_channel(address, credentials=credentials) as channel:
         stub = agent_pb2_grpc.AgentStub(channel)
-        return _call(stub.GetServerInfo, agent_pb2.GetServerInfoRequest(), timeout)
+        return _call(stub.GetServerInfo, agent_pb2.GetServerInfoRequest(), timeout, address)
 
 
 def list_checkpoints(
@@ -113,7 +115,7 @@ def list_checkpoints(
     """The checkpoints in the data directory of the server at `address`."""
     with make_channel(address, credentials=credentials) as channel:
         stub = agent_pb2_grpc.AgentStub(channel)
-        reply = _call(stub.ListCheckpoints, agent_pb2.ListCheckpointsRequest(), timeout)
+        reply = _call(stub.ListCheckpoints, agent_pb2.ListCheckpointsRequest(), timeout, address)
         return list(reply.checkpoints)
 
 
@@ -376,7 +378,7 @@ class Agent:
             background_training=background_training,
         )
         with make_channel(address, credentials=credentials) as channel:
-            info = _call(agent_pb2_grpc.AgentStub(channel).CreateAgent, req, timeout)
+            info = _call(agent_pb2_grpc.AgentStub(channel).CreateAgent, req, timeout, address)
         return cls(address, info.agent_id, timeout=timeout, credentials=credentials, _info=info)
 
     # -- description ------------------------------------------------------------------
@@ -702,7 +704,7 @@ class Agent:
     def _unary(self, fn: Callable[..., _T], request: Any) -> _T:
         if self._closed:
             raise ValueError(f"{self!r} is closed")
-        return _call(fn, request, self.timeout)
+        return _call(fn, request, self.timeout, self.address)
 
 
 def _fields(msg: agent_pb2.ActRequest) -> dict[str, Any]:

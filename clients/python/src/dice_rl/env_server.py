@@ -448,7 +448,7 @@ class RemoteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         try:
             return fn(request, timeout=self.timeout)
         except grpc.RpcError as err:
-            raise from_rpc_error(err) from None
+            raise from_rpc_error(err, self.address, "dice serve-env` or `serve_env") from None
 
     def __repr__(self) -> str:
         return f"<RemoteEnv {self.env_spec.env_id} at {self.address}>"
