@@ -143,7 +143,7 @@ def test_finetune_then_resume(
     assert "pretrained 30 steps" in (out / "log.txt").read_text()
 
     # A second run into the same dir without --resume is refused.
-    assert main(finetune(out, 160)) == 1
+    assert main(finetune(out, 160)) == 2
     assert "--resume" in capsys.readouterr().err
 
     resumed = run_cli(finetune(out, 240, "--resume"), capsys)

@@ -193,7 +193,7 @@ def test_malformed_files_name_the_dataset_and_write_nothing(tmp_path, capsys, da
         read_hdf5(path)
     assert str(path) in str(exc.value)
     out = tmp_path / "out.pb"
-    assert main(["demos", "convert", str(path), str(out)]) == 1
+    assert main(["demos", "convert", str(path), str(out)]) == 2
     assert message.split(":")[0].replace("\\", "") in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.hdf5"]
 
@@ -257,7 +257,7 @@ def test_upload_to_a_real_server(server, tmp_path, capsys):
         wrong = tmp_path / "wrong.hdf5"
         write_hdf5(wrong, synthetic(2), env_args={})
         assert main(["demos", "upload", str(wrong), "--server", server.address, "--agent",
-                     agent.agent_id]) == 1  # fmt: skip
+                     agent.agent_id]) == 2  # fmt: skip
         assert "obs/act dims (9, 3)" in capsys.readouterr().err
         assert agent.describe().pending_demos == 8
     finally:
@@ -265,7 +265,7 @@ def test_upload_to_a_real_server(server, tmp_path, capsys):
     # A refused upload to an agent made with --create deletes that agent again.
     before = agent_ids(server.address)
     external = ["-s", 'prior.kind="external"', "-s", "replay.proposal_cache=4"]
-    assert main([*argv, *external]) == 1  # external prior: demos need proposals
+    assert main([*argv, *external]) == 2  # external prior: demos need proposals
     assert "proposal_noise" in capsys.readouterr().err
     assert agent_ids(server.address) == before
 
@@ -349,7 +349,7 @@ def test_generate_keeps_successes_with_derived_seeds(reach, tmp_path, capsys):
     assert [e.terminated for e in read_hdf5(keep)[0]] == [True, False, True]
 
     few = tmp_path / "few.hdf5"
-    assert main([*argv, "--out", str(few), "--max-attempts", "4"]) == 1
+    assert main([*argv, "--out", str(few), "--max-attempts", "4"]) == 2
     assert "2 of 3 episodes kept after 4 attempts" in capsys.readouterr().err
     assert not few.exists()
 
@@ -372,3 +372,13 @@ def test_generate_robosuite_lift(tmp_path, capsys):
     # The robomimic key order reads it back the same way.
     again, _ = read_hdf5(out, obs_keys=list(ROBOMIMIC_LOW_DIM_KEYS))
     assert_same(episodes, again)
+
+
+def test_demos_info_on_a_file_that_is_not_a_demo_file_is_one_line_and_exit_2(tmp_path, capsys):
+    junk = tmp_path / "junk.pb"
+    junk.write_bytes(bytes(range(256)) * 8)
+    assert main(["demos", "info", str(junk)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("dice-rl: error: ") and str(junk) in err
+    assert "is this a demo file" in err or "runs past the end" in err

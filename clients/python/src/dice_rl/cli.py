@@ -64,7 +64,7 @@ ROBOSUITE_NAMES = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssembly
 
 
 class CliError(Exception):
-    """A failure reported as `dice-rl: error: MESSAGE` with exit status 1."""
+    """A failure reported as `dice-rl: error: MESSAGE` with exit status 2."""
 
 
 def rollout(env: Any, expert: tasks.Expert, seed: int) -> tuple[Episode, bool, np.ndarray | None]:
@@ -375,8 +375,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.run(args))
     except (CliError, DiceError, ValueError, OSError) as err:
+        # One line and exit status 2, as argparse does for a bad command line.
         print(f"dice-rl: error: {err}", file=sys.stderr)
-        return 1
+        return 2
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from google.protobuf.message import DecodeError
 
 from dice_rl._proto.dice.v1 import agent_pb2
 from dice_rl.tensor import to_numpy, to_tensor
@@ -136,7 +137,8 @@ def iter_episodes(path: str | os.PathLike[str]) -> Iterator[agent_pb2.Episode]:
     """Yields the `dice.v1.Episode` messages of a demo file in order.
 
     Raises:
-        ValueError: The file ends inside a length prefix or a message.
+        ValueError: The file ends inside a length prefix or a message, or a message is not
+            an `Episode`.
     """
     with open(path, "rb") as f:
         buf = f.read()
@@ -158,11 +160,31 @@ def iter_episodes(path: str | os.PathLike[str]) -> Iterator[agent_pb2.Episode]:
                 f"({len(buf)} bytes)"
             )
         msg = agent_pb2.Episode()
-        msg.ParseFromString(buf[pos : pos + size])
+        try:
+            msg.ParseFromString(buf[pos : pos + size])
+        except DecodeError as err:
+            raise ValueError(
+                f"{os.fspath(path)}: the {size} bytes at byte {pos} are not a dice.v1.Episode "
+                f"({err}); is this a demo file (dice-rl demos generate, dice demos)?"
+            ) from None
         pos += size
         yield msg
 
 
 def load_episodes(path: str | os.PathLike[str]) -> list[Episode]:
-    """Reads every episode of a demo file (see the module docstring for the format)."""
-    return [Episode.from_proto(m) for m in iter_episodes(path)]
+    """Reads every episode of a demo file (see the module docstring for the format).
+
+    Raises:
+        ValueError: As `iter_episodes`, or an episode's tensors are malformed (the error
+            names the file and the episode).
+    """
+    episodes = []
+    for i, msg in enumerate(iter_episodes(path)):
+        try:
+            episodes.append(Episode.from_proto(msg))
+        except ValueError as err:
+            raise ValueError(
+                f"{os.fspath(path)}: episode {i}: {err}; is this a demo file (dice-rl demos "
+                "generate, dice demos)?"
+            ) from None
+    return episodes
