@@ -75,6 +75,16 @@ def test_default_preset_per_task() -> None:
         tasks.default_preset("lift")
 
 
+def test_a_misspelt_task_fails_first_naming_the_flag_and_the_close_match(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    assert main(["finetune", "--task", "robosuite/lfit", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--task: unknown robosuite task 'lfit'" in err and "'robosuite/lift'" in err
+    assert not out.exists(), "nothing is created before the task is known"
+
+
 def test_preset_is_the_tasks_with_the_size_overlay_and_cpu_overrides_go_first() -> None:
     def parse(*argv: str):
         return build_parser().parse_args(["finetune", "--task", "robosuite/can", *argv])

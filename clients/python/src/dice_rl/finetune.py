@@ -398,7 +398,7 @@ def run(args: argparse.Namespace) -> int:
     Args:
         args: Parsed options of `add_arguments`.
     """
-    tasks.parse_task(args.task)
+    tasks.check_task(args.task, "--task")  # before any folder, server or env
     final_eval = args.final_eval_episodes
     if min(args.num_envs, args.eval_every, args.eval_episodes, final_eval or 1) < 1 or (
         args.env_steps < 0

@@ -20,13 +20,14 @@ Example:
 
 from __future__ import annotations
 
+import difflib
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Expert", "default_preset", "make_env", "make_expert", "parse_task"]
+__all__ = ["Expert", "check_task", "default_preset", "make_env", "make_expert", "parse_task"]
 
 FAMILIES = ("robosuite", "metaworld", "gym")
 PRESETS: dict[str, str] = {
@@ -53,6 +54,44 @@ def parse_task(task: str) -> tuple[str, str]:
     family, sep, name = task.partition("/")
     if not sep or not name or family not in FAMILIES:
         raise ValueError(f"task: expected one of {[f + '/<name>' for f in FAMILIES]}, got {task!r}")
+    return family, name
+
+
+def task_names(family: str) -> list[str]:
+    """The names a family accepts (Meta-World's and Gymnasium's from their registries)."""
+    if family == "robosuite":
+        from dice_rl.envs.robosuite import TASKS
+
+        return sorted(TASKS)
+    if family == "metaworld":
+        from dice_rl.envs.metaworld import task_names as metaworld_names
+
+        return metaworld_names()
+    return sorted(gym.envs.registry)
+
+
+def check_task(task: str, field: str = "task") -> tuple[str, str]:
+    """`parse_task`, and the name must exist in its family.
+
+    Otherwise a `ValueError` names `field`, the known names and the closest one, before any
+    env is built or folder made.
+
+    Example:
+        >>> check_task("robosuite/lfit", "--task")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: --task: unknown robosuite task 'lfit' (...); did you mean 'robosuite/lift'?
+    """
+    try:
+        family, name = parse_task(task)
+    except ValueError as err:
+        raise ValueError(f"{field}: {str(err).removeprefix('task: ')}") from None
+    names = task_names(family)
+    if name not in names:
+        close = difflib.get_close_matches(name, names, n=1)
+        known = ", ".join(names) if len(names) <= 20 else f"{len(names)} registered names"
+        hint = f"; did you mean '{family}/{close[0]}'?" if close else ""
+        raise ValueError(f"{field}: unknown {family} task {name!r} (known: {known}){hint}")
     return family, name
 
 
