@@ -321,6 +321,8 @@ def reach(monkeypatch):
 
     monkeypatch.setattr(tasks, "make_env", make_env)
     monkeypatch.setattr(tasks, "make_expert", lambda task, noise: ReachExpert())
+    # Registered, so the task id is known (`dice-rl` checks it before building anything).
+    monkeypatch.setitem(gym.envs.registry, "Reach-v0", gym.envs.registration.EnvSpec("Reach-v0"))
     return envs
 
 
@@ -382,3 +384,16 @@ def test_demos_info_on_a_file_that_is_not_a_demo_file_is_one_line_and_exit_2(tmp
     assert len(err.splitlines()) == 1, err
     assert err.startswith("dice-rl: error: ") and str(junk) in err
     assert "is this a demo file" in err or "runs past the end" in err
+
+
+def test_generate_follows_the_out_suffix_and_refuses_others(reach, tmp_path, capsys):
+    argv = ["demos", "generate", "--task", "gym/Reach-v0", "--episodes", "2", "--seed", "10"]
+    pb = tmp_path / "reach.pb"
+    assert main([*argv, "--out", str(pb)]) == 0
+    episodes = dice_rl.load_episodes(pb)  # a dice.v1.Episode file, not HDF5
+    assert len(episodes) == 2 and all(e.terminated for e in episodes)
+    capsys.readouterr()
+    assert main([*argv, "--out", str(tmp_path / "reach.json")]) == 2
+    err = capsys.readouterr().err
+    assert "--out: expected a .hdf5 / .h5" in err and "reach.json" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["reach.pb"]

@@ -170,9 +170,35 @@ def _dims(path: str, episodes: Sequence[Episode]) -> tuple[int, int]:
     return int(episodes[0].obs.shape[-1]), int(episodes[0].actions.shape[-1])
 
 
+def _demo_file(path: str, flag: str) -> str:
+    """`path` if its suffix names a demo format (.hdf5 / .h5: robomimic; .pb: dice.v1.Episode)."""
+    if not (is_hdf5(path) or Path(path).suffix.lower() == ".pb"):
+        raise CliError(
+            f"{flag}: expected a .hdf5 / .h5 (robomimic layout) or .pb (dice.v1.Episode) file "
+            f"name, got {path!r}"
+        )
+    return path
+
+
+def _write(path: str, episodes: Sequence[Episode], **hdf5: Any) -> None:
+    """Writes `episodes` in the format `path`'s suffix names, atomically."""
+    if is_hdf5(path):
+        write_hdf5(path, episodes, **hdf5)
+        return
+    out = Path(path)
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        save_episodes(tmp, episodes)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def _generate(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise CliError("--episodes must be at least 1")
+    _demo_file(args.out, "--out")
+    tasks.check_task(args.task, "--task")
     max_attempts = args.max_attempts or 4 * args.episodes + 10
     env = tasks.make_env(args.task)
     kept: list[Episode] = []
@@ -201,9 +227,9 @@ def _generate(args: argparse.Namespace) -> int:
         env.close()
     obs_keys = obs_keys_for(args.task, int(kept[0].obs.shape[-1]))
     has_states = all(s is not None for s in states)
-    write_hdf5(
+    _write(
         args.out, kept, env_args=env_args, obs_keys=obs_keys,
-        states=states if has_states else None,  # type: ignore[arg-type]
+        states=states if has_states else None,
     )  # fmt: skip
     summary = {
         "episodes": len(kept),
@@ -259,18 +285,10 @@ def _upload(args: argparse.Namespace) -> int:
 
 
 def _convert(args: argparse.Namespace) -> int:
+    _demo_file(args.output, "output")
     episodes, meta = _read(args.input, args.obs_keys)
-    if is_hdf5(args.output):
-        env_args = json.loads(args.env_args) if args.env_args else meta.get("env_args", {})
-        write_hdf5(args.output, episodes, env_args=env_args, obs_keys=meta.get("obs_keys"))
-    else:
-        out = Path(args.output)
-        tmp = out.with_name(f".{out.name}.tmp")
-        try:
-            save_episodes(tmp, episodes)
-            os.replace(tmp, out)
-        finally:
-            tmp.unlink(missing_ok=True)
+    env_args = json.loads(args.env_args) if args.env_args else meta.get("env_args", {})
+    _write(args.output, episodes, env_args=env_args, obs_keys=meta.get("obs_keys"))
     steps = sum(len(e) for e in episodes)
     print(json.dumps({"episodes": len(episodes), "steps": steps, "out": args.output}))
     return 0
@@ -321,7 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--episodes", type=int, default=50, help="episodes to keep")
     g.add_argument("--noise", type=float, default=0.0, help="expert action noise (std)")
     g.add_argument("--seed", type=int, default=0, help="attempt i is seeded SEED + i")
-    g.add_argument("--out", required=True, help="output .hdf5 file")
+    g.add_argument(
+        "--out", required=True,
+        help="output file: .hdf5 / .h5 (robomimic layout, sim states) or .pb (dice.v1.Episode)",
+    )  # fmt: skip
     g.add_argument("--keep-failures", action="store_true", help="keep unsuccessful episodes")
     g.add_argument("--max-attempts", type=int, default=None, help="default 4 * episodes + 10")
     g.set_defaults(run=_generate)
