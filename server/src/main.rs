@@ -212,6 +212,16 @@ impl ServeLimits {
 }
 
 /// Binds `addr` and prints the bound address (the line scripts wait for).
+/// Creates `dir` if needed and proves it writable, so a bad data folder fails at start-up
+/// rather than at the first checkpoint.
+fn check_writable(dir: &std::path::Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let probe = dir.join(format!(".write-probe-{}", std::process::id()));
+    std::fs::write(&probe, b"").with_context(|| format!("{} is not writable", dir.display()))?;
+    std::fs::remove_file(&probe).with_context(|| format!("removing {}", probe.display()))?;
+    Ok(())
+}
+
 async fn bind(addr: &str) -> Result<tokio::net::TcpListener> {
     let listener = tokio::net::TcpListener::bind(addr)
         .await
@@ -330,11 +340,14 @@ enum BenchCmd {
 
 fn main() -> Result<()> {
     limit_malloc_arenas();
+    use std::io::IsTerminal;
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only for a person at a terminal, not in piped logs.
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
     let cli = Cli::parse();
     if cli.threads > 0 {
@@ -496,7 +509,9 @@ fn main() -> Result<()> {
             let mut opts = limits.options(resume.clone().unwrap_or(data_dir), device);
             opts.settings = settings;
             opts.resume = resume.is_some();
-            tracing::info!(device = %describe(device), ?opts, "serving");
+            check_writable(&opts.data_dir).context("--data-dir")?;
+            tracing::info!(device = %describe(device), data_dir = %opts.data_dir.display(), "serving");
+            tracing::debug!(?opts, "server options");
             runtime()?.block_on(async {
                 let shutdown = shutdown_signal()?;
                 let listener = bind(&addr).await?;

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+
 import grpc
 import numpy as np
 import pytest
@@ -9,7 +11,16 @@ import tomllib
 
 import dice_rl
 
-from conftest import SMALL, new_agent, proposals, run_dice, start_server, with_proposals
+from conftest import (
+    CHILD_ENV,
+    SMALL,
+    dice_binary,
+    new_agent,
+    proposals,
+    run_dice,
+    start_server,
+    with_proposals,
+)
 
 MODES = ("prior_only", "residual", "best_of_n")
 
@@ -290,3 +301,16 @@ def test_external_prior_scores_the_clients_proposals_and_trains_on_them(server, 
         assert out["grad_steps"] == 3 and np.isfinite(out["losses"]["critic/loss"])
     finally:
         a.delete()
+
+
+def test_serve_refuses_a_data_dir_it_cannot_write_before_listening(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    for bad in ("/proc/dice-no-such-dir", str(blocker / "data")):
+        proc = subprocess.run(
+            [str(dice_binary()), "serve", "--data-dir", bad, "--addr", "127.0.0.1:0"],
+            capture_output=True, text=True, timeout=60, env={**CHILD_ENV, "RUST_BACKTRACE": "0"},
+        )  # fmt: skip
+        assert proc.returncode != 0
+        assert "listening on" not in proc.stdout
+        assert "--data-dir" in proc.stderr and bad in proc.stderr, proc.stderr
