@@ -134,6 +134,14 @@ def test_act_rejects_k_over_max_k(agent, demos):
     _still_serves(agent, demos[0].obs[:1])
 
 
+@pytest.mark.parametrize(("field", "value"), [("k", -1), ("k", 0), ("k", 2.5), ("seed", -3)])
+def test_act_arguments_out_of_range_are_named_before_sending(agent, demos, field, value):
+    before = _stored(agent)
+    with pytest.raises(ValueError, match=rf"^{field}: expected an integer .* got {value!r}$"):
+        agent.act(demos[0].obs[:1], mode="best_of_n", **{field: value})
+    assert _stored(agent) == before  # nothing reached the server
+
+
 def test_act_before_pretraining_fails_precondition(server, demos):
     fresh = dice_rl.Agent.create(server.address, "builtin", SMALL)
     try:

@@ -274,6 +274,12 @@ def act_request(
         raise ValueError(
             f"mode: expected one of {sorted(m for m in _MODES if m)} or None, got {mode!r}"
         )
+    if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1):
+        raise ValueError(f"k: expected an integer >= 1, or None for the agent's act.k; got {k!r}")
+    if seed is not None and (
+        isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**64
+    ):
+        raise ValueError(f"seed: expected an integer in [0, 2**64) or None, got {seed!r}")
     rows = np.asarray(obs, dtype=np.float32)
     if rows.ndim == 1:
         rows = rows[None]
