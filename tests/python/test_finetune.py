@@ -209,3 +209,26 @@ def test_sigterm_stops_the_local_server(tmp_path: Path) -> None:
             proc.kill()
     time.sleep(1)
     assert processes_mentioning(str(out / "server")) == []
+
+
+def test_a_missing_optional_package_fails_first_with_its_install_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+
+    def without_matplotlib(name: str, *args: object) -> object:
+        return None if name == "matplotlib" else real(name, *args)
+
+    monkeypatch.setattr(importlib.util, "find_spec", without_matplotlib)
+    out = tmp_path / "run"
+    assert main(["finetune", "--task", "robosuite/lift", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "dice-rl: error: matplotlib is not installed; install it with: pip install 'dice-rl[data]'"
+    )
+    assert not out.exists()
+    with pytest.raises(ModuleNotFoundError, match=r"pip install --no-deps metaworld==3\.1\.1"):
+        monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None)
+        tasks.require_packages("metaworld")

@@ -199,6 +199,8 @@ def _generate(args: argparse.Namespace) -> int:
         raise CliError("--episodes must be at least 1")
     _demo_file(args.out, "--out")
     tasks.check_task(args.task, "--task")
+    if is_hdf5(args.out):
+        tasks.require_packages("h5py")
     max_attempts = args.max_attempts or 4 * args.episodes + 10
     env = tasks.make_env(args.task)
     kept: list[Episode] = []
@@ -395,7 +397,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         previous = signal.signal(signal.SIGTERM, _raise_exit)
     try:
         return int(args.run(args))
-    except (CliError, DiceError, ValueError, OSError) as err:
+    except (CliError, DiceError, ValueError, OSError, ImportError) as err:
         # One line and exit status 2, as argparse does for a bad command line.
         print(f"dice-rl: error: {err}", file=sys.stderr)
         return 2

@@ -399,6 +399,10 @@ def run(args: argparse.Namespace) -> int:
         args: Parsed options of `add_arguments`.
     """
     tasks.check_task(args.task, "--task")  # before any folder, server or env
+    # The curve is drawn at the first evaluation, robomimic files are read with h5py.
+    from dice_rl.robomimic import is_hdf5
+
+    tasks.require_packages("matplotlib", *(["h5py"] if args.demos and is_hdf5(args.demos) else []))
     final_eval = args.final_eval_episodes
     if min(args.num_envs, args.eval_every, args.eval_episodes, final_eval or 1) < 1 or (
         args.env_steps < 0

@@ -21,13 +21,32 @@ Example:
 from __future__ import annotations
 
 import difflib
+import importlib.util
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Expert", "check_task", "default_preset", "make_env", "make_expert", "parse_task"]
+__all__ = [
+    "Expert",
+    "check_task",
+    "default_preset",
+    "make_env",
+    "make_expert",
+    "parse_task",
+    "require_packages",
+]
+
+# Optional package -> the line that installs it (metaworld pins a mujoco that clashes with
+# robosuite's, so it goes in without its dependencies).
+INSTALL: dict[str, str] = {
+    "robosuite": "pip install 'dice-rl[robosuite]'",
+    "metaworld": "pip install 'dice-rl[mujoco]' && pip install --no-deps metaworld==3.1.1",
+    "mujoco": "pip install 'dice-rl[mujoco]'",
+    "matplotlib": "pip install 'dice-rl[data]'",
+    "h5py": "pip install 'dice-rl[data]'",
+}
 
 FAMILIES = ("robosuite", "metaworld", "gym")
 PRESETS: dict[str, str] = {
@@ -86,6 +105,7 @@ def check_task(task: str, field: str = "task") -> tuple[str, str]:
         family, name = parse_task(task)
     except ValueError as err:
         raise ValueError(f"{field}: {str(err).removeprefix('task: ')}") from None
+    require_packages(*task_packages(task))
     names = task_names(family)
     if name not in names:
         close = difflib.get_close_matches(name, names, n=1)
@@ -93,6 +113,26 @@ def check_task(task: str, field: str = "task") -> tuple[str, str]:
         hint = f"; did you mean '{family}/{close[0]}'?" if close else ""
         raise ValueError(f"{field}: unknown {family} task {name!r} (known: {known}){hint}")
     return family, name
+
+
+def require_packages(*names: str) -> None:
+    """Fails fast when an optional package is missing.
+
+    Raises `ModuleNotFoundError` with the install line of the first of `names` that is not
+    installed, before any work starts (not at the first evaluation minutes later).
+    """
+    for name in names:
+        if importlib.util.find_spec(name) is None:
+            line = INSTALL.get(name, f"pip install {name}")
+            raise ModuleNotFoundError(
+                f"{name} is not installed; install it with: {line}", name=name
+            )
+
+
+def task_packages(task: str) -> tuple[str, ...]:
+    """The optional packages the env adapter of `task` imports."""
+    family, _ = parse_task(task)
+    return {"robosuite": ("robosuite",), "metaworld": ("metaworld",)}.get(family, ())
 
 
 def default_preset(task: str) -> str:
