@@ -69,6 +69,23 @@ async fn raw(addr: &str, token: Option<&str>) -> Raw<AuthChannel> {
     Raw::with_interceptor(channel, Bearer::new(token).expect("token"))
 }
 
+/// The server's overall health, asked in plaintext without a token.
+async fn health_without_token(
+    addr: &str,
+) -> Result<tonic_health::pb::HealthCheckResponse, tonic::Status> {
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+        .expect("uri")
+        .connect()
+        .await
+        .expect("connect");
+    tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .map(tonic::Response::into_inner)
+}
+
 fn code<T>(r: Result<tonic::Response<T>, tonic::Status>) -> Code {
     r.map_or_else(|s| s.code(), |_| Code::Ok)
 }
@@ -222,18 +239,9 @@ async fn every_rpc_checks_the_token_and_its_role() {
         }
     }
     // Health stays open for probes; errors never echo a token.
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
-        .unwrap()
-        .connect()
+    let health = health_without_token(&server.addr)
         .await
-        .unwrap();
-    let health = tonic_health::pb::health_client::HealthClient::new(channel)
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: String::new(),
-        })
-        .await
-        .expect("health without a token")
-        .into_inner();
+        .expect("health without a token");
     assert_eq!(
         health.status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
@@ -422,16 +430,7 @@ async fn the_env_service_takes_the_same_tokens_and_tls() {
         .expect("an actor token connects");
     assert_eq!(env.reset(Some(1)).await.expect("reset").len(), 6);
     // Health stays open for probes.
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let health = tonic_health::pb::health_client::HealthClient::new(channel)
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: String::new(),
-        })
-        .await;
+    let health = health_without_token(&server.addr).await;
     assert!(health.is_ok(), "{health:?}");
     drop(server);
 
