@@ -6,12 +6,15 @@
 # (2,000 transitions) to fill in about a minute, so memory must level off after.
 #
 #   bash bench/load.sh [extra `dice bench load` args, e.g. --seconds 120 --clients 32]
+#   bash bench/load.sh --duration 1800      # the soak: RSS trend over the last 20 minutes
 #
 # Builds nothing. Environment:
 #   DICE_BIN   the binary                          (default target/release/dice)
 #   THREADS    libtorch intra-op threads (server)  (default 2)
 # The last line is JSON: requests, errors by code, p50/p99 latency overall and per kind,
-# the server's RSS at start / end / peak and over the part of the run with the replay full.
+# the server's RSS at start / end / peak and over the part of the run with the replay full,
+# and its least-squares trend over the trailing `--rss-window` seconds (default 1200) with
+# the replay full, as MiB/min and as the fitted change in % of the mean (target: within 2%).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -40,5 +43,7 @@ for k, v in r["kinds"].items():
 print(f'server RSS {r["rss_start_mib"]:.0f} MiB at start, {r["rss_end_mib"]:.0f} at end, peak {r["rss_max_mib"]:.0f}; '
       f'replay full: {r["rss_full_first_mib"]:.0f} -> {r["rss_full_last_mib"]:.0f} MiB; '
       f'{r["online_transitions"]} online transitions, {r["grad_steps"]} gradient steps')
+print(f'RSS trend over the last {r["rss_window_s"]:.0f} s with the replay full: '
+      f'{r["rss_slope_mib_per_min"]:+.2f} MiB/min, {r["rss_window_change_pct"]:+.2f}% of its mean')
 print(json.dumps(r))
 PY

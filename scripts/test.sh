@@ -18,8 +18,8 @@ cargo clippy --release --locked --all-targets -- -D warnings
 # OpenMP pools never oversubscribe the machine.
 cargo test --release --locked -- --test-threads=2
 
-ruff check clients/python tests/python
-ruff format --check clients/python tests/python
+ruff check clients/python tests/python bench
+ruff format --check clients/python tests/python bench
 # pytest exits 5 when it collects nothing: that is a broken suite here, not a pass.
 status=0
 python -m pytest -q tests/python || status=$?

@@ -313,9 +313,13 @@ enum BenchCmd {
         /// Concurrent clients.
         #[arg(long, default_value_t = 64)]
         clients: usize,
-        /// Timed seconds.
-        #[arg(long, default_value_t = 120.0)]
+        /// Timed seconds (`--duration` is the same).
+        #[arg(long, alias = "duration", default_value_t = 120.0)]
         seconds: f64,
+        /// Trailing seconds over which the RSS trend is fitted (the soak reports the
+        /// last 20 minutes of a 30-minute run).
+        #[arg(long, default_value_t = 1_200.0)]
+        rss_window: f64,
         /// Server process id, for its RSS (0: not measured).
         #[arg(long, default_value_t = 0)]
         server_pid: u32,
@@ -471,6 +475,7 @@ fn main() -> Result<()> {
                     server,
                     clients,
                     seconds,
+                    rss_window,
                     server_pid,
                     replay_capacity,
                     token,
@@ -484,6 +489,8 @@ fn main() -> Result<()> {
                 seconds,
                 server_pid,
                 replay_capacity,
+                rss_window_s: rss_window,
+                progress: std::io::stderr().is_terminal(),
                 seed,
             };
             let report = runtime()?.block_on(bench_load(&opts))?;

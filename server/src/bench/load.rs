@@ -25,6 +25,11 @@ pub struct LoadOptions {
     pub server_pid: u32,
     /// Replay capacity of the agent (small, so the run fills it and RSS must level off).
     pub replay_capacity: usize,
+    /// Trailing seconds over which the RSS trend is fitted (cut to the part with the replay
+    /// full when that is shorter).
+    pub rss_window_s: f64,
+    /// A progress bar on stderr.
+    pub progress: bool,
     /// Seed.
     pub seed: u64,
 }
@@ -67,6 +72,14 @@ pub struct LoadReport {
     pub rss_full_first_mib: f64,
     /// See `rss_full_first_mib`.
     pub rss_full_last_mib: f64,
+    /// Seconds of the trailing window the RSS trend was fitted over (replay full in all of
+    /// it; 0 when the replay never filled).
+    pub rss_window_s: f64,
+    /// Least-squares slope of RSS over that window, MiB per minute.
+    pub rss_slope_mib_per_min: f64,
+    /// The fitted change over the window as a percentage of its mean RSS (flat within 2%
+    /// is the soak target).
+    pub rss_window_change_pct: f64,
     /// Online transitions at the end (== capacity when the replay filled).
     pub online_transitions: u64,
     /// Gradient steps taken during the run.
@@ -91,6 +104,46 @@ struct Tally {
     latency: BTreeMap<&'static str, Vec<f64>>,
     errors: BTreeMap<String, u64>,
     requests: u64,
+}
+
+/// Least-squares slope of `y` over `x` (0 with fewer than two distinct `x`).
+fn slope(points: &[(f64, f64)]) -> f64 {
+    let n = points.len() as f64;
+    let (mx, my) = points
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / n, b + y / n));
+    let (sxy, sxx) = points.iter().fold((0.0, 0.0), |(a, b), (x, y)| {
+        (a + (x - mx) * (y - my), b + (x - mx) * (x - mx))
+    });
+    if sxx > 0.0 {
+        sxy / sxx
+    } else {
+        0.0
+    }
+}
+
+/// The RSS trend over the last `window` seconds of the samples `(t, rss, replay_full)`
+/// that had the replay full: (seconds covered, slope MiB/min, change over them in % of
+/// their mean).
+fn rss_trend(samples: &[(f64, f64, bool)], window: f64) -> (f64, f64, f64) {
+    let end = samples.last().map_or(0.0, |s| s.0);
+    let tail: Vec<(f64, f64)> = samples
+        .iter()
+        .filter(|s| s.2 && s.0 >= end - window)
+        .map(|s| (s.0, s.1))
+        .collect();
+    let (Some(first), Some(last)) = (tail.first(), tail.last()) else {
+        return (0.0, 0.0, 0.0);
+    };
+    let covered = last.0 - first.0;
+    let per_s = slope(&tail);
+    let mean = tail.iter().map(|p| p.1).sum::<f64>() / tail.len() as f64;
+    let pct = if mean > 0.0 {
+        100.0 * per_s * covered / mean
+    } else {
+        0.0
+    };
+    (covered, per_s * 60.0, pct)
 }
 
 /// (p50, p99) of `v` (sorted in place); zeros when empty.
@@ -182,9 +235,26 @@ pub async fn bench_load(opts: &LoadOptions) -> Result<LoadReport> {
             }
         }));
     }
-    // Sample RSS each second; note when the replay first reports full.
+    // Sample RSS each second, with whether the replay is full.
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(opts.seconds.ceil() as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("load {bar:30} {pos}/{len} s {msg}")
+            .expect("static template. This is a bug."),
+    );
     let mut rss = vec![(0.0, rss_start, false)];
     while start.elapsed() < timed {
+        bar.set_position(start.elapsed().as_secs());
+        if let Some(&(_, mib, full)) = rss.last() {
+            let requests = tally.lock().map_or(0, |t| t.requests);
+            bar.set_message(format!(
+                "{requests} requests, RSS {mib:.0} MiB{}",
+                if full { ", replay full" } else { "" }
+            ));
+        }
         tokio::time::sleep(Duration::from_secs(1)).await;
         let full = admin
             .stats(&agent)
@@ -197,12 +267,15 @@ pub async fn bench_load(opts: &LoadOptions) -> Result<LoadReport> {
             full,
         ));
     }
+    bar.finish_and_clear();
     for t in tasks {
         t.await.context("client task")?;
     }
     let stats = admin.stats(&agent).await?;
     let rss_end = rss_mib(opts.server_pid);
     let full: Vec<f64> = rss.iter().filter(|r| r.2).map(|r| r.1).collect();
+    let (rss_window_s, rss_slope_mib_per_min, rss_window_change_pct) =
+        rss_trend(&rss, opts.rss_window_s);
     let mut t = tally.lock().unwrap_or_else(|e| e.into_inner());
     let mut all: Vec<f64> = t.latency.values().flatten().copied().collect();
     let (p50_ms, p99_ms) = percentiles(&mut all);
@@ -228,10 +301,34 @@ pub async fn bench_load(opts: &LoadOptions) -> Result<LoadReport> {
         rss_max_mib: rss.iter().map(|r| r.1).fold(rss_end, f64::max),
         rss_full_first_mib: full.first().copied().unwrap_or(0.0),
         rss_full_last_mib: full.last().copied().unwrap_or(0.0),
+        rss_window_s,
+        rss_slope_mib_per_min,
+        rss_window_change_pct,
         online_transitions: stats.online_transitions,
         grad_steps: stats
             .counters
             .map_or(0, |c| c.grad_steps)
             .saturating_sub(g0),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_trend_is_fitted_over_the_trailing_window_with_the_replay_full() {
+        // Growing 1 MiB/s while filling, then 100 MiB flat, then +0.1 MiB/s for the last 100 s.
+        let mut s: Vec<(f64, f64, bool)> = (0..50).map(|t| (t as f64, t as f64, false)).collect();
+        s.extend((50..200).map(|t| (t as f64, 100.0, true)));
+        s.extend((200..=300).map(|t| (t as f64, 100.0 + 0.1 * (t - 200) as f64, true)));
+        let (covered, per_min, pct) = rss_trend(&s, 100.0);
+        assert_eq!(covered, 100.0);
+        assert!((per_min - 6.0).abs() < 1e-9, "{per_min}");
+        assert!((pct - 100.0 * 10.0 / 105.0).abs() < 1e-6, "{pct}");
+        // A window longer than the full part is cut to it; the filling part never counts.
+        let (covered, _, _) = rss_trend(&s, 1e6);
+        assert_eq!(covered, 250.0);
+        assert_eq!(rss_trend(&s[..50], 100.0), (0.0, 0.0, 0.0));
+    }
 }
