@@ -12,14 +12,15 @@ export LIBTORCH_USE_PYTORCH=1
 target_dir=${CARGO_TARGET_DIR:-target}
 [[ $target_dir = /* ]] || target_dir="$PWD/$target_dir"
 export DICE_BIN="${DICE_BIN:-$target_dir/release/dice}"
+python scripts/check_layers.py
 cargo fmt --all -- --check
 cargo clippy --release --locked --all-targets -- -D warnings
 # Two test threads on two cores; each test pins libtorch to one intra-op thread, so the
 # OpenMP pools never oversubscribe the machine.
 cargo test --release --locked -- --test-threads=2
 
-ruff check clients/python tests/python bench
-ruff format --check clients/python tests/python bench
+ruff check clients/python tests/python bench scripts
+ruff format --check clients/python tests/python bench scripts
 # pytest exits 5 when it collects nothing: that is a broken suite here, not a pass.
 status=0
 python -m pytest -q tests/python || status=$?

@@ -1,20 +1,3 @@
-//! Bakes the libtorch location into the `dice` binary so users never export
-//! `LD_LIBRARY_PATH`, and links `libtorch_cuda` eagerly when the libtorch in use ships it
-//! (the linker would otherwise drop it as unused and CUDA would never register).
+//! Bakes the libtorch folder into the engine's test binaries (see `libtorch_link.rs`).
 
-use std::path::PathBuf;
-
-fn main() {
-    println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
-    // `torch-sys` (links = "tch") reports the folder it linked against.
-    let Some(lib) = std::env::var_os("DEP_TCH_LIBTORCH_LIB").map(PathBuf::from) else {
-        println!("cargo:warning=torch-sys did not report its libtorch folder; no rpath baked");
-        return;
-    };
-    println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.display());
-    if lib.join("libtorch_cuda.so").exists() {
-        println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
-        println!("cargo:rustc-link-arg=-ltorch_cuda");
-        println!("cargo:rustc-link-arg=-Wl,--as-needed");
-    }
-}
+include!("libtorch_link.rs");

@@ -13,9 +13,11 @@ pub mod device;
 pub mod envs;
 pub mod error;
 pub mod nets;
+pub mod noise;
 pub mod optim;
 pub mod prior;
 pub mod replay;
+pub mod schedule;
 pub mod service;
 pub mod train;
 

@@ -17,7 +17,7 @@ use tch::Device;
 
 // One seed scheme for the in-process loop and the remote driver, so `dice demo` and
 // `dice finetune` evaluate on the same episode seeds.
-pub use dice_client::driver::{seed_for, EVAL_SEED_BASE};
+pub use dice_proto::seeds::{seed_for, EVAL_SEED_BASE};
 
 /// Outcome of an evaluation.
 #[derive(Debug, Clone, Serialize)]

@@ -4,7 +4,7 @@
 
 mod common;
 
-use dice_client::pb;
+use dice_proto::pb;
 use dice_server::agent::normalize::Normalizer;
 use dice_server::replay::Step;
 use dice_server::service::convert::{self, Dims};
@@ -35,7 +35,7 @@ fn tensor() -> impl Strategy<Value = pb::Tensor> {
 /// A well-formed f32 tensor of `rows` x `width` with arbitrary (possibly non-finite) values.
 fn f32_rows(rows: usize, width: usize) -> impl Strategy<Value = pb::Tensor> {
     prop::collection::vec(any::<f32>(), rows * width)
-        .prop_map(move |v| dice_client::tensor::f32_tensor(&v, &[rows as i64, width as i64]))
+        .prop_map(move |v| dice_proto::tensor::f32_tensor(&v, &[rows as i64, width as i64]))
 }
 
 fn push_request() -> impl Strategy<Value = pb::PushTransitionsRequest> {
@@ -57,12 +57,12 @@ fn push_request() -> impl Strategy<Value = pb::PushTransitionsRequest> {
                     agent_id: "a".into(),
                     session: "s".into(),
                     seq_no: 0,
-                    env_ids: Some(dice_client::tensor::i64_tensor(&vec![0; n], &[n as i64])),
+                    env_ids: Some(dice_proto::tensor::i64_tensor(&vec![0; n], &[n as i64])),
                     obs,
                     actions,
-                    rewards: Some(dice_client::tensor::f32_tensor(&zeros, &[n as i64])),
-                    terminated: Some(dice_client::tensor::bool_tensor(&ends, &[n as i64])),
-                    truncated: Some(dice_client::tensor::bool_tensor(
+                    rewards: Some(dice_proto::tensor::f32_tensor(&zeros, &[n as i64])),
+                    terminated: Some(dice_proto::tensor::bool_tensor(&ends, &[n as i64])),
+                    truncated: Some(dice_proto::tensor::bool_tensor(
                         &vec![false; n],
                         &[n as i64],
                     )),
@@ -79,9 +79,9 @@ proptest! {
 
     #[test]
     fn tensor_decoding_never_panics(t in tensor(), inner in prop::collection::vec(0usize..8, 0..3)) {
-        let _ = dice_client::tensor::to_f32(&t);
-        let _ = dice_client::tensor::to_i64(&t);
-        let _ = dice_client::tensor::to_bool(&t);
+        let _ = dice_proto::tensor::to_f32(&t);
+        let _ = dice_proto::tensor::to_i64(&t);
+        let _ = dice_proto::tensor::to_bool(&t);
         let _ = convert::f32_rows("obs", Some(&t), &inner, true);
         let _ = convert::bools("terminated", Some(&t), 3);
         let _ = convert::ids("env_ids", Some(&t), 3);

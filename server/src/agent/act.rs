@@ -2,11 +2,11 @@
 //! seeded deterministic evaluation (docs/ALGORITHM.md, "Acting").
 
 use super::dice::{self, HeadReduction};
-use super::noise;
 use super::normalize::Normalizer;
 use super::{repeat_rows, to_tensor, to_vec, warmed_up, Agent, Counters, Nets};
 use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
+use crate::noise;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;

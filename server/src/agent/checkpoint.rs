@@ -10,14 +10,14 @@ use super::normalize::Normalizer;
 use super::{Agent, Counters};
 use crate::config::Config;
 use crate::error::{DiceError, Result};
+use crate::nets::store::{load_var_store, read_tensors, save_var_store, write_tensors};
 use crate::replay::{MixedReplay, ReplayBuffer};
 use rand::SeedableRng;
 use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
-use tch::nn::VarStore;
-use tch::{Device, Tensor};
+use tch::Device;
 
 /// Manifest format version; bump on layout changes. Version 2 added CRC-32 checksums of
 /// every file; version 1 checkpoints (sizes only) still load.
@@ -120,67 +120,6 @@ const FILES: [&str; 6] = [
     "actor_opt",
     "critic_opt",
 ];
-
-/// Writes named tensors to `path` atomically (temporary file + rename).
-pub fn write_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<()> {
-    let tmp = path.with_extension("safetensors.tmp");
-    let cpu: Vec<(String, Tensor)> = tensors
-        .iter()
-        .map(|(n, t)| (n.clone(), t.to_device(Device::Cpu).contiguous()))
-        .collect();
-    Tensor::write_safetensors(&cpu, &tmp)?;
-    std::fs::rename(&tmp, path).map_err(|e| DiceError::io(path, e))
-}
-
-/// Writes every variable of `vs` to `path` atomically.
-pub fn save_var_store(vs: &VarStore, path: &Path) -> Result<()> {
-    let mut named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    write_tensors(&named, path)
-}
-
-fn read_tensors(path: &Path) -> Result<Vec<(String, Tensor)>> {
-    if !path.exists() {
-        // A manifest names this file, so its absence is damage, not a wrong name.
-        return Err(DiceError::Corrupt {
-            path: path.display().to_string(),
-            reason: "missing (the manifest lists it)".into(),
-        });
-    }
-    Tensor::read_safetensors(path).map_err(|e| DiceError::Corrupt {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    })
-}
-
-/// Copies the tensors of a safetensors file into `vs` (names and shapes must match; the
-/// dtype converts to the store's).
-pub fn load_var_store(vs: &mut VarStore, path: &Path) -> Result<()> {
-    let tensors = read_tensors(path)?;
-    let vars = vs.variables();
-    for (name, dst) in &vars {
-        let src = tensors
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, t)| t)
-            .ok_or_else(|| DiceError::Corrupt {
-                path: path.display().to_string(),
-                reason: format!("missing tensor `{name}`"),
-            })?;
-        if src.size() != dst.size() {
-            return Err(DiceError::Corrupt {
-                path: path.display().to_string(),
-                reason: format!(
-                    "`{name}`: expected shape {:?}, got {:?}",
-                    dst.size(),
-                    src.size()
-                ),
-            });
-        }
-        tch::no_grad(|| dst.shallow_clone().copy_(src));
-    }
-    Ok(())
-}
 
 /// Writes a replay buffer atomically.
 fn write_replay(buf: &ReplayBuffer, path: &Path) -> Result<()> {

@@ -3,7 +3,8 @@
 //! No replay indexing, I/O or transport types belong here.
 
 use crate::config::{FilterVariant, HeadReductionKind, RlAverage};
-use tch::nn::VarStore;
+/// The target critics' Polyak update (one function with pretraining's EMA, in `nets`).
+pub use crate::nets::store::polyak_update;
 use tch::{Kind, Tensor};
 
 /// How the ensemble axis (dim 0) is collapsed; one helper for every use (target, actor,
@@ -144,19 +145,6 @@ pub fn bc_loss(a_cur: &Tensor, a_pre: &Tensor, filter: &Tensor, beta: f64) -> Te
 /// Best-of-N: index of the highest-valued candidate per state. `q` `[S, K]` -> `[S]`.
 pub fn best_of_n(q: &Tensor) -> Tensor {
     q.argmax(-1, false)
-}
-
-/// Polyak averaging `target <- (1 - tau) target + tau online`, variable by variable (also
-/// the EMA of pretraining with `tau = 1 - decay`).
-pub fn polyak_update(target: &VarStore, online: &VarStore, tau: f64) {
-    let src = online.variables();
-    tch::no_grad(|| {
-        for (name, mut dst) in target.variables() {
-            if let Some(s) = src.get(&name) {
-                let _ = dst.g_mul_scalar_(1.0 - tau).g_add_(&(s * tau));
-            }
-        }
-    });
 }
 
 #[cfg(test)]
@@ -313,15 +301,5 @@ mod tests {
         let q = t(&[0.1, 0.9, 0.3, 2.0, 1.0, 3.0]).view([2, 3]);
         let idx: Vec<i64> = Vec::try_from(best_of_n(&q)).unwrap();
         assert_eq!(idx, vec![1, 2]);
-    }
-
-    #[test]
-    fn polyak_update_moves_target_by_tau() {
-        let target = VarStore::new(Device::Cpu);
-        let online = VarStore::new(Device::Cpu);
-        let w_t = target.root().var("w", &[2], tch::nn::Init::Const(0.0));
-        let _w_o = online.root().var("w", &[2], tch::nn::Init::Const(10.0));
-        polyak_update(&target, &online, 0.01);
-        assert!(vals(&w_t).iter().all(|v| (v - 0.1).abs() < 1e-6));
     }
 }

@@ -2,12 +2,13 @@
 //! (docs/ALGORITHM.md, "One gradient step").
 
 use super::dice::{self, FilterInputs, HeadReduction};
-use super::schedule::learning_rate;
-use super::{noise, repeat_rows, to_tensor, to_tensor1, warmed_up, Agent};
+use super::{repeat_rows, to_tensor, to_tensor1, warmed_up, Agent};
 use crate::config::{LearnerConfig, UpdateCadence};
 use crate::error::Result;
+use crate::noise;
 use crate::optim::clip_grad_norm;
 use crate::replay::RatioSchedule;
+use crate::schedule::learning_rate;
 use rand::Rng;
 use serde::Serialize;
 use tch::{Kind, Tensor};

@@ -9,15 +9,15 @@ pub mod checkpoint;
 pub mod clock;
 pub mod dice;
 pub mod learner;
-pub mod noise;
 pub mod normalize;
-pub mod schedule;
 
 use crate::config::{Config, Precision, PriorKind, ResidualBound};
 use crate::error::{DiceError, Result};
 use crate::nets::{EnsembleMlp, Mlp};
+use crate::noise;
 use crate::optim::{trainable_by_name, Adam};
 use crate::prior::pretrain::{pretrain, BcData, PretrainModels, PretrainReport, PretrainTick};
+pub use crate::prior::pretrain::{pretrain_checkpoint_steps, prior_checkpoint_file};
 use crate::prior::{build_prior, Prior};
 use crate::replay::{
     self, build_chunk_transitions, Batch, ChunkTransitions, Episode, EpisodeStager, MixedReplay,
@@ -539,7 +539,7 @@ impl Agent {
             )));
         }
         let path = dir.join(prior_checkpoint_file(step));
-        checkpoint::load_var_store(&mut self.nets.prior_vs, &path)?;
+        crate::nets::store::load_var_store(&mut self.nets.prior_vs, &path)?;
         self.finalize_prior();
         let demo = ReplayBuffer::new_demo(replay::ReplayConfig {
             capacity: self.cfg.replay.capacity.max(1),
@@ -778,29 +778,6 @@ pub fn grad_steps_due(cfg: &Config, c: &Counters, envs: usize) -> u64 {
 /// Whether a warm-up of `vector` vector steps and `env` env steps is over after `c`.
 pub fn warmed_up(c: &Counters, vector: u64, env: u64) -> bool {
     c.vector_steps + 1e-6 >= vector as f64 && c.env_steps >= env
-}
-
-/// The file pretraining writes the EMA weights of step `step` to.
-pub fn prior_checkpoint_file(step: usize) -> String {
-    format!("prior_step{step}.safetensors")
-}
-
-/// The steps of the EMA checkpoints pretraining kept in `dir`, ascending (none when `dir`
-/// does not exist).
-pub fn pretrain_checkpoint_steps(dir: &Path) -> Vec<usize> {
-    let mut steps: Vec<usize> = std::fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .filter_map(|e| {
-            let name = e.ok()?.file_name().into_string().ok()?;
-            name.strip_prefix("prior_step")?
-                .strip_suffix(".safetensors")?
-                .parse()
-                .ok()
-        })
-        .collect();
-    steps.sort_unstable();
-    steps
 }
 
 /// Switches a frozen prior to its configured sampling precision once its weights are final.

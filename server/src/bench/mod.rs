@@ -1,9 +1,8 @@
-//! `dice bench`: learner step and acting latency at the paper's shapes, and env
-//! throughput. Prints one JSON object per config; `bench/learner.sh` compares the numbers
-//! with PyTorch references measured in the same run.
-
-pub mod load;
-pub mod serve;
+//! `dice bench learner` and `dice bench env`: learner step and acting latency at the
+//! paper's shapes, and env throughput. Prints one JSON object per config;
+//! `bench/learner.sh` compares the numbers with PyTorch references measured in the same
+//! run. The service benchmarks (`dice bench serve`, `dice bench load`) live in the CLI
+//! crate, which has the client.
 
 use crate::agent::act::{ActMode, ActRequest};
 use crate::agent::normalize::Normalizer;

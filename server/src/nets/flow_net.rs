@@ -2,7 +2,7 @@
 //! (docs/ALGORITHM.md, "Objects"; the authors' Can config is about 8.6M parameters).
 
 use super::ChunkNet;
-use crate::agent::noise;
+use crate::noise;
 use rand::rngs::StdRng;
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};

@@ -5,6 +5,7 @@
 mod ensemble;
 mod flow_net;
 mod mlp;
+pub mod store;
 mod unet1d;
 
 pub use ensemble::{tile_rows, EnsembleMlp};

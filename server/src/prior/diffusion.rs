@@ -2,10 +2,10 @@
 //! Diffusion Policy, deterministic DDIM sampling with eta = 0.
 
 use super::Prior;
-use crate::agent::noise;
 use crate::config::PriorKind;
 use crate::error::Result;
 use crate::nets::ChunkNet;
+use crate::noise;
 use rand::rngs::StdRng;
 use tch::{Kind, Tensor};
 

@@ -3,10 +3,10 @@
 //! integrator in training-time sampling and inference, docs/ALGORITHM.md).
 
 use super::Prior;
-use crate::agent::noise;
 use crate::config::PriorKind;
 use crate::error::Result;
 use crate::nets::ChunkNet;
+use crate::noise;
 use rand::rngs::StdRng;
 use tch::{Kind, Tensor};
 

@@ -3,11 +3,12 @@
 //! paper finds early-stopped priors finetune best).
 
 use super::Prior;
-use crate::agent::noise;
-use crate::agent::schedule::ema_decay;
 use crate::config::{PretrainConfig, PretrainSelect};
 use crate::error::{DiceError, Result};
+use crate::nets::store::{polyak_update, save_var_store};
+use crate::noise;
 use crate::optim::Adam;
+use crate::schedule::ema_decay;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -152,7 +153,7 @@ pub fn pretrain(
         let grads = opt.grads(&loss);
         opt.step(&grads);
         let decay = ema_decay(step, cfg.ema_decay, cfg.ema_warmup_power);
-        crate::agent::dice::polyak_update(models.ema_vs, models.train_vs, 1.0 - decay);
+        polyak_update(models.ema_vs, models.train_vs, 1.0 - decay);
         let loss = f64::try_from(&loss)?;
         running += loss;
         tick_loss += loss;
@@ -169,11 +170,7 @@ pub fn pretrain(
             val_loss = Some(v);
             pb.set_message(format!("loss {train_loss:.4} val {v:.4}"));
             if let Some(dir) = ckpt_dir {
-                use crate::agent::checkpoint::save_var_store;
-                save_var_store(
-                    models.ema_vs,
-                    &dir.join(crate::agent::prior_checkpoint_file(step)),
-                )?;
+                save_var_store(models.ema_vs, &dir.join(prior_checkpoint_file(step)))?;
             }
             let keep = if cfg.select_step > 0 {
                 step == cfg.select_step
@@ -229,4 +226,27 @@ pub fn pretrain(
         });
     }
     Ok(report)
+}
+
+/// The file pretraining writes the EMA weights of step `step` to.
+pub fn prior_checkpoint_file(step: usize) -> String {
+    format!("prior_step{step}.safetensors")
+}
+
+/// The steps of the EMA checkpoints pretraining kept in `dir`, ascending (none when `dir`
+/// does not exist).
+pub fn pretrain_checkpoint_steps(dir: &Path) -> Vec<usize> {
+    let mut steps: Vec<usize> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.ok()?.file_name().into_string().ok()?;
+            name.strip_prefix("prior_step")?
+                .strip_suffix(".safetensors")?
+                .parse()
+                .ok()
+        })
+        .collect();
+    steps.sort_unstable();
+    steps
 }

@@ -5,9 +5,9 @@ use super::handle::PushedStep;
 use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
 use crate::replay::Episode;
-use dice_client::pb::{self, DType};
+use dice_proto::pb::{self, DType};
 #[cfg(test)]
-use dice_client::tensor::{f32_tensor, i64_tensor};
+use dice_proto::tensor::{f32_tensor, i64_tensor};
 
 /// A tensor's element type, shape and element count, checked against its byte length.
 fn header<'a>(

@@ -21,7 +21,7 @@ use super::wal::{dir_entries, Wal, WalOptions};
 use crate::agent::Agent;
 use crate::config::Config;
 use crate::error::{DiceError, Result};
-use dice_client::pb;
+use dice_proto::pb;
 use prost::Message;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;

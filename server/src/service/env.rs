@@ -4,8 +4,8 @@
 use super::convert::{f32_rows, spec};
 use super::status_of;
 use crate::envs::{make_env, Env};
-use dice_client::pb::{self, env_server};
-use dice_client::tensor::f32_tensor;
+use dice_proto::pb::{self, env_server};
+use dice_proto::tensor::f32_tensor;
 use std::sync::Mutex;
 use tonic::{Request, Response, Status};
 

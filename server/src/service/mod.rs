@@ -20,7 +20,7 @@ pub mod wal;
 use crate::error::DiceError;
 use anyhow::Context;
 use batcher::BatchLimits;
-use dice_client::pb;
+use dice_proto::pb;
 use handle::AgentHandle;
 use registry::{Registry, RegistryOptions};
 use settings::{FsyncPolicy, ServerSettings};

@@ -262,7 +262,7 @@ impl r1a::server_reflection_server::ServerReflection for Reflection {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use dice_client::pb;
+    use dice_proto::pb;
 
     fn agent_index() -> Index {
         Index::new(

@@ -520,9 +520,7 @@ mod tests {
         );
         let msgs: Vec<_> = demos
             .iter()
-            .map(|e| {
-                dice_client::demos::episode(&e.obs, &e.actions, &e.rewards, e.terminated, o, a)
-            })
+            .map(|e| dice_proto::demos::episode(&e.obs, &e.actions, &e.rewards, e.terminated, o, a))
             .collect();
         h.add_demos(demos, Some(&durable::demos_record(&msgs)))
             .unwrap();

@@ -3,7 +3,7 @@
 //! `dice demos` writes and `dice finetune --demos` reads.
 //!
 //! ```
-//! use dice_client::demos::{episode, read_episodes, write_episodes};
+//! use dice_proto::demos::{episode, read_episodes, write_episodes};
 //!
 //! let path = std::env::temp_dir().join(format!("doc-demos-{}.pb", std::process::id()));
 //! // One step: two observations (before and after the action), one action, one reward.

@@ -2,14 +2,14 @@
 //! concurrent simulated clients, with dynamic batching on and off, against one agent;
 //! plus the in-process act time of the same agent for the 1-client comparison.
 
-use crate::agent::act::{ActMode, ActRequest};
-use crate::agent::Agent;
-use crate::error::DiceError;
-use crate::service::batcher::BatchLimits;
-use crate::service::stats::Window;
-use crate::service::{serve_agents, ServeOptions};
 use anyhow::{Context, Result};
 use dice_client::{act_request, pb, AgentClient};
+use dice_server::agent::act::{ActMode, ActRequest};
+use dice_server::agent::Agent;
+use dice_server::error::DiceError;
+use dice_server::service::batcher::BatchLimits;
+use dice_server::service::stats::Window;
+use dice_server::service::{serve_agents, ServeOptions};
 use serde::Serialize;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -141,7 +141,7 @@ pub(crate) async fn builtin_agent(
     background_training: bool,
     seed: u64,
 ) -> Result<(String, usize, usize)> {
-    let demos = crate::envs::collect_demos("builtin", 10, 0.5, seed, true)?;
+    let demos = dice_server::envs::collect_demos("builtin", 10, 0.5, seed, true)?;
     let (o, a) = (demos[0].obs_dim, demos[0].act_dim);
     let mut overrides = vec![
         format!("task.obs_dim={o}"),

@@ -2,7 +2,7 @@
 //! and a shape (the KServe v2 / Triton raw tensor layout of `tensor.proto`).
 //!
 //! ```
-//! use dice_client::tensor::{f32_tensor, to_f32};
+//! use dice_proto::tensor::{f32_tensor, to_f32};
 //!
 //! let t = f32_tensor(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], &[2, 3]);
 //! assert_eq!(t.data.len(), 24);
