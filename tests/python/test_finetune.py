@@ -28,7 +28,7 @@ from conftest import dice_binary
 FIELDS = {
     "env_steps", "grad_steps", "success", "eval_episodes", "prior_success", "train_success",
     "train_episodes", "wall_s", "segment_wall_s", "segments", "policy_version", "checkpoint",
-    "demos", "demo_noise", "preset", "config_hash",
+    "demos", "demo_noise", "preset", "config_hash", "learner",
 }  # fmt: skip
 SUMMARY = {"task", "prior_success", "finetuned_success", "env_steps", "grad_steps", "wall_s"}
 
@@ -115,6 +115,36 @@ def test_train_success_counts_the_episodes_started_in_the_window() -> None:
     assert ft.train_window(ended, 0) == (pytest.approx(1 / 3), 3)
 
 
+def test_run_state_writes_the_keys_of_state_json_old_and_new() -> None:
+    fresh = ft.RunState(
+        task="robosuite/lift", seed=0, eval_episodes=2, final_eval_episodes=3,
+        prior_success=0.5, prior_success_final=0.25, demos=3, demo_noise=None,
+        segments=[{"started_env_steps": 0, "wall_s": 1.5}], prior_checkpoints=[],
+        prior_step=30, checkpoint="c", checkpoint_path="/c", wall_s=1.5,
+    )  # fmt: skip
+    written = fresh.to_json()
+    assert list(written) == list(ft._STATE_KEYS) and written["demo_noise"] is None
+    again = ft.RunState.from_json(json.loads(json.dumps(written)))
+    assert again == fresh and json.dumps(again.to_json()) == json.dumps(written)
+
+    # A file from before segments, presets, final evaluations and prior selection: read
+    # with defaults for what it lacks, its unknown keys kept.
+    old = {
+        "task": "robosuite/lift", "seed": 1, "eval_episodes": 2, "prior_success": 0.5,
+        "env_steps": 80, "grad_steps": 5, "finetuned_success": 0.5, "checkpoint": "c0",
+        "wall_s": 3.0, "extra_key": [1],
+    }  # fmt: skip
+    state = ft.RunState.from_json(old)
+    assert state.segments == [{"started_env_steps": 0, "wall_s": 3.0}]
+    assert (state.preset, state.final_eval_episodes, state.demos) == (None, None, None)
+    state.config_hash, state.env_steps = "h", 160
+    out = state.to_json()
+    assert out["extra_key"] == [1] and set(out) == set(ft._STATE_KEYS) | {"extra_key"}
+    assert ft.RunState.from_json(out) == state
+    with pytest.raises(ValueError, match=r"state\.json: .*missing \['checkpoint'\]"):
+        ft.RunState.from_json({k: v for k, v in old.items() if k != "checkpoint"})
+
+
 def test_finetune_then_resume(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -138,6 +168,11 @@ def test_finetune_then_resume(
         assert (r["train_success"] is None) == (r["train_episodes"] == 0)
         assert len(r["segments"]) == 1 and r["segments"][0]["started_env_steps"] == 0
         assert r["segment_wall_s"] == r["segments"][-1]["wall_s"] == r["wall_s"]
+        # The learner's recent means, once it has taken gradient steps.
+        if r["grad_steps"] > 0:
+            assert 0.0 <= r["learner"]["actor/filter_rate"] <= 1.0, r["learner"]
+            assert r["learner"]["actor/residual_rms"] >= 0.0, r["learner"]
+    assert any(r["grad_steps"] > 0 for r in first)
     state = json.loads((out / "state.json").read_text())
     # Every point compares with the prior on its own episodes: 2, and 3 at the last.
     assert first[0]["prior_success"] == state["prior_success"]

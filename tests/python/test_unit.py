@@ -8,6 +8,7 @@ import pickle
 import signal
 import subprocess
 import sys
+import types
 from typing import Any
 
 import grpc
@@ -326,6 +327,7 @@ def test_serve_env_stays_callable_after_importing_the_cli_module():
         "tasks",
         "robomimic",
         "cli",
+        "success",
     ],
 )
 def test_docstring_examples_run(module):
@@ -348,6 +350,50 @@ def test_find_binary_prefers_dice_bin_then_cargo_target_dir(tmp_path, monkeypatc
     monkeypatch.setenv("DICE_BIN", str(tmp_path / "missing"))
     with pytest.raises(FileNotFoundError, match="missing"):
         find_binary()
+
+
+def test_read_listening_line_refuses_a_process_without_a_stdout_pipe():
+    # A ValueError naming the field, what it expects and what it got (an assert would
+    # vanish under `python -O`).
+    from dice_rl.server import read_listening_line
+
+    no_pipe = types.SimpleNamespace(stdout=None)
+    with pytest.raises(
+        ValueError, match=r"^dice serve-env: proc\.stdout: expected a pipe .*got None$"
+    ):
+        read_listening_line(no_pipe, 1.0, "dice serve-env")  # type: ignore[arg-type]
+
+
+def test_vector_runner_run_needs_a_count():
+    agent = types.SimpleNamespace(obs_dim=3, act_dim=1, horizon=2)  # no call reaches it
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("Pendulum-v1")])
+    try:
+        runner = dice_rl.VectorRunner(envs, agent)  # type: ignore[arg-type]
+        with pytest.raises(
+            ValueError, match=r"num_chunks / num_episodes: expected .*got both None"
+        ):
+            runner.run()
+    finally:
+        envs.close()
+
+
+def test_success_has_one_definition_used_everywhere():
+    from dice_rl import cli, env_server, expert_rollout, success
+
+    assert env_server.is_success is success.is_success  # the old import path still works
+    assert cli.rollout is expert_rollout.rollout
+    infos = {"success": np.array([0, 1, 0]), "is_success": np.array([1, 0, 0])}
+    infos["_is_success"] = np.array([False, True, True])
+    assert success.vector_success(infos, 3).tolist() == [False, True, False]
+    for i in range(3):
+        one = {k: infos[k][i] for k in success.SUCCESS_KEYS if infos.get(f"_{k}", [True] * 3)[i]}
+        assert success.is_success(one) == success.vector_success(infos, 3)[i]
+
+
+def test_finetune_does_not_import_the_cli():
+    # cli -> finetune -> expert_rollout, one way: importing finetune alone leaves cli out.
+    code = "import sys, dice_rl.finetune; assert 'dice_rl.cli' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
 def test_credentials_never_print_the_token_and_read_pem_files(tmp_path, monkeypatch):

@@ -116,6 +116,24 @@ pub fn rollout_mode(cfg: &Config, c: &Counters) -> ActMode {
     }
 }
 
+/// Candidates per state for `mode`: `requested` (default `act.k`) for best-of-N, else 1;
+/// checked against `act.max_k`. The one place K is resolved (the service uses it to read
+/// the wire shapes, the engine to check in-process requests).
+pub fn resolve_k(cfg: &Config, mode: ActMode, requested: Option<usize>) -> Result<usize> {
+    let k = match mode {
+        ActMode::PriorOnly | ActMode::Residual => 1,
+        ActMode::BestOfN => requested.unwrap_or(cfg.act.k),
+    };
+    if k == 0 || k > cfg.act.max_k {
+        return Err(DiceError::invalid(
+            "k",
+            format!("1..={} (act.max_k)", cfg.act.max_k),
+            k,
+        ));
+    }
+    Ok(k)
+}
+
 impl Policy<'_> {
     /// Checks one request against the config: returns `(states S, candidates K)`.
     pub fn shape_of(&self, req: &ActRequest<'_>) -> Result<(usize, usize)> {
@@ -128,17 +146,7 @@ impl Policy<'_> {
             ));
         }
         let s = req.obs.len() / o;
-        let k = match req.mode {
-            ActMode::PriorOnly | ActMode::Residual => 1,
-            ActMode::BestOfN => req.k.unwrap_or(self.cfg.act.k),
-        };
-        if k == 0 || k > self.cfg.act.max_k {
-            return Err(DiceError::invalid(
-                "k",
-                format!("1..={}", self.cfg.act.max_k),
-                k,
-            ));
-        }
+        let k = resolve_k(self.cfg, req.mode, req.k)?;
         let external = self.nets.prior.kind() == PriorKind::External;
         match (&req.external, external) {
             (None, true) => {

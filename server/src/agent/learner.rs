@@ -177,22 +177,19 @@ impl Agent {
         let q_buffer_heads = self.nets.q(&batch.obs, &batch.actions);
         let critic_loss = dice::critic_loss(&q_buffer_heads, &y);
         let q_buffer = red.reduce(&q_buffer_heads.detach());
-        let mut stats = vec![
-            critic_loss.detach(),
-            q_buffer.mean(Kind::Float),
-            y.mean(Kind::Float),
-        ];
 
         // 2. Actor step against the PRE-update critic: the filter and the RL term must score
         // the same critic that produced the TD error this step.
         let actor_due = actor_due(&cfg, self.counters.grad_steps, self.cfg.finetune.utd);
-        if actor_due {
-            stats.extend(self.actor_update(batch, &p, &q_buffer, red)?);
-        }
+        let actor = if actor_due {
+            Some(self.actor_update(batch, &p, &q_buffer, red)?)
+        } else {
+            None
+        };
 
         // 3. Critic step.
         let mut grads = self.nets.critic_grads(&self.critic_opt, &critic_loss);
-        stats.push(clip_grad_norm(&mut grads, cfg.grad_clip_norm));
+        let critic_grad_norm = clip_grad_norm(&mut grads, cfg.grad_clip_norm);
         self.critic_opt.step(&grads);
         self.nets.refresh_critic();
 
@@ -204,31 +201,37 @@ impl Agent {
         self.counters.grad_steps += 1;
         self.counters.policy_version += 1;
 
-        // One host transfer for all diagnostics.
-        let host: Vec<Tensor> = stats
-            .iter()
-            .map(|t| t.to_kind(Kind::Double).to_device(tch::Device::Cpu))
-            .collect();
-        let s: Vec<f64> = Vec::try_from(Tensor::stack(&host, 0))?;
+        let [critic_loss, q_mean, target_mean, critic_grad_norm] = host_scalars([
+            &critic_loss.detach(),
+            &q_buffer.mean(Kind::Float),
+            &y.mean(Kind::Float),
+            &critic_grad_norm,
+        ])?;
         let mut info = UpdateInfo {
             lr,
-            critic_loss: s[0],
-            q_mean: s[1],
-            target_mean: s[2],
+            critic_loss,
+            q_mean,
+            target_mean,
+            critic_grad_norm,
             ..Default::default()
         };
-        if actor_due {
-            info.actor_updated = true;
-            info.actor_lr = actor_lr;
-            (
+        if let Some(a) = actor {
+            [
                 info.actor_rl_loss,
                 info.actor_bc_loss,
                 info.filter_rate,
                 info.residual_rms,
                 info.actor_grad_norm,
-            ) = (s[3], s[4], s[5], s[6], s[7]);
+            ] = host_scalars([
+                &a.rl_loss,
+                &a.bc_loss,
+                &a.filter_rate,
+                &a.residual_rms,
+                &a.grad_norm,
+            ])?;
+            info.actor_updated = true;
+            info.actor_lr = actor_lr;
         }
-        info.critic_grad_norm = s[s.len() - 1];
         Ok(info)
     }
 
@@ -282,14 +285,14 @@ impl Agent {
 
     /// Actor loss `RL + beta * filtered BC` and one Adam step on the actor only (gradients
     /// are taken with respect to actor weights alone, so no critic weight gradient is ever
-    /// computed). Returns `[rl, bc, filter_rate, residual_rms, grad_norm]` as tensors.
+    /// computed). Returns its diagnostics, still on the device.
     fn actor_update(
         &mut self,
         batch: &DeviceBatch,
         p: &StepProposals,
         q_buffer: &Tensor,
         red: HeadReduction,
-    ) -> Result<Vec<Tensor>> {
+    ) -> Result<ActorScalars> {
         let cfg = &self.cfg.learner;
         let (b, k_a, c) = (
             batch.obs.size()[0],
@@ -338,15 +341,33 @@ impl Agent {
         self.actor_opt.step(&grads);
         self.nets.refresh_actor();
         self.counters.actor_updates += 1;
-        let rms = residual.detach().square().mean(Kind::Float).sqrt();
-        Ok(vec![
-            rl.detach(),
-            bc.detach(),
-            filter.mean(Kind::Float),
-            rms,
-            gn,
-        ])
+        Ok(ActorScalars {
+            rl_loss: rl.detach(),
+            bc_loss: bc.detach(),
+            filter_rate: filter.mean(Kind::Float),
+            residual_rms: residual.detach().square().mean(Kind::Float).sqrt(),
+            grad_norm: gn,
+        })
     }
+}
+
+/// The actor step's diagnostics as 0-d device tensors.
+struct ActorScalars {
+    rl_loss: Tensor,
+    bc_loss: Tensor,
+    filter_rate: Tensor,
+    residual_rms: Tensor,
+    grad_norm: Tensor,
+}
+
+/// Reads 0-d device tensors back in one host transfer, in order.
+fn host_scalars<const N: usize>(ts: [&Tensor; N]) -> Result<[f64; N]> {
+    let host: Vec<Tensor> = ts
+        .iter()
+        .map(|t| t.to_kind(Kind::Double).to_device(tch::Device::Cpu))
+        .collect();
+    let v: Vec<f64> = Vec::try_from(Tensor::stack(&host, 0))?;
+    Ok(std::array::from_fn(|i| v[i]))
 }
 
 /// Whether gradient step `grad_step` (0-based) updates the actor and the targets: every

@@ -8,7 +8,7 @@ use super::gate::{Gate, Work};
 use super::handle::AgentHandle;
 use super::registry::{check_name, dir_bytes, AgentSource, Registry};
 use super::{deadline_of, status_of, ServeOptions};
-use crate::agent::act::{rollout_mode, ActMode};
+use crate::agent::act::{resolve_k, rollout_mode, ActMode};
 use crate::agent::Counters;
 use crate::config::{Config, PriorKind, PRESETS};
 use crate::error::DiceError;
@@ -152,18 +152,8 @@ fn act_job(
             ))
         }
     };
-    let k = match mode {
-        ActMode::BestOfN if req.k > 0 => req.k as usize,
-        ActMode::BestOfN => cfg.act.k,
-        _ => 1,
-    };
-    if k > cfg.act.max_k {
-        return Err(DiceError::invalid(
-            "k",
-            format!("1..={} (act.max_k)", cfg.act.max_k),
-            k,
-        ));
-    }
+    // `k = 0` on the wire means the agent's default.
+    let k = resolve_k(cfg, mode, (req.k > 0).then_some(req.k as usize))?;
     let external = cfg.prior.kind == PriorKind::External;
     let external = match (&req.base_chunks, &req.noise, external) {
         (None, None, false) => None,

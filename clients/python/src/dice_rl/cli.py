@@ -38,7 +38,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,7 @@ from tqdm.auto import tqdm
 from dice_rl import finetune, tasks
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.errors import DiceError
+from dice_rl.expert_rollout import rollout
 from dice_rl.robomimic import (
     ENV_TYPE_GYM,
     ENV_TYPE_ROBOSUITE,
@@ -65,38 +66,6 @@ ROBOSUITE_NAMES = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssembly
 
 class CliError(Exception):
     """A failure reported as `dice-rl: error: MESSAGE` with exit status 2."""
-
-
-def rollout(env: Any, expert: tasks.Expert, seed: int) -> tuple[Episode, bool, np.ndarray | None]:
-    """One expert episode: obs before each action plus the final one, rewards, terminated.
-
-    Args:
-        env: A Gymnasium env; when its `unwrapped` has a `sim_state()` method, the
-            simulator state before each action is recorded too (robomimic's `states`).
-        expert: Its scripted expert.
-        seed: Seeds both the env reset and the expert's noise.
-
-    Returns:
-        (episode, success, states or None): success is `terminated`, or
-        `info["success"]` / `info["is_success"]` on the last step.
-    """
-    sim_state = getattr(env.unwrapped, "sim_state", None)
-    obs, _ = env.reset(seed=seed)
-    expert.reset(obs, seed=seed)
-    rows, actions, rewards, states = [obs], [], [], []
-    terminated = truncated = False
-    info: Mapping[str, Any] = {}
-    while not (terminated or truncated):
-        if callable(sim_state):
-            states.append(np.asarray(sim_state(), dtype=np.float64).ravel())
-        action = np.asarray(expert.act(obs), dtype=np.float32)
-        obs, reward, terminated, truncated, info = env.step(action)
-        actions.append(action)
-        rewards.append(float(reward))
-        rows.append(obs)
-    success = bool(terminated or info.get("success", False) or info.get("is_success", False))
-    episode = Episode(np.array(rows), np.array(actions), rewards, bool(terminated))
-    return episode, success, np.array(states) if states else None
 
 
 def env_args_for(task: str, env: Any) -> dict[str, Any]:

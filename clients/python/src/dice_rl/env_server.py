@@ -1,6 +1,11 @@
-"""Any Gymnasium env as a dice.v1 Env service, and `RemoteEnv`, a Gymnasium env over one.
+"""Serving a Gymnasium env in-process as the dice.v1 Env service, and `RemoteEnv`, its client.
 
-The training driver (`dice finetune --env-endpoint ADDR`) steps many such services at once.
+The library half of the Env service: `serve_env(env)` serves one Gymnasium env from
+background threads of this Python process, and `RemoteEnv` is the Gymnasium env a client
+sees over such a service (or over the Rust `dice serve-env`). The training driver (`dice
+finetune --env-endpoint ADDR`) steps many such services at once. Not to be confused with
+`dice_rl.serve_env`, the command line around `serve_env` (`python -m dice_rl.serve_env`), nor
+with `dice_rl.server`, which starts the Rust agent server (`dice serve`) as a subprocess.
 
 Example:
     >>> import gymnasium as gym
@@ -33,11 +38,10 @@ from gymnasium import spaces
 from dice_rl._proto.dice.v1 import env_pb2, env_pb2_grpc, tensor_pb2
 from dice_rl.credentials import Credentials, make_channel
 from dice_rl.errors import from_rpc_error
+from dice_rl.success import is_success  # also still importable from here (older code)
 from dice_rl.tensor import box_from_spec, spec_from_box, to_numpy, to_tensor
 
 __all__ = ["EnvServer", "RemoteEnv", "ServerTls", "numeric_info", "serve_env"]
-
-_SUCCESS_KEYS = ("success", "is_success")
 
 _MIN_TOKEN_BYTES = 16
 
@@ -114,11 +118,6 @@ def numeric_info(info: dict[str, Any]) -> dict[str, float]:
         elif isinstance(value, np.ndarray) and value.size == 1 and value.dtype.kind in "biuf":
             out[str(key)] = float(value.reshape(()))
     return out
-
-
-def is_success(info: dict[str, Any]) -> bool:
-    """`info["success"]` or `info["is_success"]` is truthy."""
-    return any(bool(np.any(info[k])) for k in _SUCCESS_KEYS if k in info)
 
 
 def _box(space: gym.Space[Any], what: str) -> spaces.Box:

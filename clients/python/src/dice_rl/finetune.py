@@ -18,9 +18,11 @@ overrides, which win. The resolved config is written to `OUT/config.toml` and lo
 `config_hash` (sha256, 12 hex digits) goes into `state.json` and every record.
 
 Files under OUT: `metrics.jsonl` (one record per evaluation: env_steps, grad_steps,
-success, eval_episodes, prior_success (on the same episodes), train_success, train_episodes, wall_s,
-segment_wall_s, segments, policy_version, checkpoint, demos, demo_noise, preset,
-config_hash), `state.json` (what `--resume` needs, and `segments`: the env steps each
+success, eval_episodes, prior_success (on the same episodes), train_success,
+train_episodes, wall_s, segment_wall_s, segments, policy_version, checkpoint, demos,
+demo_noise, preset, config_hash, and learner: the means over the last 100 gradient steps
+of the learner's losses and diagnostics, e.g. `actor/filter_rate`, `actor/residual_rms`,
+`q/mean`), `state.json` (what `--resume` needs, and `segments`: the env steps each
 invocation started at and its wall seconds), `config.toml`, `curve.png`, `demos.pb`,
 `log.txt`, `server/` (the local server's data dir; checkpoints under
 `server/checkpoints/`), `server.log`.
@@ -45,7 +47,8 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +62,7 @@ from dice_rl._proto.dice.v1 import agent_pb2
 from dice_rl.client import ActMode, Agent, format_overrides
 from dice_rl.credentials import Credentials
 from dice_rl.demos import Episode, load_episodes, save_episodes
+from dice_rl.expert_rollout import rollout
 from dice_rl.gym import VectorRunner
 from dice_rl.server import Server, launch_server
 
@@ -66,6 +70,7 @@ __all__ = [
     "CPU_OVERRIDES",
     "EVAL_SEED",
     "SELECT_SEED",
+    "RunState",
     "add_arguments",
     "config_hash",
     "evaluate",
@@ -99,6 +104,98 @@ CPU_OVERRIDES: dict[str, Any] = {
     "actor.zero_init": True,
 }
 """Applied before the `-s` overrides with `--size cpu-small` (what 2 CPU cores force)."""
+
+# `state.json`'s keys in the order a fresh run writes them.
+_STATE_KEYS = (
+    "task", "seed", "eval_episodes", "final_eval_episodes", "prior_success",
+    "prior_success_final", "env_steps", "grad_steps", "finetuned_success", "preset",
+    "config_hash", "demos", "demo_noise", "segments", "prior_checkpoints", "prior_step",
+    "checkpoint", "checkpoint_path", "wall_s",
+)  # fmt: skip
+_STATE_KEYS_REQUIRED = ("task", "seed", "eval_episodes", "prior_success", "env_steps", "checkpoint")
+
+
+@dataclass
+class RunState:
+    """The content of `OUT/state.json`: what `--resume` needs to continue a run.
+
+    `from_json` reads the file of any earlier version (a key it lacks reads as None, or
+    the default); `to_json` writes every key of `_STATE_KEYS`, then the unknown ones kept
+    as read.
+
+    Attributes:
+        task: Task id.
+        seed: Agent, demo and train-env seed.
+        eval_episodes: Episodes of an evaluation.
+        prior_success: The prior's success over `eval_episodes` episodes.
+        final_eval_episodes: Episodes of the last evaluation (None: from an older file).
+        prior_success_final: The prior's success over `final_eval_episodes` episodes.
+        env_steps: Online env steps done.
+        grad_steps: Gradient steps at the last checkpoint.
+        finetuned_success: The policy's success at the last evaluation (None before one).
+        preset: The preset the agent was created with (None: unknown, an older file).
+        config_hash: `config_hash` of the resolved config.
+        demos: Demo episodes uploaded.
+        demo_noise: Expert noise of generated demos (None: demos from a file).
+        segments: Per invocation, `started_env_steps` and its `wall_s`.
+        prior_checkpoints: `select_prior`'s records.
+        prior_step: The pretraining step of the chosen prior.
+        checkpoint: Name of the last checkpoint.
+        checkpoint_path: Its path on the server.
+        wall_s: Wall seconds over all invocations, at the last checkpoint.
+        extra: Keys of the file this version does not know, kept as read.
+    """
+
+    task: str
+    seed: int
+    eval_episodes: int
+    prior_success: float
+    final_eval_episodes: int | None = None
+    prior_success_final: float | None = None
+    env_steps: int = 0
+    grad_steps: int = 0
+    finetuned_success: float | None = None
+    preset: str | None = None
+    config_hash: str | None = None
+    demos: int | None = None
+    demo_noise: float | None = None
+    segments: list[dict[str, Any]] = field(default_factory=list)
+    prior_checkpoints: list[dict[str, Any]] | None = None
+    prior_step: int | None = None
+    checkpoint: str | None = None
+    checkpoint_path: str | None = None
+    wall_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_json(cls, value: Mapping[str, Any]) -> RunState:
+        """The state of a `state.json`'s content (from any earlier version).
+
+        Raises:
+            ValueError: A key every version wrote is missing; the message names it.
+        """
+        missing = [k for k in _STATE_KEYS_REQUIRED if k not in value]
+        if missing:
+            raise ValueError(
+                f"state.json: expected the keys {list(_STATE_KEYS_REQUIRED)}, "
+                f"got {sorted(value)} (missing {missing})"
+            )
+        known = {k: value[k] for k in _STATE_KEYS if k in value}
+        if "segments" not in known:
+            # state.json from before segments were kept: the earlier invocations as one.
+            known["segments"] = [
+                {"started_env_steps": 0, "wall_s": float(value.get("wall_s", 0.0))}
+            ]
+        extra = {k: v for k, v in value.items() if k not in known}
+        return cls(**known, extra=extra)
+
+    def to_json(self) -> dict[str, Any]:
+        """`state.json`'s content (see the class docstring for which keys)."""
+        return {**{k: getattr(self, k) for k in _STATE_KEYS}, **self.extra}
+
+    def save(self, path: Path) -> None:
+        """Writes `to_json()` to `path` atomically (indented JSON)."""
+        _write_json(path, self.to_json())
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -164,6 +261,26 @@ class _Log:
             tqdm.write(msg, file=sys.stderr)
 
 
+@dataclass
+class _Invocation:
+    """One `dice-rl finetune` invocation: its options, output folder, log and clocks.
+
+    Attributes:
+        args: Parsed options (`--seed`, `--eval-episodes` and `--final-eval-episodes`
+            resolved, from `state.json` on `--resume`).
+        out: Output directory.
+        log: Where log lines go.
+        t0: `perf_counter()` at the start of this invocation.
+        wall0: Wall seconds of the earlier invocations (resume).
+    """
+
+    args: argparse.Namespace
+    out: Path
+    log: _Log
+    t0: float
+    wall0: float
+
+
 def _quiet_env(task: str) -> gym.Env[Any, Any]:
     """`make_env(task)` with robosuite's console log at ERROR (not repeated per process)."""
     if tasks.parse_task(task)[0] == "robosuite":
@@ -194,8 +311,6 @@ def _load_demos(args: argparse.Namespace, log: _Log) -> list[Episode]:
         episodes = read_hdf5(args.demos)[0] if is_hdf5(args.demos) else load_episodes(args.demos)
         log(f"demos: {len(episodes)} episodes from {args.demos}")
         return list(episodes)
-    from dice_rl.cli import rollout
-
     env, expert = _quiet_env(args.task), tasks.make_expert(args.task, args.demo_noise)
     kept: list[Episode] = []
     attempts, max_attempts = 0, 4 * args.demo_episodes + 10
@@ -371,24 +486,19 @@ def _overrides(args: argparse.Namespace, obs_dim: int, act_dim: int) -> list[str
     return out
 
 
-def _checkpoint(
-    agent: Agent, state: dict[str, Any], out: Path, args: argparse.Namespace, t0: float,
-    wall0: float,
-) -> agent_pb2.Counters:  # fmt: skip
+def _checkpoint(agent: Agent, state: RunState, inv: _Invocation) -> agent_pb2.Counters:
     """Saves checkpoint `<task>-s<seed>-<env_steps>`, rewrites `state.json`; the counters.
 
-    The wall time of this invocation goes to the last of `state["segments"]`.
+    The wall time of this invocation goes to the last of `state.segments`.
     """
     counters = agent.stats().counters
-    name = f"{args.task.replace('/', '-')}-s{args.seed}-{int(state['env_steps']):08d}"
+    name = f"{inv.args.task.replace('/', '-')}-s{inv.args.seed}-{int(state.env_steps):08d}"
     info = agent.save(name)
-    now = time.perf_counter() - t0
-    state["segments"][-1]["wall_s"] = round(now, 3)
-    state.update(
-        checkpoint=name, checkpoint_path=info.path, grad_steps=int(counters.grad_steps),
-        wall_s=round(wall0 + now, 3),
-    )  # fmt: skip
-    _write_json(out / "state.json", state)
+    now = time.perf_counter() - inv.t0
+    state.segments[-1]["wall_s"] = round(now, 3)
+    state.checkpoint, state.checkpoint_path = name, info.path
+    state.grad_steps, state.wall_s = int(counters.grad_steps), round(inv.wall0 + now, 3)
+    state.save(inv.out / "state.json")
     return counters
 
 
@@ -414,25 +524,26 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out or Path("runs") / f"{tasks.parse_task(args.task)[1]}-{args.seed}")
     out.mkdir(parents=True, exist_ok=True)
     log, t0 = _Log(out / "log.txt", args.quiet), time.perf_counter()
-    state: dict[str, Any] = {}
+    state: RunState | None = None  # None until the prior is evaluated (a fresh run)
     if args.resume:
         if not (out / "state.json").is_file():
             raise ValueError(f"--resume: {out / 'state.json'} not found")
-        state = json.loads((out / "state.json").read_text())
-        if state["task"] != args.task:
-            raise ValueError(f"--resume: {out} holds task {state['task']!r}, not {args.task!r}")
-        args.eval_episodes, args.seed = int(state["eval_episodes"]), int(state["seed"])
+        state = RunState.from_json(json.loads((out / "state.json").read_text()))
+        if state.task != args.task:
+            raise ValueError(f"--resume: {out} holds task {state.task!r}, not {args.task!r}")
+        args.eval_episodes, args.seed = int(state.eval_episodes), int(state.seed)
         if final_eval is None:  # state.json from before it was kept: None
-            final_eval = state.get("final_eval_episodes")
+            final_eval = state.final_eval_episodes
     elif (out / "state.json").exists():
         raise ValueError(f"{out} holds a run: pass --resume, or another --out")
     else:
         (out / "metrics.jsonl").unlink(missing_ok=True)
     args.final_eval_episodes = final_eval = args.eval_episodes if final_eval is None else final_eval
-    wall0 = float(state.get("wall_s", 0.0))
-    # state.json from before segments were kept: the earlier invocations as one segment.
-    earlier = state.get("segments", [{"started_env_steps": 0, "wall_s": wall0}] if state else [])
-    segments = [*earlier, {"started_env_steps": int(state.get("env_steps", 0)), "wall_s": 0.0}]
+    wall0 = 0.0 if state is None else float(state.wall_s)
+    inv = _Invocation(args, out, log, t0, wall0)
+    earlier = [] if state is None else state.segments
+    started = 0 if state is None else int(state.env_steps)
+    segments = [*earlier, {"started_env_steps": started, "wall_s": 0.0}]
     server: Server | None = None
     agent: Agent | None = None
     train_envs = eval_envs = None
@@ -442,7 +553,7 @@ def run(args: argparse.Namespace) -> int:
         act_dim = int(probe.action_space.shape[-1])  # type: ignore[index]
         probe.close()
         preset, overrides = preset_of(args), _overrides(args, obs_dim, act_dim)
-        demos = [] if state else _load_demos(args, log)
+        demos = [] if state is not None else _load_demos(args, log)
         if demos:
             save_episodes(out / "demos.pb", demos)
         address = args.server
@@ -459,16 +570,15 @@ def run(args: argparse.Namespace) -> int:
         n_eval = min(args.num_envs, args.eval_episodes)
         train_envs = _make_envs(args.task, args.num_envs, asynchronous=args.num_envs > 1)
         eval_envs = _make_envs(args.task, n_eval, asynchronous=n_eval > 1)
-        if state:
-            agent = Agent.create(address, checkpoint=state["checkpoint"], credentials=creds)
-            log(f"resumed {state['checkpoint']} at {state['env_steps']} env steps")
+        if state is not None:
+            agent = Agent.create(address, checkpoint=state.checkpoint, credentials=creds)
+            log(f"resumed {state.checkpoint} at {state.env_steps} env steps")
             resumed_hash = _write_config(agent, out, log)
-            if state.get("config_hash", resumed_hash) != resumed_hash:
-                log(f"config hash {resumed_hash} differs from state.json's {state['config_hash']}")
-            state.update(
-                config_hash=resumed_hash, segments=segments, final_eval_episodes=final_eval
-            )
-            state.setdefault("preset", None)  # unknown for a run from before it was kept
+            if state.config_hash is not None and state.config_hash != resumed_hash:
+                log(f"config hash {resumed_hash} differs from state.json's {state.config_hash}")
+            state.config_hash, state.segments = resumed_hash, segments
+            state.final_eval_episodes = final_eval
+            # `preset` stays None for a run from before it was kept (unknown).
         else:
             agent = Agent.create(address, preset, overrides, credentials=creds)
             log(f"agent {agent.agent_id}: preset {preset}, overrides {' '.join(overrides)}")
@@ -489,18 +599,17 @@ def run(args: argparse.Namespace) -> int:
             log(f"prior success {prior:.3f} over {args.eval_episodes} episodes")
             if final_eval != args.eval_episodes:
                 log(f"prior success {prior_final:.3f} over {final_eval} episodes (final)")
-            state = {
-                "task": args.task, "seed": args.seed, "eval_episodes": args.eval_episodes,
-                "final_eval_episodes": final_eval, "prior_success": prior,
-                "prior_success_final": prior_final, "env_steps": 0,
-                "grad_steps": 0, "finetuned_success": None, "preset": preset,
-                "config_hash": hash_, "demos": len(demos),
-                "demo_noise": None if args.demos else args.demo_noise, "segments": segments,
-                "prior_checkpoints": checkpoints,
-                "prior_step": next((c["step"] for c in checkpoints if c["chosen"]), p.chosen_step),
-            }  # fmt: skip
-            _checkpoint(agent, state, out, args, t0, wall0)
-        _finetune(args, agent, train_envs, eval_envs, state, out, log, t0, wall0)
+            state = RunState(
+                task=args.task, seed=args.seed, eval_episodes=args.eval_episodes,
+                final_eval_episodes=final_eval, prior_success=prior,
+                prior_success_final=prior_final, env_steps=0, grad_steps=0,
+                finetuned_success=None, preset=preset, config_hash=hash_, demos=len(demos),
+                demo_noise=None if args.demos else args.demo_noise, segments=segments,
+                prior_checkpoints=checkpoints,
+                prior_step=next((c["step"] for c in checkpoints if c["chosen"]), p.chosen_step),
+            )  # fmt: skip
+            _checkpoint(agent, state, inv)
+        _finetune(inv, state, agent, train_envs, eval_envs)
     finally:
         for envs in (train_envs, eval_envs):
             if envs is not None:
@@ -512,13 +621,15 @@ def run(args: argparse.Namespace) -> int:
     summary = {
         "task": args.task,
         # The prior on the final evaluation's episodes, as `finetuned_success`.
-        "prior_success": state.get("prior_success_final", state["prior_success"]),
-        "finetuned_success": state["finetuned_success"],
-        "env_steps": state["env_steps"],
-        "grad_steps": state["grad_steps"],
-        "wall_s": state["wall_s"],
+        "prior_success": (
+            state.prior_success if state.prior_success_final is None else state.prior_success_final
+        ),
+        "finetuned_success": state.finetuned_success,
+        "env_steps": state.env_steps,
+        "grad_steps": state.grad_steps,
+        "wall_s": state.wall_s,
         "out": os.fspath(out),
-        "checkpoint": state["checkpoint"],
+        "checkpoint": state.checkpoint,
     }
     print(json.dumps(summary), flush=True)
     return 0
@@ -535,34 +646,27 @@ def _write_config(agent: Agent, out: Path, log: _Log) -> str:
 
 
 def _finetune(
-    args: argparse.Namespace,
+    inv: _Invocation,
+    state: RunState,
     agent: Agent,
     train_envs: gym.vector.VectorEnv,
     eval_envs: gym.vector.VectorEnv,
-    state: dict[str, Any],
-    out: Path,
-    log: _Log,
-    t0: float,
-    wall0: float,
 ) -> None:
     """The online loop: train chunks up to each eval point, then evaluate and checkpoint.
 
     Args:
-        args: Parsed options.
+        inv: This invocation (options, output directory, log, clocks).
+        state: `state.json`'s content; updated in place (and saved) at every evaluation.
         agent: A pretrained (or resumed) agent.
         train_envs: Training envs (pushed).
         eval_envs: Evaluation envs (never pushed).
-        state: `state.json`'s content; updated in place at every evaluation.
-        out: Output directory.
-        log: Where eval lines go.
-        t0: `perf_counter()` at the start of this invocation.
-        wall0: Wall seconds of the earlier invocations (resume).
     """
+    args, out, log = inv.args, inv.out, inv.log
     records = []
     if (out / "metrics.jsonl").is_file():
         records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x]
     runner = VectorRunner(train_envs, agent)
-    done = int(state["env_steps"])
+    done = int(state.env_steps)
     chunk = args.num_envs * agent.horizon
     train_seed = 10_000 * (args.seed + 1) + done
     title = f"{args.task} (seed {args.seed})"
@@ -586,31 +690,35 @@ def _finetune(
             episodes = args.final_eval_episodes if last else args.eval_episodes
             success = evaluate(agent, eval_envs, "best_of_n", episodes)
             # The last point compares with the prior on the final evaluation's episodes.
-            prior_here = state.get("prior_success_final") if last else None
-            prior_here = state["prior_success"] if prior_here is None else prior_here
-            state.update(env_steps=done, finetuned_success=success)
-            counters = _checkpoint(agent, state, out, args, t0, wall0)
+            prior_here = state.prior_success_final if last else None
+            prior_here = state.prior_success if prior_here is None else prior_here
+            state.env_steps, state.finetuned_success = done, success
+            counters = _checkpoint(agent, state, inv)
+            # Means over the learner's last 100 gradient steps (filter rate, residual RMS, Q).
+            learner = {k: round(v, 6) for k, v in sorted(agent.stats().losses.items())}
             record = {
                 "env_steps": done, "grad_steps": int(counters.grad_steps), "success": success,
                 "eval_episodes": episodes, "prior_success": prior_here,
                 "train_success": train_success, "train_episodes": train_episodes,
-                "wall_s": state["wall_s"], "segment_wall_s": state["segments"][-1]["wall_s"],
-                "segments": [dict(seg) for seg in state["segments"]],
+                "wall_s": state.wall_s, "segment_wall_s": state.segments[-1]["wall_s"],
+                "segments": [dict(seg) for seg in state.segments],
                 "policy_version": int(counters.policy_version),
-                "checkpoint": state["checkpoint"], "demos": state.get("demos"),
-                "demo_noise": state.get("demo_noise"), "preset": state["preset"],
-                "config_hash": state["config_hash"],
+                "checkpoint": state.checkpoint, "demos": state.demos,
+                "demo_noise": state.demo_noise, "preset": state.preset,
+                "config_hash": state.config_hash, "learner": learner,
             }  # fmt: skip
             records.append(record)
             with (out / "metrics.jsonl").open("a") as f:
                 f.write(json.dumps(record) + "\n")
-            plot_curve(out, records, state["prior_success"], title)
+            plot_curve(out, records, state.prior_success, title)
             log(
                 f"eval @ {done} env steps: success {success:.3f} over {episodes} episodes "
                 f"(prior {prior_here:.3f}, train {_fmt(train_success)} over "
                 f"{train_episodes}), "
-                f"{record['grad_steps']} grad steps, {state['wall_s']:.0f} s, "
-                f"checkpoint {state['checkpoint']}"
+                f"{record['grad_steps']} grad steps, {state.wall_s:.0f} s, "
+                f"checkpoint {state.checkpoint}; learner: filter rate "
+                f"{_fmt(learner.get('actor/filter_rate'))}, residual RMS "
+                f"{_fmt(learner.get('actor/residual_rms'))}, Q {_fmt(learner.get('q/mean'))}"
             )
             if done < args.env_steps:
                 agent.set_background_training(True)

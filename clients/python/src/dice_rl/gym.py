@@ -3,11 +3,11 @@
 `VectorRunner` drives a `gymnasium.vector.VectorEnv`: every env keeps a queue of the rest of
 its current chunk; before each vector step one act call refills the envs whose queue is
 empty, on their current real observations. An env's episode ends on termination,
-truncation or success (`info["success"]` or `info["is_success"]`); its queue is then
-dropped, so every episode starts with index 0 of a chunk chosen on its first observation.
-Every real transition is pushed (the action as executed, clipped to the action space), and
-finished episodes are reported like Gymnasium's `RecordEpisodeStatistics`. `EnvRunner` does
-the same for one plain `gymnasium.Env`.
+truncation or success (`info["success"]` or `info["is_success"]`, `dice_rl.success`); its
+queue is then dropped, so every episode starts with index 0 of a chunk chosen on its first
+observation. Every real transition is pushed (the action as executed, clipped to the action
+space), and finished episodes are reported like Gymnasium's `RecordEpisodeStatistics`.
+`EnvRunner` does the same for one plain `gymnasium.Env`.
 """
 
 from __future__ import annotations
@@ -22,11 +22,10 @@ import numpy.typing as npt
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from dice_rl.client import ActMode, ActResult, Agent
-from dice_rl.env_server import is_success
+from dice_rl.success import is_success, vector_success
 
 __all__ = ["EnvRunner", "VectorRunner"]
 
-_SUCCESS_KEYS = ("success", "is_success")
 Array = npt.NDArray[Any]
 
 
@@ -54,26 +53,11 @@ class _Rows:
         return n
 
 
-def _mask_of(infos: dict[str, Any], key: str, n: int) -> Array:
-    values = np.zeros(n, dtype=bool)
-    if key in infos:
-        values = np.asarray(infos[key]).astype(bool).reshape(n)
-        values &= np.asarray(infos.get(f"_{key}", np.ones(n, dtype=bool)), dtype=bool)
-    return values
-
-
 def _bounds(space: gym.Space[Any]) -> tuple[Array, Array] | None:
     """The float32 `(low, high)` of a `Box` action space (None for any other space)."""
     if not isinstance(space, gym.spaces.Box):
         return None
     return space.low.astype(np.float32), space.high.astype(np.float32)
-
-
-def _vector_success(infos: dict[str, Any], n: int) -> Array:
-    out = np.zeros(n, dtype=bool)
-    for key in _SUCCESS_KEYS:
-        out |= _mask_of(infos, key, n)
-    return out
 
 
 def _check_spaces(obs_space: gym.Space[Any], act_space: gym.Space[Any], agent: Agent) -> None:
@@ -299,7 +283,9 @@ class VectorRunner:
             `success_rate` over the episodes finished during this call.
         """
         if num_chunks is None and num_episodes is None:
-            raise ValueError("run(): give num_chunks or num_episodes")
+            raise ValueError(
+                "run(): num_chunks / num_episodes: expected at least one of them, got both None"
+            )
         if seed is not None or self._obs is None:
             self.reset(seed=seed)
         first = len(self.episodes)
@@ -337,10 +323,10 @@ class VectorRunner:
         return self.agent.act(obs.reshape(len(obs), -1), mode=self.mode, k=self.k, seed=seed)
 
     def _success(self, infos: dict[str, Any], env_done: Array) -> Array:
-        success = _vector_success(infos, self.num_envs)
+        success = vector_success(infos, self.num_envs)
         if self.autoreset_mode == AutoresetMode.SAME_STEP and "final_info" in infos:
             # The top-level info of an env reset in this step is its reset info.
-            final = _vector_success(infos["final_info"], self.num_envs)
+            final = vector_success(infos["final_info"], self.num_envs)
             success = np.where(env_done, final, success)
         return success
 

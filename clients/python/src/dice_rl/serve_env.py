@@ -1,4 +1,8 @@
-"""`python -m dice_rl.serve_env --env-id ID --addr ADDR`: serve a Gymnasium env.
+"""The command line `python -m dice_rl.serve_env` (`dice-serve-env`): serve a Gymnasium env.
+
+A thin command line over `dice_rl.env_server.serve_env` (which does the serving): it
+serves `gymnasium.make(--env-id)` at `--addr`. (`dice_rl.server` is unrelated: it starts
+the Rust agent server, `dice serve`, as a subprocess.)
 
 Prints exactly one line, ``listening on HOST:PORT`` (flushed), once serving, and stops on
 SIGTERM or SIGINT. ``--token-env NAME`` (repeatable) requires the bearer token held by that

@@ -1,4 +1,9 @@
-"""Starting a local `dice` server process.
+"""Starting and stopping the Rust agent server, `dice serve`, as a local subprocess.
+
+`launch_server` / `Server` (with `find_binary`, `wait_for_health`, `read_listening_line`)
+manage a `dice` process; nothing here serves anything from Python. Not to be confused with
+`dice_rl.env_server` (a Gymnasium env served from this Python process as the Env service)
+nor `dice_rl.serve_env` (that one's command line).
 
 Example:
     >>> import dice_rl
@@ -103,10 +108,15 @@ def read_listening_line(
     pipe never fills).
 
     Raises:
+        ValueError: `proc` was started without `stdout=subprocess.PIPE`.
         RuntimeError: The process exited or printed something else first.
         TimeoutError: No line within `timeout` seconds.
     """
-    assert proc.stdout is not None, "start the process with stdout=subprocess.PIPE"
+    if proc.stdout is None:
+        raise ValueError(
+            f"{what}: proc.stdout: expected a pipe (start the process with "
+            "stdout=subprocess.PIPE), got None"
+        )
     lines: queue.Queue[str | None] = queue.Queue()
 
     def pump(stream: IO[str]) -> None:
