@@ -46,7 +46,7 @@ OVERRIDES = {
     "pretrain.batch_size": 64,
     "learner.batch_size": 64,
     "act.k": 8,
-    "finetune.learning_starts": 0,
+    "learner.learning_starts": 0,
 }
 
 

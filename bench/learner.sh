@@ -3,7 +3,8 @@
 # learner`) against the plain-PyTorch reference (bench/torch_reference.py), in the
 # authors' style and the batched style, each with and without the proposal cache; and
 # the Rust learner's bf16 columns (bf16 over f32 on the same inputs, best-of-16 in bf16,
-# bf16 FLOP efficiency against this machine's bf16 GEMM, weight publishing).
+# bf16 FLOP efficiency against this machine's bf16 GEMM, weight publishing) beside the
+# batched torch step with the cache under plain `torch.autocast` bf16.
 #
 #   bash bench/learner.sh [--quick]     # --quick: cpu-small only, fewer steps
 #
@@ -85,6 +86,10 @@ for cfg in "${configs[@]}"; do
   "$py" bench/torch_reference.py --json --threads "$threads" --configs "$cfg" \
     --style both --cache both --steps "$steps" --paper-steps "$paper_steps" \
     >> "$out/torch.jsonl"
+  echo "[$cfg] torch: batched + cache under autocast bf16" >&2
+  "$py" bench/torch_reference.py --json --threads "$threads" --configs "$cfg" \
+    --style batched --cache on --precision bf16 --steps "$steps" --paper-steps "$paper_steps" \
+    >> "$out/torch.jsonl"
 done
 
 "$py" - "$out" "${configs[@]}" << 'EOF'
@@ -100,7 +105,9 @@ def rows(name: str) -> list[dict]:
 
 
 rust = {r["config"]: r for r in rows("rust.jsonl") if "config" in r}
-torch = {(r["config"], r["impl"], r["cache"]): r for r in rows("torch.jsonl")}
+torch = {
+    (r["config"], r["impl"], r["cache"], r.get("precision", "f32")): r for r in rows("torch.jsonl")
+}
 
 
 def get(row: dict | None, key: str) -> float | None:
@@ -114,8 +121,9 @@ def ratio(a: float | None, b: float | None) -> float | None:
 summary = {}
 for cfg in configs:
     r = rust.get(cfg)
-    a, ac = torch.get((cfg, "torch-authors", False)), torch.get((cfg, "torch-authors", True))
-    b, bc = torch.get((cfg, "torch-batched", False)), torch.get((cfg, "torch-batched", True))
+    a, ac = torch.get((cfg, "torch-authors", False, "f32")), torch.get((cfg, "torch-authors", True, "f32"))
+    b, bc = torch.get((cfg, "torch-batched", False, "f32")), torch.get((cfg, "torch-batched", True, "f32"))
+    bcb = torch.get((cfg, "torch-batched", True, "bf16"))
     rs, rc = get(r, "steps_per_s"), get(r, "cached_steps_per_s")
     sa, sb = get(a, "steps_per_s"), get(b, "steps_per_s")
     summary[cfg] = {
@@ -143,6 +151,11 @@ for cfg in configs:
         "bf16_efficiency": ratio(get(r, "bf16_step_gflops"), get(r, "bf16_gemm_gflops")),
         "publish_f32_ms": get(r, "publish_f32_ms"),
         "publish_bf16_ms": get(r, "publish_bf16_ms"),
+        # plain autocast: the batched torch step with the cache, f32 over bf16 step time
+        "torch_bf16_vs_f32": ratio(get(bc, "step_ms_median"), get(bcb, "step_ms_median")),
+        "rust_bf16_cached_step_ms": get(r, "cached_bf16_step_ms_median"),
+        "torch_bf16_cached_step_ms": get(bcb, "step_ms_median"),
+        "rust_vs_torch_bf16": ratio(get(bcb, "step_ms_median"), get(r, "cached_bf16_step_ms_median")),
     }
 
 
@@ -161,12 +174,14 @@ for cfg, s in summary.items():
             s["cached_ratio_vs_authors"], s["act_ms_1"], s["act_ms_64"],
             s["torch_act_ms_1"], s["torch_act_ms_64"]]
     print(f"{cfg:>9} " + " ".join(f"{f(v):>9}" for v in vals))
-cols = ["config", "bf16/f32", "bo16-1 ms", "bo16-64", "bf16 eff", "pub f32", "pub bf16"]
-print("bf16 (cached step, bf16 over f32; best-of-16 all bf16; step GFLOP/s over bf16 GEMM;"
-      " publishing weights to the acting snapshot, ms)")
+cols = ["config", "bf16/f32", "t-bf16/f32", "r/t bf16", "bo16-1 ms", "bo16-64", "bf16 eff",
+        "pub f32", "pub bf16"]
+print("bf16 (cached step, bf16 over f32, Rust and torch autocast; Rust over torch in bf16;"
+      " best-of-16 all bf16; step GFLOP/s over bf16 GEMM; publishing weights, ms)")
 print(" ".join(f"{c:>9}" for c in cols))
 for cfg, s in summary.items():
-    vals = [s["bf16_vs_f32"], s["best_of_16_1_ms"], s["best_of_16_64_ms"],
+    vals = [s["bf16_vs_f32"], s["torch_bf16_vs_f32"], s["rust_vs_torch_bf16"],
+            s["best_of_16_1_ms"], s["best_of_16_64_ms"],
             s["bf16_efficiency"], s["publish_f32_ms"], s["publish_bf16_ms"]]
     print(f"{cfg:>9} " + " ".join(f"{f(v):>9}" for v in vals))
 print(json.dumps({"configs": summary}))

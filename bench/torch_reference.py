@@ -7,6 +7,9 @@ Two styles of the same step (ALGORITHM.md, "One gradient step"):
   batched  one ensemble module with stacked [E, in, out] weights (torch.baddbmm), one
            prior call for all 5,120 candidates, critic frozen during the actor pass.
 `--cache on` replaces the ODE by a precomputed proposal bank (M=32 per stored state).
+`--precision bf16` runs the step (and acting) under plain `torch.autocast("cpu",
+torch.bfloat16)`: GEMMs in bf16, LayerNorm and losses in f32, weights and Adam in f32 (the
+baseline for the Rust learner's `learner.precision = "bf16"`).
 Batched rows also time best-of-16 acting for 1 and 64 states.
 
     .venv/bin/python bench/torch_reference.py --configs cpu-small --steps 5 --json
@@ -15,6 +18,7 @@ Batched rows also time best-of-16 acting for 1 and 64 states.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import math
@@ -354,6 +358,13 @@ def time_ms(fn: Callable[[], object], repeats: int) -> list[float]:
     return out
 
 
+def precision_context(precision: str) -> contextlib.AbstractContextManager[object]:
+    """Plain CPU autocast to bf16, or nothing for f32."""
+    if precision == "bf16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
 def bench_one(
     cfg: BenchConfig,
     style: str,
@@ -363,12 +374,22 @@ def bench_one(
     bank: ProposalBank,
     states: Tensor,
     seed: int,
+    precision: str = "f32",
 ) -> dict[str, object]:
     learner = Learner(cfg, style, prior, bank if cache else None, seed)
     batches = make_batches(states, steps + 1, torch.Generator().manual_seed(seed + 1))
-    learner.step(batches[0])  # warm-up
+
+    def step(b: Batch) -> None:
+        with precision_context(precision):
+            learner.step(b)
+
+    def act(obs: Tensor) -> None:
+        with precision_context(precision):
+            learner.best_of_n(obs)
+
+    step(batches[0])  # warm-up
     learner.prior_s = 0.0
-    times = [time_ms(lambda b=b: learner.step(b), 1)[0] for b in batches[1:]]
+    times = [time_ms(lambda b=b: step(b), 1)[0] for b in batches[1:]]
     median = statistics.median(times)
     row: dict[str, object] = {
         "impl": f"torch-{style}",
@@ -376,6 +397,7 @@ def bench_one(
         "hidden": cfg.hidden,
         "ensemble": cfg.ensemble,
         "cache": cache,
+        "precision": precision,
         "steps": steps,
         "step_ms_median": round(median, 3),
         "step_ms_min": round(min(times), 3),
@@ -387,8 +409,8 @@ def bench_one(
     if style == "batched":
         for n in (1, 64):
             obs = states[:n]
-            learner.best_of_n(obs)  # warm-up
-            act_ms = time_ms(lambda o=obs: learner.best_of_n(o), 20 if n == 1 else 3)
+            act(obs)  # warm-up
+            act_ms = time_ms(lambda o=obs: act(o), 20 if n == 1 else 3)
             row[f"act_ms_{n}"] = round(statistics.median(act_ms), 3)
     return row
 
@@ -411,6 +433,12 @@ def main() -> None:
         default="off",
         help="prior proposals from a precomputed bank (bare --cache = on)",
     )
+    p.add_argument(
+        "--precision",
+        choices=["f32", "bf16", "both"],
+        default="f32",
+        help="bf16: the step under torch.autocast (CPU, bfloat16)",
+    )
     p.add_argument("--steps", type=int, default=5, help="timed steps after 1 warm-up")
     p.add_argument(
         "--paper-steps", type=int, default=2, help="timed steps for the paper config"
@@ -425,6 +453,7 @@ def main() -> None:
     configs = [CONFIGS[c] for c in args.configs.split(",")]
     styles = ["authors", "batched"] if args.style == "both" else [args.style]
     caches = {"off": [False], "on": [True], "both": [False, True]}[args.cache]
+    precisions = ["f32", "bf16"] if args.precision == "both" else [args.precision]
     torch.set_num_threads(args.threads)
     log = sys.stderr if args.json else sys.stdout
 
@@ -450,11 +479,14 @@ def main() -> None:
         steps = args.paper_steps if cfg.name == "paper" else args.steps
         for style in styles:
             for cache in caches:
-                row = bench_one(cfg, style, cache, steps, prior, bank, states, seed)
-                if args.json:
-                    print(json.dumps(row), flush=True)
-                else:
-                    print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+                for precision in precisions:
+                    row = bench_one(
+                        cfg, style, cache, steps, prior, bank, states, seed, precision
+                    )
+                    if args.json:
+                        print(json.dumps(row), flush=True)
+                    else:
+                        print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ fn tiny_demo(seed: &str, extra: &[&str]) -> serde_json::Value {
         "-s",
         "finetune.env_steps=400",
         "-s",
-        "finetune.learning_starts=100",
+        "learner.learning_starts=100",
         "-s",
         "finetune.num_envs=2",
         "-s",

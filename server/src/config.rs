@@ -376,6 +376,11 @@ pub struct LearnerConfig {
     pub ratio_end: f64,
     /// Env steps over which the ratio decays linearly. Paper: 160k-640k.
     pub ratio_steps: u64,
+    /// Gradient steps per vector step (update-to-data ratio): what the server's rate
+    /// limiter keeps and the actor's cadence counts rounds of. Paper: 10-20.
+    pub utd: usize,
+    /// Env steps pushed before the first gradient step.
+    pub learning_starts: u64,
 }
 
 impl Default for LearnerConfig {
@@ -410,6 +415,8 @@ impl Default for LearnerConfig {
             ratio_start: 0.7,
             ratio_end: 0.1,
             ratio_steps: 160_000,
+            utd: 10,
+            learning_starts: 1000,
         }
     }
 }
@@ -479,10 +486,6 @@ pub struct FinetuneConfig {
     pub num_envs: usize,
     /// Total env steps of online interaction.
     pub env_steps: u64,
-    /// Gradient steps per vector-env chunk step (update-to-data). Paper: 10-20.
-    pub utd: usize,
-    /// Env steps collected before the first gradient step.
-    pub learning_starts: u64,
     /// Demonstrations collected from the scripted expert.
     pub demos: usize,
     /// Gaussian noise std of the scripted expert.
@@ -498,8 +501,6 @@ impl Default for FinetuneConfig {
         Self {
             num_envs: 4,
             env_steps: 200_000,
-            utd: 10,
-            learning_starts: 1000,
             demos: 20,
             demo_noise: 0.3,
             eval_episodes: 100,
@@ -544,7 +545,9 @@ impl Config {
                 })?;
             let diff: toml::Table = toml::from_str(diff)
                 .map_err(|e| DiceError::invalid(format!("preset {name}"), "valid TOML", e))?;
-            merge(&mut value, toml::Value::Table(diff));
+            let mut diff = toml::Value::Table(diff);
+            rename_keys(&mut diff);
+            merge(&mut value, diff);
         }
         for ov in overrides {
             apply_override(&mut value, ov)?;
@@ -563,7 +566,11 @@ impl Config {
 
     /// Parses a full TOML config (e.g. from a manifest) and validates it.
     pub fn from_toml(text: &str) -> Result<Self> {
-        let cfg: Config = toml::from_str(text)
+        let mut value: toml::Value = toml::from_str(text)
+            .map_err(|e| DiceError::invalid("config", "valid TOML config", e))?;
+        rename_keys(&mut value);
+        let cfg: Config = value
+            .try_into()
             .map_err(|e| DiceError::invalid("config", "valid TOML config", e))?;
         cfg.validate()?;
         Ok(cfg)
@@ -680,16 +687,56 @@ fn merge(base: &mut toml::Value, over: toml::Value) {
 
 /// Applies one `section.key=value` override; the value is TOML (`50`, `true`, `"min"`,
 /// `[256, 256]`), and a bare word is taken as a string.
+/// Keys that moved, `(old, new)`: presets, overrides and saved configs that still use the
+/// old name are read as the new one, with a warning.
+pub const RENAMED_KEYS: [(&str, &str); 2] = [
+    ("finetune.utd", "learner.utd"),
+    ("finetune.learning_starts", "learner.learning_starts"),
+];
+
+/// The current name of a (possibly renamed) dotted key.
+fn current_key(path: &str) -> &str {
+    match RENAMED_KEYS.iter().find(|(old, _)| *old == path) {
+        Some((old, new)) => {
+            tracing::warn!("config key {old} is now {new}; please use the new name");
+            new
+        }
+        None => path,
+    }
+}
+
+/// Moves renamed keys of a config tree to their new place (a value set under both names
+/// keeps the old name's, which is the one its author wrote last).
+fn rename_keys(value: &mut toml::Value) {
+    for (old, _) in RENAMED_KEYS {
+        let (section, key) = old.split_once('.').expect("dotted key. This is a bug.");
+        let moved = value
+            .get_mut(section)
+            .and_then(toml::Value::as_table_mut)
+            .and_then(|t| t.remove(key));
+        if let Some(v) = moved {
+            let mut nested = v;
+            for k in current_key(old).rsplit('.') {
+                let mut t = toml::Table::new();
+                t.insert(k.to_string(), nested);
+                nested = toml::Value::Table(t);
+            }
+            merge(value, nested);
+        }
+    }
+}
+
 fn apply_override(value: &mut toml::Value, ov: &str) -> Result<()> {
     let (path, raw) = ov
         .split_once('=')
         .ok_or_else(|| DiceError::invalid("override", "section.key=value", ov))?;
+    let path = current_key(path.trim());
     let parsed = toml::from_str::<toml::Table>(&format!("v = {raw}"))
         .ok()
         .and_then(|mut t| t.remove("v"))
         .unwrap_or_else(|| toml::Value::String(raw.to_string()));
     let mut nested = parsed;
-    for key in path.trim().rsplit('.') {
+    for key in path.rsplit('.') {
         let mut t = toml::Table::new();
         t.insert(key.to_string(), nested);
         nested = toml::Value::Table(t);
@@ -701,6 +748,26 @@ fn apply_override(value: &mut toml::Value, ov: &str) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn renamed_keys_still_read_as_the_new_ones() {
+        let cfg = Config::resolve("builtin", &["finetune.utd=3".into()]).unwrap();
+        assert_eq!(cfg.learner.utd, 3);
+        let cfg = Config::resolve("builtin", &["learner.learning_starts=7".into()]).unwrap();
+        assert_eq!(cfg.learner.learning_starts, 7);
+        // A saved config from before the move loads with its values.
+        let mut old: toml::Value = toml::from_str(&Config::default().to_toml()).unwrap();
+        let learner = old["learner"].as_table_mut().unwrap();
+        learner.remove("utd");
+        learner.remove("learning_starts");
+        let ft = old["finetune"].as_table_mut().unwrap();
+        ft.insert("utd".into(), toml::Value::Integer(5));
+        ft.insert("learning_starts".into(), toml::Value::Integer(9));
+        let cfg = Config::from_toml(&toml::to_string(&old).unwrap()).unwrap();
+        assert_eq!((cfg.learner.utd, cfg.learner.learning_starts), (5, 9));
+        // Neither name is unknown; a misspelling still is.
+        assert!(Config::resolve("builtin", &["finetune.utdd=3".into()]).is_err());
+    }
 
     #[test]
     fn every_preset_resolves() {

@@ -239,8 +239,8 @@ pub fn finetune(agent: &mut Agent, progress: bool) -> Result<f64> {
                 }
             }
         }
-        if agent.counters.env_steps >= ft.learning_starts {
-            for _ in 0..ft.utd {
+        if agent.counters.env_steps >= agent.cfg.learner.learning_starts {
+            for _ in 0..agent.cfg.learner.utd {
                 agent.train_step()?;
             }
         }

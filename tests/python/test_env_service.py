@@ -157,10 +157,10 @@ def test_finetune_driver_steps_served_mujoco_envs_exactly(tmp_path, server):
             "pretrain.steps=100",
             "pretrain.batch_size=64",
             "learner.batch_size=64",
-            "finetune.learning_starts=100",
+            "learner.learning_starts=100",
             "act.warmup_vector_steps=0",
             "act.warmup_env_steps=100",
-            "finetune.utd=1",
+            "learner.utd=1",
             "act.k=4",
         ]
         proc = run_dice(
@@ -207,7 +207,7 @@ def test_finetune_driver_through_python_proxies_without_eval(tmp_path, server, d
             "--demos", path,
             "-s", "pretrain.steps=50",
             "-s", "learner.batch_size=64",
-            "-s", "finetune.learning_starts=40",
+            "-s", "learner.learning_starts=40",
             "--env-steps", "120",
             "--eval-episodes", "0",
             "--json",

@@ -40,7 +40,7 @@ def finetune(out: Path, env_steps: int, *extra: str) -> list[str]:
         "--env-steps", str(env_steps), "--eval-every", "80", "--eval-episodes", "2",
         "--final-eval-episodes", "3",
         "-s", "pretrain.steps=30", "-s", "learner.batch_size=32",
-        "-s", "finetune.learning_starts=50", "--server-threads", "1", "--quiet", *extra,
+        "-s", "learner.learning_starts=50", "--server-threads", "1", "--quiet", *extra,
     ]  # fmt: skip
 
 

@@ -225,7 +225,7 @@ def test_background_training_runs_gradient_steps(server, demos):
     on = dice_rl.Agent.create(server.address, "builtin", SMALL, background_training=True)
     assert on.info.background_training and on.describe().background_training
     on.delete()
-    a = new_agent(server, demos, **{"finetune.learning_starts": 0})
+    a = new_agent(server, demos, **{"learner.learning_starts": 0})
     try:
         assert a.set_background_training(True).background_training
         for env_id in range(4):

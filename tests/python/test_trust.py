@@ -105,7 +105,7 @@ def expected_counts(pushers: list[Pusher]) -> dict[str, int]:
 
 def pretrained(address: str, demos: list[dice_rl.Episode], **kw: object) -> dice_rl.Agent:
     a = dice_rl.Agent.create(
-        address, "builtin", {**SMALL, "finetune.learning_starts": 0}, agent_id="durable", **kw
+        address, "builtin", {**SMALL, "learner.learning_starts": 0}, agent_id="durable", **kw
     )
     a.upload_demos(demos)
     a.pretrain(progress=False)

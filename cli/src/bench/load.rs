@@ -163,7 +163,7 @@ pub async fn bench_load(opts: &LoadOptions) -> Result<LoadReport> {
         .with_context(|| format!("connecting to {}", opts.server))?;
     let extra = [
         format!("replay.capacity={}", opts.replay_capacity),
-        "finetune.learning_starts=0".into(),
+        "learner.learning_starts=0".into(),
         format!("seed={}", opts.seed),
     ];
     let (agent, o, a) = builtin_agent(&admin, "builtin", &extra, true, opts.seed).await?;

@@ -59,7 +59,7 @@ def main() -> None:
             agent = dice_rl.Agent.create(
                 server.address,
                 "builtin",
-                {"finetune.num_envs": args.envs, "finetune.learning_starts": 500},
+                {"finetune.num_envs": args.envs, "learner.learning_starts": 500},
                 background_training=True,
             )
             agent.upload_demos(dice_rl.load_episodes(demos))

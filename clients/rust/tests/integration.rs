@@ -257,7 +257,7 @@ async fn run_finetune_against_two_env_services() {
         // The preset starts learning at 1000 env steps; this budget is smaller.
         overrides: vec![
             "pretrain.steps=300".into(),
-            "finetune.learning_starts=100".into(),
+            "learner.learning_starts=100".into(),
             "learner.batch_size=64".into(),
         ],
         demos,

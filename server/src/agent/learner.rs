@@ -180,7 +180,7 @@ impl Agent {
 
         // 2. Actor step against the PRE-update critic: the filter and the RL term must score
         // the same critic that produced the TD error this step.
-        let actor_due = actor_due(&cfg, self.counters.grad_steps, self.cfg.finetune.utd);
+        let actor_due = actor_due(&cfg, self.counters.grad_steps, self.cfg.learner.utd);
         let actor = if actor_due {
             Some(self.actor_update(batch, &p, &q_buffer, red)?)
         } else {
@@ -483,8 +483,8 @@ mod tests {
     fn the_utd_clock_counts_the_envs_that_push_not_the_config() {
         let mut agent = small_agent(&[
             "finetune.num_envs=8",
-            "finetune.learning_starts=0",
-            "finetune.utd=3",
+            "learner.learning_starts=0",
+            "learner.utd=3",
         ]);
         let (obs, act) = ([0.1f32; 6], [0.0f32; 2]);
         for i in 0..80 {
@@ -602,7 +602,7 @@ mod tests {
     fn actor_and_targets_update_on_alternate_rounds() {
         let mut agent = small_agent(&[
             "learner.update_cadence=\"alternate_vector_steps\"",
-            "finetune.utd=2",
+            "learner.utd=2",
         ]);
         let mut updated = vec![];
         let mut target_moved = vec![];
@@ -624,7 +624,7 @@ mod tests {
             "learner.update_cadence=\"alternate_vector_steps\"",
             "learner.lr_schedule={type=\"cosine_restarts\", cycle=4, min_lr=0.0}",
             "learner.lr=1.0",
-            "finetune.utd=1",
+            "learner.utd=1",
         ]);
         let infos: Vec<UpdateInfo> = (0..4).map(|_| agent.train_step().unwrap()).collect();
         // The critic's schedule steps every gradient step, the actor's every other one.

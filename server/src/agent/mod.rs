@@ -728,7 +728,7 @@ impl Agent {
     }
 
     /// Gradient steps owed at the update-to-data ratio: `utd` per vector step once
-    /// `finetune.learning_starts` env steps are in.
+    /// `learner.learning_starts` env steps are in.
     pub fn grad_steps_due(&self) -> u64 {
         grad_steps_due(&self.cfg, &self.counters, self.clock.active())
     }
@@ -765,12 +765,12 @@ impl Agent {
 /// step past the vector step at which `learning_starts` env steps were in (taken at the
 /// current env count, so a steady set of envs gives exactly `utd` per `envs * h` steps).
 pub fn grad_steps_due(cfg: &Config, c: &Counters, envs: usize) -> u64 {
-    let ft = &cfg.finetune;
-    if c.env_steps < ft.learning_starts {
+    let l = &cfg.learner;
+    if c.env_steps < l.learning_starts {
         return 0;
     }
-    let start = ft.learning_starts as f64 * clock::vector_step_increment(envs, cfg.task.horizon);
-    let due = (c.vector_steps - start).max(0.0) * ft.utd as f64;
+    let start = l.learning_starts as f64 * clock::vector_step_increment(envs, cfg.task.horizon);
+    let due = (c.vector_steps - start).max(0.0) * l.utd as f64;
     // The tiny slack keeps a float sum like 0.9999999 from owing one step less.
     (due + 1e-6).floor() as u64
 }

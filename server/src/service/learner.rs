@@ -21,7 +21,7 @@ impl AgentHandle {
     fn learner_behind(&self) -> bool {
         let due = self.flags.grad_steps_due.load(Ordering::Relaxed);
         let lag = due.saturating_sub(self.flags.grad_steps.load(Ordering::Relaxed));
-        self.flags.background.load(Ordering::Acquire) && lag > self.config().finetune.utd as u64
+        self.flags.background.load(Ordering::Acquire) && lag > self.config().learner.utd as u64
     }
 
     /// With the background learner on, holds a push while the learner is more than one
@@ -68,7 +68,7 @@ impl AgentHandle {
                 0
             };
             self.wake();
-            let utd = self.config().finetune.utd as u64;
+            let utd = self.config().learner.utd as u64;
             if lag > 0 && lag <= utd {
                 let t0 = Instant::now();
                 while self.flags.push_waiters.load(Ordering::Acquire) > 0

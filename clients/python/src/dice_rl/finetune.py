@@ -93,7 +93,7 @@ CPU_OVERRIDES: dict[str, Any] = {
     "learner.batch_size": 128,
     "learner.k_actor": 8,
     "learner.k_target": 2,
-    "finetune.utd": 4,
+    "learner.utd": 4,
     # The schedules scaled to a 20k-env-step budget (the presets' are sized for 160k+):
     # warm-ups of 2k and 1k env steps at 4 envs x h=4, the demo ratio's decay over 20k.
     "learner.filter_warmup_vector_steps": 125,
