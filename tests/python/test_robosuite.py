@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import doctest
 import importlib
+import subprocess
+import sys
 import warnings
 from collections.abc import Iterator
 
@@ -96,6 +98,31 @@ def test_same_seed_gives_same_initial_state_after_other_episodes(
     np.testing.assert_array_equal(first, again)
     for a, expected in zip(actions, path, strict=True):
         np.testing.assert_array_equal(env.step(a)[0], expected)
+
+
+def test_the_same_seed_gives_the_same_episode_in_another_process() -> None:
+    # robosuite builds the model (Lift's cube size) from its generator once, at
+    # construction: a process-dependent draw there made the same seed start differently in
+    # every subprocess env.
+    code = (
+        "import numpy as np; from dice_rl.tasks import make_env\n"
+        "env = make_env('robosuite/lift'); o, _ = env.reset(seed=5)\n"
+        "o = env.step(np.full(7, 0.1, np.float32))[0]; print(o.tobytes().hex())"
+    )
+    outs = [
+        subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+        ).stdout.split()[-1]
+        for _ in range(2)
+    ]
+    assert outs[0] == outs[1]
+    env = make_env("robosuite/lift")
+    try:
+        env.reset(seed=5)
+        here = env.step(np.full(7, 0.1, np.float32))[0].tobytes().hex()
+    finally:
+        env.close()
+    assert here == outs[0]
 
 
 def test_constructor_seed_seeds_the_first_reset() -> None:

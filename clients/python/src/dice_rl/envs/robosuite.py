@@ -36,8 +36,12 @@ Seeding: robosuite 1.5.2 draws object placements and the arm's initial-joint noi
 `numpy.random.Generator` (`env.rng`) that its placement samplers share by reference.
 `reset(seed=s)` re-seeds that generator in place, so the same seed gives the same initial
 state whatever ran before; `reset()` without a seed continues the generator. The
-constructor's `seed` seeds the first reset. The adapter leaves the global numpy RNG alone
-(robosuite 1.5.2 draws from it only for observation noise and delays, which are off here).
+constructor's `seed` seeds the first reset. The model itself is built once (`hard_reset`
+is off) from the same generator, and Lift draws its cube's size there (edge 0.020-0.022
+m): it is always built from `MODEL_SEED`, so every process, and so every subprocess env
+of a vector env, has the same objects and the same seed gives the same episode anywhere.
+The adapter leaves the global numpy RNG alone (robosuite 1.5.2 draws from it only for
+observation noise and delays, which are off here).
 
 Example:
     >>> from dice_rl.envs.robosuite import make_robosuite_env
@@ -106,6 +110,10 @@ TASKS: dict[str, TaskSpec] = {
     "square": TaskSpec("NutAssemblySquare", "SquareNut", 400, rel_pose=True),
 }
 HORIZONS: dict[str, int] = {name: spec.horizon for name, spec in TASKS.items()}
+
+MODEL_SEED = 0
+"""Seed of robosuite's generator while the model is built (Lift's cube size): fixed, so
+the objects do not depend on the process or on the episode seeds."""
 
 # Settings that define the task contract; `make_robosuite_env` refuses to override them.
 _FIXED = {
@@ -198,7 +206,7 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             self.task_spec.env_name,
             controller_configs=_osc_pose_config(),
             horizon=self.horizon,
-            seed=seed,
+            seed=MODEL_SEED,
             **_FIXED,
             **kwargs,
         )
