@@ -156,11 +156,7 @@ impl ServeCmd {
             durable,
             limits,
         } = self;
-        let mut settings = match &config {
-            Some(path) => ServerSettings::from_file(path)
-                .with_context(|| format!("--config {}", path.display()))?,
-            None => ServerSettings::default(),
-        };
+        let mut settings = settings_from(config.as_deref())?;
         if let Some(m) = limits.max_message_bytes {
             settings.limits.max_message_bytes = m;
         }
@@ -198,11 +194,7 @@ struct ServeEnvCmd {
 impl ServeEnvCmd {
     fn run(self) -> Result<()> {
         let Self { task, addr, config } = self;
-        let settings = match &config {
-            Some(path) => ServerSettings::from_file(path)
-                .with_context(|| format!("--config {}", path.display()))?,
-            None => ServerSettings::default(),
-        };
+        let settings = settings_from(config.as_deref())?;
         // Checked before binding: an unknown task or bad settings fail before
         // `listening on` is printed.
         let env = EnvService::new(&task).context("--task")?;
@@ -651,7 +643,16 @@ impl ServeLimits {
     }
 }
 
-/// Binds `addr` and prints the bound address (the line scripts wait for).
+/// The `--config` settings file, or the defaults without one.
+fn settings_from(config: Option<&std::path::Path>) -> Result<ServerSettings> {
+    match config {
+        Some(path) => {
+            ServerSettings::from_file(path).with_context(|| format!("--config {}", path.display()))
+        }
+        None => Ok(ServerSettings::default()),
+    }
+}
+
 /// Creates `dir` if needed and proves it writable, so a bad data folder fails at start-up
 /// rather than at the first checkpoint.
 fn check_writable(dir: &std::path::Path) -> Result<()> {
@@ -662,6 +663,7 @@ fn check_writable(dir: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
+/// Binds `addr` and prints the bound address (the line scripts wait for).
 async fn bind(addr: &str) -> Result<tokio::net::TcpListener> {
     let listener = tokio::net::TcpListener::bind(addr)
         .await
