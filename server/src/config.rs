@@ -685,8 +685,6 @@ fn merge(base: &mut toml::Value, over: toml::Value) {
     }
 }
 
-/// Applies one `section.key=value` override; the value is TOML (`50`, `true`, `"min"`,
-/// `[256, 256]`), and a bare word is taken as a string.
 /// Keys that moved, `(old, new)`: presets, overrides and saved configs that still use the
 /// old name are read as the new one, with a warning.
 pub const RENAMED_KEYS: [(&str, &str); 2] = [
@@ -715,17 +713,22 @@ fn rename_keys(value: &mut toml::Value) {
             .and_then(toml::Value::as_table_mut)
             .and_then(|t| t.remove(key));
         if let Some(v) = moved {
-            let mut nested = v;
-            for k in current_key(old).rsplit('.') {
-                let mut t = toml::Table::new();
-                t.insert(k.to_string(), nested);
-                nested = toml::Value::Table(t);
-            }
-            merge(value, nested);
+            merge(value, nested(current_key(old), v));
         }
     }
 }
 
+/// `v` under the dotted `path`: `a.b` -> `{ a = { b = v } }`.
+fn nested(path: &str, v: toml::Value) -> toml::Value {
+    path.rsplit('.').fold(v, |inner, key| {
+        let mut t = toml::Table::new();
+        t.insert(key.to_string(), inner);
+        toml::Value::Table(t)
+    })
+}
+
+/// Applies one `section.key=value` override; the value is TOML (`50`, `true`, `"min"`,
+/// `[256, 256]`), and a bare word is taken as a string.
 fn apply_override(value: &mut toml::Value, ov: &str) -> Result<()> {
     let (path, raw) = ov
         .split_once('=')
@@ -735,13 +738,7 @@ fn apply_override(value: &mut toml::Value, ov: &str) -> Result<()> {
         .ok()
         .and_then(|mut t| t.remove("v"))
         .unwrap_or_else(|| toml::Value::String(raw.to_string()));
-    let mut nested = parsed;
-    for key in path.rsplit('.') {
-        let mut t = toml::Table::new();
-        t.insert(key.to_string(), nested);
-        nested = toml::Value::Table(t);
-    }
-    merge(value, nested);
+    merge(value, nested(path, parsed));
     Ok(())
 }
 

@@ -1,9 +1,11 @@
 """dice_rl: the Python client of the dice-rl DICE-RL service.
 
-- `Agent`: create, pretrain, act (prior, residual, best-of-N), push, train, checkpoints.
+- `Agent`: create, pretrain, act (prior, residual, best-of-N), push, train, checkpoints;
+  `Transition` + `Agent.push_transitions`: steps with every field named.
 - `launch_server`: start a local `dice serve` process.
 - `Credentials`: bearer token and TLS for servers with auth or TLS on.
 - `VectorRunner` / `EnvRunner`: drive Gymnasium envs with an agent, whole chunks per episode.
+- `StepPolicy`: one action per call for an env loop of your own (`act`, `observe`, `reset`).
 - `serve_env` / `RemoteEnv`: any Gymnasium env as the Env service, and back.
 - `save_episodes` / `load_episodes`: the demo file format.
 
@@ -20,6 +22,7 @@ from dice_rl.client import (
     Agent,
     PretrainProgress,
     PushResult,
+    Transition,
     UploadResult,
     list_checkpoints,
     server_info,
@@ -39,7 +42,7 @@ from dice_rl.errors import (
     UnauthenticatedError,
     UnavailableError,
 )
-from dice_rl.gym import EnvRunner, VectorRunner
+from dice_rl.gym import EnvRunner, StepPolicy, VectorRunner
 from dice_rl.server import Server, find_binary, launch_server
 from dice_rl.tensor import box_from_spec, to_numpy, to_tensor
 
@@ -67,6 +70,8 @@ __all__ = [
     "ResourceExhaustedError",
     "Server",
     "ServerTls",
+    "StepPolicy",
+    "Transition",
     "UnauthenticatedError",
     "UnavailableError",
     "UploadResult",

@@ -5,7 +5,8 @@ Subcommands (run `dice-rl demos SUBCOMMAND --help` for every option):
 - `dice-rl demos generate --task robosuite/lift --episodes 50 --noise 0.05 --seed 0
   --out lift.hdf5`: roll out the task's scripted expert (episode attempt i is seeded
   with SEED + i), keep the successful episodes (all with `--keep-failures`), write them in
-  robomimic's HDF5 layout; prints a one-line JSON summary.
+  robomimic's HDF5 layout; prints a one-line JSON summary. `--episodes` and `--noise`
+  default to `dice-rl finetune`'s `--demo-episodes` and `--demo-noise` (25, 0.3).
 - `dice-rl demos upload FILE --server HOST:PORT (--agent ID | --create PRESET [-s k=v])`:
   upload a `.hdf5` or `.pb` demo file to an agent (`--create` makes one whose obs/act dims
   come from the file).
@@ -15,10 +16,13 @@ Subcommands (run `dice-rl demos SUBCOMMAND --help` for every option):
   pretrain -> online finetuning with evaluations, metrics, checkpoints, a learning curve
   (`dice_rl.finetune`; `--resume` continues a run).
 
+`dice-rl --version` prints the package version; every subcommand's `--help` shows the
+defaults and the environment variables it reads.
+
 Example:
     .. code-block:: console
 
-        $ dice-rl demos generate --task robosuite/lift --episodes 2 --out lift.hdf5
+        $ dice-rl demos generate --task robosuite/lift --episodes 2 --noise 0 --out lift.hdf5
         {"episodes": 2, "attempts": 2, "success_rate": 1.0, "steps": 231, ...}
         $ dice-rl demos upload lift.hdf5 --server 127.0.0.1:50051 --create cpu-small
 
@@ -45,7 +49,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from dice_rl import finetune, tasks
+from dice_rl import __version__, finetune, tasks
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.errors import DiceError
 from dice_rl.expert_rollout import rollout
@@ -66,6 +70,51 @@ ROBOSUITE_NAMES = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssembly
 
 class CliError(Exception):
     """A failure reported as `dice-rl: error: MESSAGE` with exit status 2."""
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Appends `(default: X)` to each option's help; descriptions and epilogs as written.
+
+    Options whose default is None, False or empty (flags, "not given") get no suffix:
+    their help says what leaving them out means.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        default = action.default
+        if default is None or default is False or default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
+# What each subcommand reads from the environment (`os.environ` in dice_rl), for --help.
+_CREDENTIAL_VARS = """\
+  DICE_TOKEN        bearer token sent to the server
+  DICE_TLS_CA       PEM file: the CA of the server's certificate (turns TLS on)
+  DICE_TLS_CERT     PEM file: a client certificate (mutual TLS, with DICE_TLS_KEY)
+  DICE_TLS_KEY      PEM file: its private key"""
+_SERVER_VARS = """\
+  DICE_BIN          the `dice` binary of the local server (else
+                    $CARGO_TARGET_DIR/release/dice, this checkout's target/release/dice,
+                    `dice` on PATH)
+  CARGO_TARGET_DIR  where to look for release/dice when DICE_BIN is unset
+  RUST_LOG          log filter of the local server, e.g. debug (default info; the log
+                    goes to OUT/server.log)"""
+_NO_VARS = """\
+environment variables: none (DICE_TOKEN and DICE_TLS_* are read by `demos upload` and
+`finetune --server`; DICE_BIN, CARGO_TARGET_DIR and RUST_LOG by `finetune`)"""
+_UPLOAD_ENV = f"environment variables (read when set):\n{_CREDENTIAL_VARS}"
+_FINETUNE_ENV = (
+    f"environment variables (read when set):\n{_CREDENTIAL_VARS}\n"
+    "                    (the four above with --server only)\n"
+    f"{_SERVER_VARS}"
+)
+_TOP_ENV = (
+    "environment variables (read when set):\n"
+    f"{_CREDENTIAL_VARS}\n"
+    "                    (these four: `demos upload`, `finetune --server`)\n"
+    f"{_SERVER_VARS}\n"
+    "                    (these three: `finetune` without --server)"
+)
 
 
 def env_args_for(task: str, env: Any) -> dict[str, Any]:
@@ -294,21 +343,38 @@ def _keys(text: str) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The `dice-rl` argument parser."""
-    parser = argparse.ArgumentParser(prog="dice-rl", description=__doc__.split("\n")[0])
-    top = parser.add_subparsers(dest="command", required=True)
-    demos = top.add_parser("demos", help="demonstration files").add_subparsers(
-        dest="action", required=True
+    fmt = _HelpFormatter
+    parser = argparse.ArgumentParser(
+        prog="dice-rl", description=__doc__.split("\n")[0], epilog=_TOP_ENV, formatter_class=fmt
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    top = parser.add_subparsers(dest="command", required=True)
+    demos = top.add_parser(
+        "demos", help="demonstration files", epilog=_TOP_ENV, formatter_class=fmt
+    ).add_subparsers(dest="action", required=True)
     keys_help = (
         "observation keys of an .hdf5 file, comma separated, in flat-vector order; "
         "`robomimic`: robot0_eef_pos,robot0_eef_quat,robot0_gripper_qpos,object (the "
         "robosuite adapter's vector)"
     )
 
-    g = demos.add_parser("generate", help="roll out a task's scripted expert")
+    g = demos.add_parser(
+        "generate", help="roll out a task's scripted expert", epilog=_NO_VARS,
+        description="Roll out a task's scripted expert and write the kept episodes.\n\n"
+        "--episodes and --noise default to `dice-rl finetune`'s --demo-episodes and\n"
+        "--demo-noise: both make the same demos unless told otherwise.",
+        formatter_class=fmt,
+    )  # fmt: skip
     g.add_argument("--task", required=True, help="task id, e.g. robosuite/lift")
-    g.add_argument("--episodes", type=int, default=50, help="episodes to keep")
-    g.add_argument("--noise", type=float, default=0.0, help="expert action noise (std)")
+    g.add_argument(
+        "--episodes", type=int, default=finetune.DEMO_EPISODES,
+        help="episodes to keep (default: finetune's --demo-episodes, %(default)s)",
+    )  # fmt: skip
+    g.add_argument(
+        "--noise", type=float, default=finetune.DEMO_NOISE,
+        help="expert action noise, std on the arm dimensions; 0: clean demos "
+        "(default: finetune's --demo-noise, %(default)s)",
+    )  # fmt: skip
     g.add_argument("--seed", type=int, default=0, help="attempt i is seeded SEED + i")
     g.add_argument(
         "--out", required=True,
@@ -318,7 +384,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-attempts", type=int, default=None, help="default 4 * episodes + 10")
     g.set_defaults(run=_generate)
 
-    u = demos.add_parser("upload", help="upload a .hdf5 or .pb file to an agent")
+    u = demos.add_parser(
+        "upload", help="upload a .hdf5 or .pb file to an agent", epilog=_UPLOAD_ENV,
+        formatter_class=fmt,
+    )  # fmt: skip
     u.add_argument("file")
     u.add_argument("--server", required=True, help="host:port of `dice serve`")
     u.add_argument("--agent", help="agent id (with --create: the id to give it)")
@@ -330,20 +399,24 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--obs-keys", type=_keys, default=None, help=keys_help)
     u.set_defaults(run=_upload)
 
-    c = demos.add_parser("convert", help="convert between .hdf5 and .pb")
+    c = demos.add_parser(
+        "convert", help="convert between .hdf5 and .pb", epilog=_NO_VARS, formatter_class=fmt
+    )
     c.add_argument("input")
     c.add_argument("output")
     c.add_argument("--obs-keys", type=_keys, default=None, help=keys_help)
-    c.add_argument("--env-args", default=None, help="env_args JSON of an .hdf5 output")
+    c.add_argument(
+        "--env-args", default=None, help="env_args JSON of an .hdf5 output (default: the input's)"
+    )
     c.set_defaults(run=_convert)
 
-    i = demos.add_parser("info", help="summarise a demo file")
+    i = demos.add_parser("info", help="summarise a demo file", epilog=_NO_VARS, formatter_class=fmt)
     i.add_argument("file")
     i.set_defaults(run=_info)
 
     f = top.add_parser(
         "finetune", help="pretrain on demos, finetune online, evaluate, plot",
-        description=finetune.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=finetune.__doc__, epilog=_FINETUNE_ENV, formatter_class=fmt,
     )  # fmt: skip
     finetune.add_arguments(f)
     f.set_defaults(run=finetune.run)

@@ -15,6 +15,7 @@ Example:
 from __future__ import annotations
 
 import json
+import math
 import threading
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -39,6 +40,7 @@ __all__ = [
     "Agent",
     "PretrainProgress",
     "PushResult",
+    "Transition",
     "UploadResult",
     "act_request",
     "format_overrides",
@@ -243,6 +245,53 @@ class PushResult:
     committed: int
     env_steps: int
     seq_no: int
+
+
+@dataclass(frozen=True, kw_only=True)
+class Transition:
+    """One environment step, for `Agent.push_transitions` (fields by keyword only).
+
+    Every field is named at construction, so `obs` and `next_obs` cannot be swapped by
+    position as they can in `Agent.push`'s positional form.
+
+    Args:
+        obs: Observation the action was taken in, [obs_dim].
+        action: Action as executed (after any clipping), [act_dim].
+        reward: Step reward.
+        terminated: The episode ended in a terminal state (termination or success).
+        truncated: The episode was cut (time limit, a reset mid-episode).
+        next_obs: Observation after the step (the final one when the episode ends),
+            [obs_dim].
+        env_id: Environment the step belongs to (each env's steps in time order).
+
+    Example:
+        >>> t = Transition(obs=[0.0] * 6, action=[0.1, -0.2], reward=0.0,
+        ...                terminated=False, truncated=False, next_obs=[0.1] * 6)
+        >>> t.env_id
+        0
+        >>> Transition([0.0] * 6, [0.1, -0.2], 0.0, False, False, [0.1] * 6)
+        Traceback (most recent call last):
+        ...
+        TypeError: Transition.__init__() takes 1 positional argument but 7 were given
+    """
+
+    obs: npt.ArrayLike
+    action: npt.ArrayLike
+    reward: float
+    terminated: bool
+    truncated: bool
+    next_obs: npt.ArrayLike
+    env_id: int = 0
+
+
+def _step_field(where: str, value: npt.ArrayLike, dim: int, key: str) -> npt.NDArray[np.float32]:
+    """`value` as float32 [dim]; ValueError naming `where` unless so shaped and finite."""
+    row = np.asarray(value, dtype=np.float32)
+    if row.shape != (dim,):
+        raise ValueError(f"{where}: expected shape ({dim},) (the agent's {key}), got {row.shape}")
+    if not np.isfinite(row).all():
+        raise ValueError(f"{where}: expected finite values, got {row.tolist()}")
+    return row
 
 
 def act_request(
@@ -589,6 +638,10 @@ class Agent:
     ) -> PushResult:
         """Stores N environment steps (possibly of several envs, each in time order).
 
+        Pass the arrays by keyword (`obs=...`, `next_obs=...`): positionally, `obs` and
+        `next_obs` have the same shape and a swap is not detected. `push_transitions` takes
+        `Transition` objects whose fields are named at construction.
+
         The push is numbered within this client's session; a push that fails with
         UNAVAILABLE is retried once with the same number, so it is stored at most once.
         A refused push consumes no number.
@@ -633,6 +686,54 @@ class Agent:
             self._next_seq += 1
         return PushResult(
             reply.accepted, reply.duplicate, reply.committed, reply.env_steps, req.seq_no
+        )
+
+    def push_transitions(self, transitions: Sequence[Transition]) -> PushResult:
+        """Stores the steps of `transitions` in one push (see `push`).
+
+        Each env's steps must be in time order; steps of several envs may be mixed. Every
+        step is checked here first (shapes against the agent's dims, finite values), so a
+        bad one raises before anything is sent. For an external prior's proposals use
+        `push`.
+
+        Args:
+            transitions: `Transition` objects, at least one.
+
+        Raises:
+            TypeError: An item is not a `Transition`.
+            ValueError: No transitions, or a field with the wrong shape or a non-finite
+                value (the message names `transitions[i].field`).
+
+        Example:
+            >>> steps = [Transition(obs=o, action=a, reward=r, terminated=d,  # doctest: +SKIP
+            ...                     truncated=False, next_obs=o2)
+            ...          for o, a, r, d, o2 in zip(obs, actions, rewards, dones, obs[1:])]
+            >>> agent.push_transitions(steps).accepted == len(steps)  # doctest: +SKIP
+            True
+        """
+        items = list(transitions)
+        if not items:
+            raise ValueError("transitions: expected at least one Transition, got none")
+        obs, actions, next_obs = [], [], []
+        for i, t in enumerate(items):
+            where = f"transitions[{i}]"
+            if not isinstance(t, Transition):
+                raise TypeError(f"{where}: expected a Transition, got {type(t).__name__}")
+            obs.append(_step_field(f"{where}.obs", t.obs, self.obs_dim, "task.obs_dim"))
+            actions.append(_step_field(f"{where}.action", t.action, self.act_dim, "task.act_dim"))
+            next_obs.append(
+                _step_field(f"{where}.next_obs", t.next_obs, self.obs_dim, "task.obs_dim")
+            )
+            if not math.isfinite(float(t.reward)):
+                raise ValueError(f"{where}.reward: expected a finite number, got {t.reward!r}")
+        return self.push(
+            env_ids=np.array([int(t.env_id) for t in items], dtype=np.int64),
+            obs=np.stack(obs),
+            actions=np.stack(actions),
+            rewards=np.array([float(t.reward) for t in items], dtype=np.float32),
+            terminated=np.array([bool(t.terminated) for t in items], dtype=bool),
+            truncated=np.array([bool(t.truncated) for t in items], dtype=bool),
+            next_obs=np.stack(next_obs),
         )
 
     def _push_request(

@@ -7,13 +7,15 @@ truncation or success (`info["success"]` or `info["is_success"]`, `dice_rl.succe
 queue is then dropped, so every episode starts with index 0 of a chunk chosen on its first
 observation. Every real transition is pushed (the action as executed, clipped to the action
 space), and finished episodes are reported like Gymnasium's `RecordEpisodeStatistics`.
-`EnvRunner` does the same for one plain `gymnasium.Env`.
+`EnvRunner` does the same for one plain `gymnasium.Env`. `StepPolicy` is for a loop of
+your own: one action per call from the same chunks, the executed steps recorded and pushed.
 """
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gymnasium as gym
@@ -21,10 +23,10 @@ import numpy as np
 import numpy.typing as npt
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from dice_rl.client import ActMode, ActResult, Agent
+from dice_rl.client import ActMode, ActResult, Agent, PushResult, Transition, _step_field
 from dice_rl.success import is_success, vector_success
 
-__all__ = ["EnvRunner", "VectorRunner"]
+__all__ = ["EnvRunner", "StepPolicy", "VectorRunner"]
 
 Array = npt.NDArray[Any]
 
@@ -49,8 +51,14 @@ class _Rows:
     def push(self, agent: Agent) -> int:
         n = sum(len(e) for e in self.env_ids)
         if n:
-            agent.push(*(np.concatenate(getattr(self, c)) for c in _Rows.__dataclass_fields__))
+            # By keyword: the column names are `Agent.push`'s argument names.
+            agent.push(**{c: np.concatenate(getattr(self, c)) for c in _Rows.__dataclass_fields__})
         return n
+
+
+def _act_seed(act_seed: int | None, act_calls: int) -> int | None:
+    """The seed of act call `act_calls` (counted from 0): `act_seed + act_calls`, or None."""
+    return None if act_seed is None else act_seed + act_calls
 
 
 def _bounds(space: gym.Space[Any]) -> tuple[Array, Array] | None:
@@ -60,22 +68,23 @@ def _bounds(space: gym.Space[Any]) -> tuple[Array, Array] | None:
     return space.low.astype(np.float32), space.high.astype(np.float32)
 
 
+def _check_space(what: str, space: gym.Space[Any], dim: int, key: str) -> None:
+    """Raises ValueError unless `space` is flat with `dim` entries (the agent's `key`)."""
+    if space.shape != (dim,):
+        hint = (
+            f"create the agent with -s {key}={space.shape[0]}"
+            if space.shape is not None and len(space.shape) == 1
+            else "flatten it to one dimension first"
+        )
+        raise ValueError(
+            f"{what} space shape: expected ({dim},) (the agent's {key}), got {space.shape}: {hint}"
+        )
+
+
 def _check_spaces(obs_space: gym.Space[Any], act_space: gym.Space[Any], agent: Agent) -> None:
     """Raises ValueError unless the env's flat spaces match the agent's dims."""
-    for what, space, dim, key in (
-        ("observation", obs_space, agent.obs_dim, "task.obs_dim"),
-        ("action", act_space, agent.act_dim, "task.act_dim"),
-    ):
-        if space.shape != (dim,):
-            hint = (
-                f"create the agent with -s {key}={space.shape[0]}"
-                if space.shape is not None and len(space.shape) == 1
-                else "flatten it to one dimension first"
-            )
-            raise ValueError(
-                f"{what} space shape: expected ({dim},) (the agent's {key}), got {space.shape}: "
-                f"{hint}"
-            )
+    _check_space("observation", obs_space, agent.obs_dim, "task.obs_dim")
+    _check_space("action", act_space, agent.act_dim, "task.act_dim")
 
 
 class VectorRunner:
@@ -318,7 +327,7 @@ class VectorRunner:
     # -- plumbing ---------------------------------------------------------------------
 
     def _act(self, obs: Array) -> ActResult:
-        seed = None if self.act_seed is None else self.act_seed + self.act_calls
+        seed = _act_seed(self.act_seed, self.act_calls)
         self.act_calls += 1
         return self.agent.act(obs.reshape(len(obs), -1), mode=self.mode, k=self.k, seed=seed)
 
@@ -434,7 +443,7 @@ class EnvRunner:
         """
         if self._obs is None:
             raise RuntimeError("EnvRunner.step() with no episode running: call reset() first")
-        seed = None if self.act_seed is None else self.act_seed + self.act_calls
+        seed = _act_seed(self.act_seed, self.act_calls)
         self.act_calls += 1
         result = self.agent.act(self._obs, mode=self.mode, k=self.k, seed=seed)
         rows = _Rows()
@@ -489,3 +498,237 @@ class EnvRunner:
         if not self._closed:
             self._closed = True
             self.env.close()
+
+
+class StepPolicy:
+    """One action per call from an `Agent`'s chunks, for an env loop of your own.
+
+    The convention of openpi-client's `ActionChunkBroker` and LeRobot's `select_action`:
+    `act(obs)` returns the next action [act_dim] of the current chunk and makes a new act
+    call (on `obs`) only when the chunk is used up, so a chunk of `horizon` actions is
+    executed in order. `reset()` (at the start of every episode) and an episode end seen by
+    `observe` drop what is left of the chunk: every episode starts at index 0 of a fresh
+    chunk chosen on its first observation, as in `VectorRunner` and `EnvRunner`.
+
+    With `push` (the default), `observe` records each executed step and pushes them as
+    `Transition`s (`Agent.push_transitions`): all of them when an episode ends, else
+    `push_every` at a time. The step observed last is held back until the next one arrives,
+    so that `reset()` or `close()` in the middle of an episode can still mark it `truncated`
+    and push it: the server then never joins an abandoned episode to the next one of the
+    same `env_id`. After an episode end, `reset()` or `close()`, every observed step has
+    been pushed.
+
+    Args:
+        agent: The agent to act with and push to.
+        mode: Act mode (None: the agent's rollout default).
+        k: Candidates per state for best-of-N (None: the config's `act.k`).
+        act_seed: When set, act call j (counted over the policy's life, `act_calls`) uses
+            seed `act_seed + j` (reproducible actions).
+        action_space: Clip every chunk to this `Box`'s bounds before its actions are
+            returned (its shape must be (act_dim,)); None returns the chunks as chosen.
+        push: Record the steps given to `observe` and push them (False for evaluation).
+        push_every: Push once this many steps of an episode in progress are recorded
+            (None: the agent's horizon).
+        env_id: Env id of the pushed steps (keep policies sharing an agent apart).
+
+    Example:
+        >>> policy = StepPolicy(agent, action_space=env.action_space)  # doctest: +SKIP
+        >>> obs, _ = env.reset(seed=0)                                 # doctest: +SKIP
+        >>> policy.reset()                                             # doctest: +SKIP
+        >>> done = False                                               # doctest: +SKIP
+        >>> while not done:                                            # doctest: +SKIP
+        ...     action = policy.act(obs)
+        ...     next_obs, reward, terminated, truncated, _ = env.step(action)
+        ...     policy.observe(obs, action, reward, terminated, truncated, next_obs)
+        ...     obs, done = next_obs, terminated or truncated
+        >>> agent.stats().pushed_steps == policy.env_steps             # doctest: +SKIP
+        True
+    """
+
+    def __init__(
+        self,
+        agent: Agent,
+        *,
+        mode: ActMode | None = None,
+        k: int | None = None,
+        act_seed: int | None = None,
+        action_space: gym.Space[Any] | None = None,
+        push: bool = True,
+        push_every: int | None = None,
+        env_id: int = 0,
+    ) -> None:
+        if push_every is not None and (
+            isinstance(push_every, bool) or not isinstance(push_every, int) or push_every < 1
+        ):
+            raise ValueError(
+                f"push_every: expected an integer >= 1 or None (the horizon), got {push_every!r}"
+            )
+        self.agent = agent
+        self.horizon, self.obs_dim, self.act_dim = agent.horizon, agent.obs_dim, agent.act_dim
+        self._bounds = None
+        if action_space is not None:
+            _check_space("action", action_space, self.act_dim, "task.act_dim")
+            self._bounds = _bounds(action_space)
+            if self._bounds is None:
+                raise ValueError(
+                    f"action_space: expected a gymnasium.spaces.Box, got {type(action_space)}"
+                )
+        self.mode, self.k, self.act_seed = mode, k, act_seed
+        self.push_transitions, self.env_id = push, env_id
+        self.push_every = self.horizon if push_every is None else push_every
+        self.act_calls = 0
+        """Act calls made."""
+        self.env_steps = 0
+        """Steps given to `observe`."""
+        self.pushed_steps = 0
+        """Steps pushed to the agent."""
+        self.episodes = 0
+        """Episodes ended (by `observe`, or cut by `reset()` / `close()` after some steps)."""
+        self.last_result: ActResult | None = None
+        """The reply of the last act call."""
+        self.chunk_index: int | None = None
+        """Index in its chunk of the action `act` returned last (None before the first)."""
+        self._chunk = np.zeros((self.horizon, self.act_dim), dtype=np.float32)
+        self._next = self.horizon  # index of the next action in `_chunk` (horizon: act)
+        self._pending: list[Transition] = []
+        self._closed = False
+
+    @property
+    def pending_steps(self) -> int:
+        """Steps recorded by `observe` and not pushed yet."""
+        return len(self._pending)
+
+    def reset(self) -> None:
+        """Starts a new episode: the next `act` makes a fresh act call (index 0).
+
+        If the previous episode is still open (its last observed step neither terminated
+        nor truncated), that step is marked `truncated` and the recorded steps are pushed,
+        so the episode ends on the server where it ended here.
+        """
+        self._next = self.horizon
+        self._cut()
+
+    def act(self, obs: npt.ArrayLike) -> Array:
+        """The next action to execute in `obs`, float32 [act_dim].
+
+        Makes an act call on `obs` when the current chunk is used up (or after `reset()`
+        or an episode end), else returns the chunk's next action; clipped to
+        `action_space` when one was given.
+
+        Args:
+            obs: The env's current observation, [obs_dim].
+        """
+        self._check_open()
+        row = _step_field("obs", obs, self.obs_dim, "task.obs_dim")
+        if self._next >= self.horizon:
+            seed = _act_seed(self.act_seed, self.act_calls)
+            self.act_calls += 1
+            result = self.agent.act(row, mode=self.mode, k=self.k, seed=seed)
+            chunk = np.asarray(result.chunks[0], dtype=np.float32)
+            if self._bounds is not None:
+                chunk = np.clip(chunk, *self._bounds).astype(np.float32)
+            self._chunk, self._next, self.last_result = chunk, 0, result
+        action = np.array(self._chunk[self._next])
+        self.chunk_index = self._next
+        self._next += 1
+        return action
+
+    def select_action(self, obs: npt.ArrayLike) -> Array:
+        """`act(obs)`, under LeRobot's name."""
+        return self.act(obs)
+
+    def observe(
+        self,
+        obs: npt.ArrayLike,
+        action: npt.ArrayLike,
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+        next_obs: npt.ArrayLike,
+    ) -> PushResult | None:
+        """Records one executed step (Gymnasium's `step` results plus `obs` and `action`).
+
+        An episode end (`terminated` or `truncated`; `terminated` wins when both are set)
+        drops the rest of the chunk and pushes every recorded step; otherwise the steps
+        are pushed `push_every` at a time (the newest one held back, see the class
+        docstring). Each field is checked here (shape, finite values), so a bad step
+        raises at once, naming the argument, and is not recorded.
+
+        Args:
+            obs: Observation the action was taken in, [obs_dim].
+            action: The action as executed, [act_dim].
+            reward: Step reward.
+            terminated: The episode ended in a terminal state (pass True at a success
+                step that ends the episode).
+            truncated: The episode was cut (time limit).
+            next_obs: Observation after the step, [obs_dim].
+
+        Returns:
+            The push this call made, or None.
+        """
+        self._check_open()
+        if not math.isfinite(float(reward)):
+            raise ValueError(f"reward: expected a finite number, got {reward!r}")
+        step = Transition(
+            obs=_step_field("obs", obs, self.obs_dim, "task.obs_dim"),
+            action=_step_field("action", action, self.act_dim, "task.act_dim"),
+            reward=float(reward),
+            terminated=bool(terminated),
+            truncated=bool(truncated) and not bool(terminated),
+            next_obs=_step_field("next_obs", next_obs, self.obs_dim, "task.obs_dim"),
+            env_id=self.env_id,
+        )
+        self.env_steps += 1
+        ends = step.terminated or step.truncated
+        if ends:
+            self._next = self.horizon  # the next episode starts with a fresh chunk
+            self.episodes += 1
+        if not self.push_transitions:
+            return None
+        self._pending.append(step)
+        if ends:
+            return self._push(len(self._pending))
+        if len(self._pending) > self.push_every:
+            return self._push(self.push_every)
+        return None
+
+    def close(self) -> None:
+        """Ends an open episode as `reset()` does and pushes what is left; idempotent.
+
+        The agent stays open.
+        """
+        if not self._closed:
+            self._cut()
+            self._closed = True
+
+    def __enter__(self) -> StepPolicy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"StepPolicy({self.agent}, env_id={self.env_id})"
+
+    # -- plumbing ---------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"{self!r} is closed")
+
+    def _cut(self) -> None:
+        """Marks an open episode's last recorded step truncated and pushes everything."""
+        if not self._pending:
+            return
+        last = self._pending[-1]
+        if not (last.terminated or last.truncated):
+            self._pending[-1] = replace(last, truncated=True)
+            self.episodes += 1
+        self._push(len(self._pending))
+
+    def _push(self, n: int) -> PushResult:
+        """Pushes the first `n` recorded steps (kept recorded when the push fails)."""
+        result = self.agent.push_transitions(self._pending[:n])
+        del self._pending[:n]
+        self.pushed_steps += n
+        return result

@@ -196,20 +196,27 @@ def launch_server(
     binary: str | os.PathLike[str] | None = None,
     extra_args: Sequence[str] = (),
     global_args: Sequence[str] = (),
+    threads: int | None = 1,
     env: dict[str, str] | None = None,
     stderr: IO[str] | int | None = None,
     timeout: float = 60.0,
     resume: bool = False,
     credentials: Credentials | None = None,
 ) -> Server:
-    """Starts `dice serve --addr 127.0.0.1:0`, waits until it is healthy, returns it.
+    """Starts `dice --threads 1 serve --addr 127.0.0.1:0`, waits until it is healthy.
 
     Args:
         data_dir: Data directory for checkpoints and durable agents (None: a temporary
             one, removed on close).
         binary: The `dice` binary (see `find_binary`).
         extra_args: More `serve` flags, e.g. `["--max-message-bytes", "65536"]`.
-        global_args: Flags before the subcommand, e.g. `["--threads", "1"]`.
+        global_args: Flags before the subcommand, e.g. `["--device", "cuda"]`.
+        threads: libtorch intra-op threads, sent as `--threads N` before the subcommand
+            unless `global_args` already has `--threads` (which then wins). The default,
+            1, is the recommendation: with libtorch's unbounded default, 200 pretraining
+            steps of the builtin task took 8-17 s instead of 0.7 s on a 2-core machine.
+            Raise it only on a machine with cores to spare. 0: libtorch's default; None:
+            no flag (the binary's default, also libtorch's).
         env: Environment of the process (None: inherit).
         stderr: Where its logs go (None: inherit).
         timeout: Seconds to wait for the `listening on` line and for health.
@@ -221,13 +228,23 @@ def launch_server(
         ...     server.running
         True
     """
+    if threads is not None and (
+        isinstance(threads, bool) or not isinstance(threads, int) or threads < 0
+    ):
+        raise ValueError(
+            f"threads: expected an integer >= 0 (0: libtorch's default) or None, got {threads!r}"
+        )
     exe = find_binary(binary)
+    globals_ = list(global_args)
+    has_threads = any(str(a).split("=")[0] == "--threads" for a in globals_)
+    if threads is not None and not has_threads:
+        globals_ = ["--threads", str(threads), *globals_]
     tmp = None
     if data_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="dice-data-")
         data_dir = tmp.name
     cmd = [
-        str(exe), *global_args, "serve", "--addr", "127.0.0.1:0",
+        str(exe), *globals_, "serve", "--addr", "127.0.0.1:0",
         "--resume" if resume else "--data-dir", os.fspath(data_dir), *extra_args,
     ]  # fmt: skip
     proc = subprocess.Popen(
