@@ -530,7 +530,9 @@ def test_an_act_past_its_deadline_is_dropped_from_the_batch(
     # The batcher waits up to 300 ms for company: a 50 ms deadline expires in the queue.
     with start_server(tmp_path / "data", "--max-wait-us", "300000") as server:
         a = pretrained(server.address, demos)
-        hasty = dice_rl.Agent(server.address, a.agent_id, timeout=0.05)
+        hasty = dice_rl.Agent(server.address, a.agent_id)
+        # Only the act call is hasty (connecting under load can take longer than 50 ms).
+        hasty.timeout = 0.05
         with pytest.raises(dice_rl.DiceError) as err:
             hasty.act(np.zeros((1, OBS), np.float32))
         assert err.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
