@@ -617,8 +617,13 @@ def run(args: argparse.Namespace) -> int:
             _checkpoint(agent, state, inv)
         _finetune(inv, state, agent, train_envs, eval_envs)
     finally:
+        # Unwinding (Ctrl-C, SIGTERM, an error) can leave a vector env's step half-read:
+        # waiting for it would hang, so its workers are terminated instead.
+        unwinding = sys.exc_info()[0] is not None
         for envs in (train_envs, eval_envs):
-            if envs is not None:
+            if envs is not None and unwinding:
+                envs.close(terminate=True)
+            elif envs is not None:
                 envs.close()
         if agent is not None:
             agent.close()
