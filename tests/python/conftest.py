@@ -243,3 +243,20 @@ def assert_truncates_at_the_horizon(env: Any, act_dim: int) -> None:
     finally:
         env.close()
     env.close()  # idempotent
+
+
+class RecordingAgent:
+    """Forwards everything to a real `Agent` and records each act call's obs and chunks."""
+
+    def __init__(self, agent: dice_rl.Agent) -> None:
+        self.agent = agent
+        self.acts: list[tuple[np.ndarray, np.ndarray, int | None]] = []
+
+    def act(self, obs, **kwargs):
+        result = self.agent.act(obs, **kwargs)
+        chunks = np.array(result.chunks)
+        self.acts.append((np.array(obs).reshape(len(chunks), -1), chunks, kwargs.get("seed")))
+        return result
+
+    def __getattr__(self, name: str):
+        return getattr(self.agent, name)

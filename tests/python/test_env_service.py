@@ -15,7 +15,7 @@ from gymnasium.wrappers import TimeLimit
 
 import dice_rl
 
-from conftest import builtin_expert, new_agent, run_dice, serve_builtin_env
+from conftest import RecordingAgent, builtin_expert, new_agent, run_dice, serve_builtin_env
 
 
 class StepCounter(gym.Wrapper):
@@ -47,23 +47,6 @@ class EpisodeRecorder(gym.Wrapper):
         self.episodes[-1]["actions"].append(np.array(action))
         self.episodes[-1]["obs"].append(np.array(out[0]))
         return out
-
-
-class RecordingAgent:
-    """Forwards everything to a real `Agent` and records each act call's obs and chunks."""
-
-    def __init__(self, agent: dice_rl.Agent) -> None:
-        self.agent = agent
-        self.acts: list[tuple[np.ndarray, np.ndarray, int | None]] = []
-
-    def act(self, obs, **kwargs):
-        result = self.agent.act(obs, **kwargs)
-        chunks = np.array(result.chunks)
-        self.acts.append((np.array(obs).reshape(len(chunks), -1), chunks, kwargs.get("seed")))
-        return result
-
-    def __getattr__(self, name: str):
-        return getattr(self.agent, name)
 
 
 def assert_chunks_start_fresh(recorders: list[EpisodeRecorder], acts: list, horizon: int) -> int:

@@ -13,25 +13,9 @@ from gymnasium.wrappers import TimeLimit
 
 import dice_rl
 
-from conftest import new_agent, serve_builtin_env
+from conftest import RecordingAgent, new_agent, serve_builtin_env
 
 PUSH_EVERY = 3
-
-
-class ActLog:
-    """Forwards to a real `Agent` and records each act call's obs, chunk and seed."""
-
-    def __init__(self, agent: dice_rl.Agent) -> None:
-        self.agent = agent
-        self.calls: list[tuple[np.ndarray, np.ndarray, int | None]] = []
-
-    def act(self, obs, **kwargs):
-        result = self.agent.act(obs, **kwargs)
-        self.calls.append((np.array(obs), np.array(result.chunks[0]), kwargs.get("seed")))
-        return result
-
-    def __getattr__(self, name: str):
-        return getattr(self.agent, name)
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +66,8 @@ def assert_chunks_in_order(episodes: list[list], calls: list, horizon: int, spac
     it = iter(calls)
     for ep in episodes:
         for t0 in range(0, len(ep), horizon):
-            obs, chunk, _ = next(it)
+            obs, chunks, _ = next(it)  # one state per call: rows 0
+            obs, chunk = obs[0], chunks[0]
             np.testing.assert_array_equal(obs, ep[t0][0])
             run = np.array([a for _, a in ep[t0 : t0 + horizon]])
             chunk = chunk[: len(run)]
@@ -95,7 +80,7 @@ def test_step_policy_runs_each_chunk_in_order_and_every_episode_from_a_fresh_one
     builtin_env, server, demos
 ):
     agent = new_agent(server, demos)
-    log = ActLog(agent)
+    log = RecordingAgent(agent)
     # 10 steps: no multiple of the horizon, so an episode ends in the middle of a chunk.
     env = TimeLimit(dice_rl.RemoteEnv(builtin_env), 10)
     policy = dice_rl.StepPolicy(
@@ -113,9 +98,9 @@ def test_step_policy_runs_each_chunk_in_order_and_every_episode_from_a_fresh_one
             assert policy.pending_steps == 0
         lengths = [len(ep) for ep in episodes]
         assert any(n % agent.horizon for n in lengths) and max(lengths) > agent.horizon, lengths
-        assert policy.act_calls == len(log.calls)
-        assert [seed for _, _, seed in log.calls] == list(range(7, 7 + policy.act_calls))
-        assert_chunks_in_order(episodes, log.calls, agent.horizon, env.action_space)
+        assert policy.act_calls == len(log.acts)
+        assert [seed for _, _, seed in log.acts] == list(range(7, 7 + policy.act_calls))
+        assert_chunks_in_order(episodes, log.acts, agent.horizon, env.action_space)
         assert policy.episodes == 3
     finally:
         policy.close()
@@ -125,7 +110,7 @@ def test_step_policy_runs_each_chunk_in_order_and_every_episode_from_a_fresh_one
 
 def test_reset_and_close_mid_episode_end_it_on_the_server(builtin_env, server, demos):
     agent = new_agent(server, demos)
-    log = ActLog(agent)
+    log = RecordingAgent(agent)
     env = dice_rl.RemoteEnv(builtin_env)
     policy = dice_rl.StepPolicy(log, mode="prior_only", act_seed=0, push_every=PUSH_EVERY)
     try:
@@ -140,7 +125,7 @@ def test_reset_and_close_mid_episode_end_it_on_the_server(builtin_env, server, d
         # The next episode starts on a fresh act call, not the 2 actions left of chunk 2.
         again = run_episode(env, policy, seed=2, steps=5)
         assert policy.act_calls == 2 + 2
-        assert_chunks_in_order([cut, again], log.calls, agent.horizon)  # not clipped
+        assert_chunks_in_order([cut, again], log.acts, agent.horizon)  # not clipped
         policy.close()
         policy.close()  # idempotent
         stats = agent.stats()
@@ -156,7 +141,7 @@ def test_reset_and_close_mid_episode_end_it_on_the_server(builtin_env, server, d
 def test_step_policy_without_push_pushes_nothing_and_still_starts_episodes_fresh(
     builtin_env, agent
 ):
-    log = ActLog(agent)
+    log = RecordingAgent(agent)
     env = TimeLimit(dice_rl.RemoteEnv(builtin_env), 6)
     policy = dice_rl.StepPolicy(log, mode="prior_only", push=False)
     before = agent.stats().pushed_steps
@@ -166,7 +151,7 @@ def test_step_policy_without_push_pushes_nothing_and_still_starts_episodes_fresh
         assert [len(ep) for ep in episodes] == [6, 6]  # 2 chunks each, the second cut
         assert policy.act_calls == 4 and policy.pushed_steps == 0
         assert policy.env_steps == 12 and policy.pending_steps == 0
-        assert_chunks_in_order(episodes, log.calls, agent.horizon)
+        assert_chunks_in_order(episodes, log.acts, agent.horizon)
         assert agent.stats().pushed_steps == before
     finally:
         policy.close()
