@@ -201,12 +201,25 @@ impl Agent {
         self.counters.grad_steps += 1;
         self.counters.policy_version += 1;
 
-        let [critic_loss, q_mean, target_mean, critic_grad_norm] = host_scalars([
-            &critic_loss.detach(),
-            &q_buffer.mean(Kind::Float),
-            &y.mean(Kind::Float),
-            &critic_grad_norm,
-        ])?;
+        // All diagnostics in one device-to-host transfer: the critic's 4, then the actor's 5.
+        let (critic_loss, q_mean, target_mean) = (
+            critic_loss.detach(),
+            q_buffer.mean(Kind::Float),
+            y.mean(Kind::Float),
+        );
+        let mut scalars = vec![&critic_loss, &q_mean, &target_mean, &critic_grad_norm];
+        if let Some(a) = &actor {
+            scalars.extend([
+                &a.rl_loss,
+                &a.bc_loss,
+                &a.filter_rate,
+                &a.residual_rms,
+                &a.grad_norm,
+            ]);
+        }
+        let v = host_scalars(&scalars)?;
+        let [critic_loss, q_mean, target_mean, critic_grad_norm] =
+            v[..4].try_into().expect("4 critic scalars. This is a bug.");
         let mut info = UpdateInfo {
             lr,
             critic_loss,
@@ -215,20 +228,14 @@ impl Agent {
             critic_grad_norm,
             ..Default::default()
         };
-        if let Some(a) = actor {
+        if actor.is_some() {
             [
                 info.actor_rl_loss,
                 info.actor_bc_loss,
                 info.filter_rate,
                 info.residual_rms,
                 info.actor_grad_norm,
-            ] = host_scalars([
-                &a.rl_loss,
-                &a.bc_loss,
-                &a.filter_rate,
-                &a.residual_rms,
-                &a.grad_norm,
-            ])?;
+            ] = v[4..].try_into().expect("5 actor scalars. This is a bug.");
             info.actor_updated = true;
             info.actor_lr = actor_lr;
         }
@@ -360,14 +367,13 @@ struct ActorScalars {
     grad_norm: Tensor,
 }
 
-/// Reads 0-d device tensors back in one host transfer, in order.
-fn host_scalars<const N: usize>(ts: [&Tensor; N]) -> Result<[f64; N]> {
-    let host: Vec<Tensor> = ts
-        .iter()
-        .map(|t| t.to_kind(Kind::Double).to_device(tch::Device::Cpu))
-        .collect();
-    let v: Vec<f64> = Vec::try_from(Tensor::stack(&host, 0))?;
-    Ok(std::array::from_fn(|i| v[i]))
+/// Reads 0-d device tensors back in order, stacked on their device first so it is one
+/// host transfer (one sync on CUDA).
+fn host_scalars(ts: &[&Tensor]) -> Result<Vec<f64>> {
+    let on_device: Vec<Tensor> = ts.iter().map(|t| t.to_kind(Kind::Double)).collect();
+    Ok(Vec::try_from(
+        Tensor::stack(&on_device, 0).to_device(tch::Device::Cpu),
+    )?)
 }
 
 /// Whether gradient step `grad_step` (0-based) updates the actor and the targets: every
