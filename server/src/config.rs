@@ -88,6 +88,9 @@ pub enum PriorNet {
     ResMlp,
     /// 1D U-Net over the chunk axis with FiLM (pixel tasks in the paper).
     Unet1d,
+    /// A TorchScript module trained elsewhere (`prior.torchscript`), frozen: its `forward(t,
+    /// obs, x)` is the velocity (flow) or noise estimate (diffusion) on normalised values.
+    Torchscript,
 }
 
 /// The frozen prior.
@@ -117,6 +120,24 @@ pub struct PriorConfig {
     pub unet_base: usize,
     /// U-Net channel multipliers per level. Paper: [1, 2, 2].
     pub unet_mults: Vec<usize>,
+    /// With `net = "torchscript"`: the TorchScript file of the network (its `forward(t [N],
+    /// obs [N, obs_dim], x [N, h*A]) -> [N, h*A]`, normalised values, t in [0, 1]).
+    pub torchscript: String,
+    /// A safetensors file with this network's weights trained elsewhere (written by
+    /// `dice-rl priors import`): the prior is loaded from it, not pretrained. Empty: none.
+    pub weights: String,
+    /// A JSON file with the normalisation the imported prior was trained with
+    /// (`{"obs": {"lo": [..], "hi": [..]}, "act": {"lo": [..], "hi": [..]}}`), used instead
+    /// of bounds fitted on the uploaded demos. Empty: fit on the demos.
+    pub normalizer: String,
+}
+
+impl PriorConfig {
+    /// Whether the prior's weights come from outside (`torchscript` or `weights`): it is
+    /// frozen from the start and `Pretrain` only fits the normaliser and fills replay.
+    pub fn is_imported(&self) -> bool {
+        self.net == PriorNet::Torchscript || !self.weights.is_empty()
+    }
 }
 
 impl Default for PriorConfig {
@@ -133,6 +154,9 @@ impl Default for PriorConfig {
             unet_base: 128,
             unet_mults: vec![1, 2, 2],
             precision: Precision::F32,
+            torchscript: String::new(),
+            weights: String::new(),
+            normalizer: String::new(),
         }
     }
 }
@@ -609,6 +633,28 @@ impl Config {
                 0,
             ));
         }
+        let pc = &self.prior;
+        if (pc.net == PriorNet::Torchscript) == pc.torchscript.is_empty() {
+            return Err(DiceError::invalid(
+                "prior.torchscript",
+                "a TorchScript file exactly when prior.net = \"torchscript\"",
+                format!("{:?} with prior.net = {:?}", pc.torchscript, pc.net),
+            ));
+        }
+        if pc.kind == PriorKind::External && (pc.is_imported() || !pc.normalizer.is_empty()) {
+            return Err(DiceError::invalid(
+                "prior.kind",
+                "flow or diffusion for an imported prior (an external one lives in the client)",
+                "external",
+            ));
+        }
+        if pc.net == PriorNet::Torchscript && !pc.weights.is_empty() {
+            return Err(DiceError::invalid(
+                "prior.weights",
+                "empty with prior.net = \"torchscript\" (the module holds its weights)",
+                &pc.weights,
+            ));
+        }
         if self.learner.reduction == HeadReductionKind::RandomPair && self.critic.ensemble_size < 2
         {
             return Err(DiceError::invalid(
@@ -745,6 +791,36 @@ fn apply_override(value: &mut toml::Value, ov: &str) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_imported_prior_is_checked_for_its_keys() {
+        let err = |o: &[&str]| {
+            let o: Vec<String> = o.iter().map(|s| s.to_string()).collect();
+            Config::resolve("builtin", &o).unwrap_err().to_string()
+        };
+        let e = err(&[r#"prior.net="torchscript""#]);
+        assert!(e.contains("prior.torchscript"), "{e}");
+        let e = err(&[r#"prior.torchscript="p.pt""#]);
+        assert!(
+            e.contains("prior.torchscript") && e.contains("ResMlp"),
+            "{e}"
+        );
+        let e = err(&[
+            r#"prior.net="torchscript""#,
+            r#"prior.torchscript="p.pt""#,
+            r#"prior.weights="w.safetensors""#,
+        ]);
+        assert!(e.contains("prior.weights"), "{e}");
+        let e = err(&[
+            r#"prior.kind="external""#,
+            "replay.proposal_cache=4",
+            r#"prior.weights="w.safetensors""#,
+        ]);
+        assert!(e.contains("prior.kind"), "{e}");
+        let ok = Config::resolve("builtin", &[r#"prior.weights="w.safetensors""#.into()]).unwrap();
+        assert!(ok.prior.is_imported());
+        assert!(!Config::default().prior.is_imported());
+    }
 
     #[test]
     fn renamed_keys_still_read_as_the_new_ones() {

@@ -4,7 +4,6 @@
 //! (RLPD `train_finetuning.py`).
 
 use crate::agent::act::{ActMode, ActRequest};
-use crate::agent::normalize::Normalizer;
 use crate::agent::Agent;
 use crate::config::Config;
 use crate::envs::{self, collect_demos, Env};
@@ -62,7 +61,7 @@ pub fn evaluate(
             k: None,
             seed: Some(seed_for(seed_base, chunk_idx)),
             return_candidates: false,
-            external: None,
+            latents: None,
         };
         let out = agent.act(&req)?;
         chunk_idx += 1;
@@ -151,14 +150,11 @@ pub fn pretrained_agent(
     progress: bool,
     ckpt_dir: Option<&std::path::Path>,
 ) -> Result<Agent> {
-    let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
-    let act: Vec<f32> = demos
-        .iter()
-        .flat_map(|d| d.actions.iter().copied())
-        .collect();
-    let norm = Normalizer::fit(&obs, cfg.task.obs_dim, &act, cfg.task.act_dim)?;
+    let norm = crate::agent::demo_normalizer(cfg, demos)?;
     let mut agent = Agent::new(cfg.clone(), device, norm)?;
-    agent.pretrain(demos, ckpt_dir, progress)?;
+    if !cfg.prior.is_imported() {
+        agent.pretrain(demos, ckpt_dir, progress)?;
+    }
     agent.add_demos(demos)?;
     Ok(agent)
 }
@@ -207,7 +203,7 @@ pub fn finetune(agent: &mut Agent, progress: bool) -> Result<f64> {
             k: None,
             seed: Some(seed),
             return_candidates: false,
-            external: None,
+            latents: None,
         })?;
         for i in 0..ft.num_envs {
             for j in 0..h {

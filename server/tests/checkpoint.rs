@@ -114,7 +114,7 @@ fn training_after_a_checkpoint_continues_bit_identically() {
             k: None,
             seed: None,
             return_candidates: false,
-            external: None,
+            latents: None,
         };
         agent.act(&req).unwrap().chunks
     };

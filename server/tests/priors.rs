@@ -16,7 +16,7 @@ fn sample_twice(kind: &str) -> (Tensor, Tensor, Tensor) {
     tch::manual_seed(3);
     let cfg = tiny_config(&[&format!("prior.kind=\"{kind}\"")]);
     let vs = VarStore::new(Device::Cpu);
-    let prior = build_prior(&(vs.root() / "prior"), &cfg, 0.0);
+    let prior = build_prior(&(vs.root() / "prior"), &cfg, 0.0).unwrap();
     // Non-zero output weights so samples depend on the network.
     tch::no_grad(|| {
         for (_, mut t) in vs.variables() {

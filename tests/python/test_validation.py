@@ -178,13 +178,24 @@ def test_external_prior_requires_base_chunks(server, demos):
         ext.delete()
 
 
-def test_noise_on_a_server_side_prior_names_noise(agent, stub, demos):
-    before = _stored(agent)
-    z = np.zeros((1, 16, 4, 2))
-    req = act_request(agent.agent_id, demos[0].obs[:1], mode="best_of_n", k=16, noise=z)
-    msg = _refused(stub.Act, req, INVALID, "`noise`", "server-side")
+def test_a_server_side_prior_takes_latents_of_the_right_shape_and_no_base_chunks(
+    agent, stub, demos
+):
+    obs = demos[0].obs[:1]
+    z = np.random.default_rng(0).normal(size=(1, 16, 4, 2)).astype(np.float32)
+    # The latents choose the candidates: the same latents, the same reply, whatever the seed.
+    r1 = agent.act(obs, mode="best_of_n", k=16, noise=z, seed=1, return_candidates=True)
+    r2 = agent.act(obs, mode="best_of_n", k=16, noise=z, seed=2, return_candidates=True)
+    np.testing.assert_array_equal(r1.candidates, r2.candidates)
+    r3 = agent.act(obs, mode="best_of_n", k=16, seed=1, return_candidates=True)
+    assert np.abs(r3.candidates - r1.candidates).max() > 1e-4
+    before = _stored(agent)  # the refused requests below count nothing
+    req = act_request(agent.agent_id, obs, mode="best_of_n", k=16, noise=z[:, :8])
+    msg = _refused(stub.Act, req, INVALID, "`noise.shape`", "[N, 16, 4, 2]")
     assert "`base_chunks`" not in msg
-    req = act_request(agent.agent_id, demos[0].obs[:1], mode="best_of_n", k=16, base_chunks=z)
+    req = act_request(agent.agent_id, obs, mode="best_of_n", k=16, base_chunks=z)
+    _refused(stub.Act, req, INVALID, "`base_chunks`", "server-side")
+    req = act_request(agent.agent_id, obs, mode="best_of_n", k=16, base_chunks=z, noise=z)
     _refused(stub.Act, req, INVALID, "`base_chunks`", "server-side")
     assert _stored(agent) == before
 

@@ -178,7 +178,7 @@ fn inprocess_ms(dir: &Path, device: tch::Device, k: u32) -> Result<f64> {
             k: Some(k as usize),
             seed: Some(i),
             return_candidates: false,
-            external: None,
+            latents: None,
         })?;
         if i >= 10 {
             w.push(t0.elapsed().as_secs_f64() * 1e3);

@@ -23,12 +23,14 @@ pub enum ActMode {
     BestOfN,
 }
 
-/// Base chunks computed by the client (external prior), with the latents that made them.
-pub struct ExternalProposals<'a> {
+/// Latents chosen by the caller instead of drawn from the seed, and, for an external
+/// prior, the base chunks the client's prior made from them.
+pub struct Latents<'a> {
     /// Latents `[S * K * C]`.
     pub z: &'a [f32],
-    /// Raw (unnormalised) base chunks `[S * K * C]`.
-    pub base: &'a [f32],
+    /// Raw (unnormalised) base chunks `[S * K * C]`: required exactly when the prior is
+    /// external.
+    pub base: Option<&'a [f32]>,
 }
 
 /// One acting call on `S` states.
@@ -43,8 +45,8 @@ pub struct ActRequest<'a> {
     pub seed: Option<u64>,
     /// Also return every candidate and per-head Q.
     pub return_candidates: bool,
-    /// Client-supplied proposals (required when the prior is external).
-    pub external: Option<ExternalProposals<'a>>,
+    /// Caller-chosen latents (with base chunks: required when the prior is external).
+    pub latents: Option<Latents<'a>>,
 }
 
 /// The chosen chunks and their scores.
@@ -134,6 +136,11 @@ pub fn resolve_k(cfg: &Config, mode: ActMode, requested: Option<usize>) -> Resul
     Ok(k)
 }
 
+/// Whether a request carries an external prior's base chunks.
+fn external_of(req: &ActRequest<'_>) -> bool {
+    req.latents.as_ref().is_some_and(|l| l.base.is_some())
+}
+
 impl Policy<'_> {
     /// Checks one request against the config: returns `(states S, candidates K)`.
     pub fn shape_of(&self, req: &ActRequest<'_>) -> Result<(usize, usize)> {
@@ -148,22 +155,32 @@ impl Policy<'_> {
         let s = req.obs.len() / o;
         let k = resolve_k(self.cfg, req.mode, req.k)?;
         let external = self.nets.prior.kind() == PriorKind::External;
-        match (&req.external, external) {
-            (None, true) => {
-                return Err(DiceError::invalid(
-                    "base_chunks",
-                    format!("S={s} x K={k} base chunks from the client (the prior is external)"),
-                    "none",
-                ))
+        let base = req.latents.as_ref().and_then(|l| l.base);
+        if base.is_some() != external {
+            return Err(DiceError::invalid(
+                "base_chunks",
+                if external {
+                    format!("S={s} x K={k} base chunks from the client (the prior is external)")
+                } else {
+                    "none (the prior is server-side: it makes the base chunks)".into()
+                },
+                if base.is_some() { "a tensor" } else { "none" },
+            ));
+        }
+        let want = s * k * c;
+        if let Some(l) = &req.latents {
+            for (field, len) in [
+                ("noise", l.z.len()),
+                ("base_chunks", base.map_or(want, <[f32]>::len)),
+            ] {
+                if len != want {
+                    return Err(DiceError::invalid(
+                        field,
+                        format!("{want} values (S={s} x K={k} x {c})"),
+                        len,
+                    ));
+                }
             }
-            (Some(ext), _) if ext.z.len() != s * k * c || ext.base.len() != s * k * c => {
-                return Err(DiceError::invalid(
-                    "base_chunks/noise",
-                    format!("{} values each (S={s} x K={k} x {c})", s * k * c),
-                    format!("{} and {}", ext.base.len(), ext.z.len()),
-                ))
-            }
-            _ => {}
         }
         Ok((s, k))
     }
@@ -184,10 +201,7 @@ impl Policy<'_> {
             if sizes.is_empty() {
                 k = k_req;
             }
-            if k_req != k
-                || req.mode != first.mode
-                || req.external.is_some() != first.external.is_some()
-            {
+            if k_req != k || req.mode != first.mode || external_of(req) != external_of(first) {
                 return Err(DiceError::invalid(
                     "requests",
                     format!("one mode, K = {k} and one proposal source per batch"),
@@ -196,10 +210,10 @@ impl Policy<'_> {
             }
             sizes.push(s);
             obs.extend_from_slice(req.obs);
-            match &req.external {
-                Some(ext) => {
-                    z.extend_from_slice(ext.z);
-                    base.extend_from_slice(ext.base);
+            match &req.latents {
+                Some(l) => {
+                    z.extend_from_slice(l.z);
+                    base.extend_from_slice(l.base.unwrap_or_default());
                 }
                 None => z.extend(noise::gaussian_values(*seed, s * k * c)),
             }
@@ -208,7 +222,7 @@ impl Policy<'_> {
         self.norm.obs.normalize(&mut obs);
         let obs = to_tensor(&obs, o, self.cfg_device());
         let z = to_tensor(&z, c, self.cfg_device());
-        let a_pre = first.external.as_ref().map(|_| {
+        let a_pre = external_of(first).then(|| {
             self.norm.act.normalize(&mut base);
             to_tensor(&base, c, self.cfg_device())
         });

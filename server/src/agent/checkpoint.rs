@@ -250,7 +250,7 @@ impl Agent {
     pub fn load(dir: &Path, device: Device) -> Result<Self> {
         let m = Self::verify(dir)?;
         let cfg = Config::from_toml(&m.config)?;
-        let mut agent = Agent::new(cfg, device, m.normalizer)?;
+        let mut agent = Agent::build(cfg, device, m.normalizer, false)?;
         let p = |name: &str| dir.join(format!("{name}.safetensors"));
         load_var_store(&mut agent.nets.prior_vs, &p("prior"))?;
         load_var_store(&mut agent.nets.actor_vs, &p("actor"))?;

@@ -573,7 +573,7 @@ mod tests {
                 t.kind()
             );
         }
-        let mut snap = Nets::for_acting(&learner.cfg, tch::Device::Cpu, Precision::Bf16);
+        let mut snap = Nets::for_acting(&learner.cfg, tch::Device::Cpu, Precision::Bf16).unwrap();
         snap.load_acting_weights(&weights).unwrap();
         for (key, t) in snap.critic_vs.variables() {
             assert_eq!(

@@ -167,30 +167,30 @@ fn refresh_copy(dst: &mut VarStore, src: &VarStore) {
 impl Nets {
     /// Builds fresh networks for `cfg` on `device` (seeded by `cfg.seed`); with `compute`
     /// bf16, also their bf16 compute copies.
-    pub fn new(cfg: &Config, device: Device, compute: Precision) -> Self {
+    pub fn new(cfg: &Config, device: Device, compute: Precision) -> Result<Self> {
         Self::build(cfg, device, compute == Precision::Bf16)
     }
 
     /// Networks for an acting snapshot: with `compute` bf16 the actor, critic and target
     /// stores themselves are bf16 (half the memory, and published weights land without a
     /// second copy); weights come from [`Nets::load_acting_weights`].
-    pub fn for_acting(cfg: &Config, device: Device, compute: Precision) -> Self {
-        let mut nets = Self::build(cfg, device, false);
+    pub fn for_acting(cfg: &Config, device: Device, compute: Precision) -> Result<Self> {
+        let mut nets = Self::build(cfg, device, false)?;
         if compute == Precision::Bf16 {
             for vs in [&mut nets.actor_vs, &mut nets.critic_vs, &mut nets.target_vs] {
                 vs.set_kind(Kind::BFloat16);
             }
             nets.kind = Kind::BFloat16;
         }
-        nets
+        Ok(nets)
     }
 
-    fn build(cfg: &Config, device: Device, bf16_copies: bool) -> Self {
+    fn build(cfg: &Config, device: Device, bf16_copies: bool) -> Result<Self> {
         // A poisoned lock only means another thread panicked while initialising.
         let _guard = noise::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(cfg.seed as i64);
         let prior_vs = VarStore::new(device);
-        let prior = build_prior(&(prior_vs.root() / "prior"), cfg, 0.0);
+        let prior = build_prior(&(prior_vs.root() / "prior"), cfg, 0.0)?;
         let actor_vs = VarStore::new(device);
         let actor = build_actor(&actor_vs, cfg);
         let critic_vs = VarStore::new(device);
@@ -217,7 +217,7 @@ impl Nets {
         };
         nets.prior_vs.freeze();
         nets.refresh_copies();
-        nets
+        Ok(nets)
     }
 
     /// Whether forward and backward run on bf16 compute copies.
@@ -398,8 +398,14 @@ pub struct Agent {
 }
 
 impl Agent {
-    /// A fresh agent (untrained prior) for `cfg` with normaliser `norm`.
+    /// A fresh agent for `cfg` with normaliser `norm`: an untrained prior, or the one
+    /// `prior.weights` names.
     pub fn new(cfg: Config, device: Device, norm: Normalizer) -> Result<Self> {
+        Self::build(cfg, device, norm, true)
+    }
+
+    /// [`Agent::new`]; `import` loads `prior.weights` (a checkpoint brings its own).
+    fn build(cfg: Config, device: Device, norm: Normalizer, import: bool) -> Result<Self> {
         cfg.validate()?;
         if norm.obs.dim() != cfg.task.obs_dim || norm.act.dim() != cfg.task.act_dim {
             return Err(DiceError::invalid(
@@ -413,7 +419,10 @@ impl Agent {
         }
         let compute =
             crate::device::effective_precision(cfg.learner.precision, device, "learner.precision");
-        let nets = Nets::new(&cfg, device, compute);
+        let mut nets = Nets::new(&cfg, device, compute)?;
+        if import && !cfg.prior.weights.is_empty() {
+            load_imported_prior(&mut nets, &cfg)?;
+        }
         let (l, r) = (&cfg.learner, &cfg.replay);
         let actor_opt = Adam::new(&nets.actor_vs, l.lr, l.weight_decay);
         let critic_opt = Adam::new(&nets.critic_vs, l.lr, l.weight_decay);
@@ -484,6 +493,13 @@ impl Agent {
                 "an external prior is not pretrained here".into(),
             ));
         }
+        if self.cfg.prior.is_imported() {
+            return Err(DiceError::FailedPrecondition(
+                "an imported prior (prior.torchscript / prior.weights) is frozen: it is not \
+                 pretrained here"
+                    .into(),
+            ));
+        }
         let n_val = ((demos.len() as f64) * self.cfg.pretrain.val_fraction).round() as usize;
         let n_val = n_val.min(demos.len().saturating_sub(1));
         let (val, train) = demos.split_at(n_val);
@@ -497,7 +513,7 @@ impl Agent {
                 &(train_vs.root() / "prior"),
                 &self.cfg,
                 self.cfg.pretrain.dropout,
-            )
+            )?
         };
         self.nets.prior_vs.unfreeze();
         let models = PretrainModels {
@@ -782,6 +798,55 @@ pub fn grad_steps_due(cfg: &Config, c: &Counters, envs: usize) -> u64 {
 /// Whether a warm-up of `vector` vector steps and `env` env steps is over after `c`.
 pub fn warmed_up(c: &Counters, vector: u64, env: u64) -> bool {
     c.vector_steps + 1e-6 >= vector as f64 && c.env_steps >= env
+}
+
+/// The normaliser of an agent with `cfg` trained on `demos`: the file `prior.normalizer`
+/// names (the statistics an imported prior was trained with), else bounds fitted on the
+/// demos' observations and actions.
+pub fn demo_normalizer(cfg: &Config, demos: &[Episode]) -> Result<Normalizer> {
+    let (o, a) = (cfg.task.obs_dim, cfg.task.act_dim);
+    if !cfg.prior.normalizer.is_empty() {
+        return Normalizer::read(Path::new(&cfg.prior.normalizer), o, a, "prior.normalizer");
+    }
+    let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
+    let act: Vec<f32> = demos
+        .iter()
+        .flat_map(|d| d.actions.iter().copied())
+        .collect();
+    Normalizer::fit(&obs, o, &act, a)
+}
+
+/// Loads `prior.weights` (a prior trained elsewhere, `dice-rl priors import`) into `nets`.
+fn load_imported_prior(nets: &mut Nets, cfg: &Config) -> Result<()> {
+    let path = Path::new(&cfg.prior.weights);
+    if !path.is_file() {
+        return Err(DiceError::invalid(
+            "prior.weights",
+            "an existing safetensors file",
+            path.display(),
+        ));
+    }
+    crate::nets::store::load_var_store(&mut nets.prior_vs, path).map_err(|e| match e {
+        // Not damage: a file made for another network (names or sizes of prior.*).
+        DiceError::Corrupt { reason, .. } => DiceError::invalid(
+            "prior.weights",
+            format!(
+                "the tensors of this config's prior network (prior.width = {}, blocks = {}, \
+                 ffn_mult = {}, time_embed_dim = {}, task dims {} / {} x {})",
+                cfg.prior.width,
+                cfg.prior.blocks,
+                cfg.prior.ffn_mult,
+                cfg.prior.time_embed_dim,
+                cfg.task.obs_dim,
+                cfg.task.horizon,
+                cfg.task.act_dim
+            ),
+            format!("{}: {reason}", path.display()),
+        ),
+        e => e,
+    })?;
+    finalize_prior(nets, cfg);
+    Ok(())
 }
 
 /// Switches a frozen prior to its configured sampling precision once its weights are final.

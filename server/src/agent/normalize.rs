@@ -3,6 +3,7 @@
 
 use crate::error::{DiceError, Result};
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 
 /// Below this range a coordinate is treated as constant (maps to 0, no division by ~0).
 const MIN_RANGE: f32 = 1e-6;
@@ -96,6 +97,39 @@ impl Normalizer {
         })
     }
 
+    /// Reads a normaliser from a JSON file (`{"obs": {"lo": [..], "hi": [..]}, "act":
+    /// {..}}`, the manifest's layout) and checks its widths and bounds; `field` names the
+    /// config key in errors.
+    pub fn read(path: &Path, obs_dim: usize, act_dim: usize, field: &str) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| DiceError::io(path, e))?;
+        let norm: Self = serde_json::from_str(&text).map_err(|e| {
+            DiceError::invalid(
+                field,
+                "JSON {\"obs\": {\"lo\", \"hi\"}, \"act\": {\"lo\", \"hi\"}}",
+                format!("{}: {e}", path.display()),
+            )
+        })?;
+        for (what, mm, dim) in [("obs", &norm.obs, obs_dim), ("act", &norm.act, act_dim)] {
+            if mm.lo.len() != dim || mm.hi.len() != dim {
+                return Err(DiceError::invalid(
+                    format!("{field} {what}.lo/hi"),
+                    format!("{dim} values each"),
+                    format!("{} and {}", mm.lo.len(), mm.hi.len()),
+                ));
+            }
+            if let Some(j) = (0..dim)
+                .find(|&j| !(mm.lo[j].is_finite() && mm.hi[j].is_finite() && mm.lo[j] <= mm.hi[j]))
+            {
+                return Err(DiceError::invalid(
+                    format!("{field} {what}.lo/hi[{j}]"),
+                    "finite lo <= hi",
+                    format!("{} / {}", mm.lo[j], mm.hi[j]),
+                ));
+            }
+        }
+        Ok(norm)
+    }
+
     /// Identity normalisers (data already in [-1, 1]).
     pub fn identity(obs_dim: usize, act_dim: usize) -> Self {
         Self {
@@ -118,6 +152,35 @@ mod tests {
         assert_eq!(x, [-1.0, -1.0, 1.0, 1.0, 0.0, 0.0]);
         mm.denormalize(&mut x);
         assert_eq!(x, data);
+    }
+
+    #[test]
+    fn a_normaliser_file_is_read_and_checked() {
+        let dir = std::env::temp_dir().join(format!("dice-norm-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("n.json");
+        let good = Normalizer {
+            obs: MinMax::fit(&[0.0, 1.0, 2.0, 3.0], 2).unwrap(),
+            act: MinMax::identity(1),
+        };
+        std::fs::write(&path, serde_json::to_string(&good).unwrap()).unwrap();
+        assert_eq!(
+            Normalizer::read(&path, 2, 1, "prior.normalizer").unwrap(),
+            good
+        );
+        let e = Normalizer::read(&path, 3, 1, "prior.normalizer").unwrap_err();
+        assert!(e.to_string().contains("prior.normalizer obs.lo/hi"), "{e}");
+        std::fs::write(
+            &path,
+            r#"{"obs": {"lo": [1, 0], "hi": [0, 1]}, "act": {"lo": [0], "hi": [1]}}"#,
+        )
+        .unwrap();
+        let e = Normalizer::read(&path, 2, 1, "prior.normalizer").unwrap_err();
+        assert!(e.to_string().contains("obs.lo/hi[0]"), "{e}");
+        std::fs::write(&path, "{").unwrap();
+        let e = Normalizer::read(&path, 2, 1, "prior.normalizer").unwrap_err();
+        assert!(e.to_string().contains("prior.normalizer"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

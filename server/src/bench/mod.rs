@@ -222,7 +222,7 @@ fn bench_agent(cfg: Config, n: usize) -> Result<Agent> {
 /// `act.precision` (what the background learner does after its steps; ms).
 fn publish_ms(agent: &Agent) -> Result<f64> {
     let compute = crate::device::runs_precision(agent.cfg.act.precision, agent.device);
-    let mut snap = Nets::for_acting(&agent.cfg, agent.device, compute);
+    let mut snap = Nets::for_acting(&agent.cfg, agent.device, compute)?;
     time_ms(10, || {
         snap.load_acting_weights(&agent.acting_weights(false))
     })
@@ -248,7 +248,7 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
             k: Some(16),
             seed: None,
             return_candidates: false,
-            external: None,
+            latents: None,
         };
         agent.act(&req).map(|_| ())
     };

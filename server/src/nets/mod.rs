@@ -6,11 +6,13 @@ mod ensemble;
 mod flow_net;
 mod mlp;
 pub mod store;
+mod torchscript;
 mod unet1d;
 
 pub use ensemble::{tile_rows, EnsembleMlp};
 pub use flow_net::{sinusoidal_embedding, ResMlpNet};
 pub use mlp::Mlp;
+pub use torchscript::{ErrorCell, TorchScriptNet};
 pub use unet1d::Unet1d;
 
 use rand::rngs::StdRng;

@@ -14,9 +14,10 @@ pub use external::ExternalPrior;
 pub use flow::FlowPrior;
 
 use crate::config::{Config, PriorKind, PriorNet};
-use crate::error::Result;
-use crate::nets::{ChunkNet, ResMlpNet, Unet1d};
+use crate::error::{DiceError, Result};
+use crate::nets::{ChunkNet, ErrorCell, ResMlpNet, TorchScriptNet, Unet1d};
 use rand::rngs::StdRng;
+use std::path::Path;
 use tch::{nn, Tensor};
 
 /// A generative policy over action chunks.
@@ -32,10 +33,16 @@ pub trait Prior: Send {
 }
 
 /// Builds the chunk network the config names under `p`, with training-time `dropout`
-/// (the `res_mlp` network's feed-forward activations; the U-Net has none).
-pub fn build_net(p: &nn::Path, cfg: &Config, dropout: f64) -> Box<dyn ChunkNet> {
+/// (the `res_mlp` network's feed-forward activations; the U-Net has none). A TorchScript
+/// network reports failed calls into `error`.
+pub fn build_net(
+    p: &nn::Path,
+    cfg: &Config,
+    dropout: f64,
+    error: &ErrorCell,
+) -> Result<Box<dyn ChunkNet>> {
     let (pc, t) = (&cfg.prior, &cfg.task);
-    match pc.net {
+    Ok(match pc.net {
         PriorNet::ResMlp => Box::new(
             ResMlpNet::new(
                 p,
@@ -57,7 +64,14 @@ pub fn build_net(p: &nn::Path, cfg: &Config, dropout: f64) -> Box<dyn ChunkNet> 
             &pc.unet_mults,
             pc.time_embed_dim,
         )),
-    }
+        PriorNet::Torchscript => Box::new(TorchScriptNet::load(
+            Path::new(&pc.torchscript),
+            p.device(),
+            cfg.chunk_dim(),
+            t.obs_dim,
+            error.clone(),
+        )?),
+    })
 }
 
 /// Rows sampled together: the whole ODE runs tile by tile so a tile's widest activation
@@ -90,21 +104,69 @@ pub fn in_tiles(
 }
 
 /// Builds the prior the config names, with its variables under `p`; `dropout` applies
-/// while it trains (pass 0 for the frozen sampling copy).
-pub fn build_prior(p: &nn::Path, cfg: &Config, dropout: f64) -> Box<dyn Prior> {
+/// while it trains (pass 0 for the frozen sampling copy). Fails only for a TorchScript
+/// network that does not load or does not have the documented signature.
+pub fn build_prior(p: &nn::Path, cfg: &Config, dropout: f64) -> Result<Box<dyn Prior>> {
     let tile = sample_tile_rows(cfg);
-    match cfg.prior.kind {
+    let error = ErrorCell::default();
+    let prior: Box<dyn Prior> = match cfg.prior.kind {
         PriorKind::Flow => Box::new(FlowPrior::new(
-            build_net(p, cfg, dropout),
+            build_net(p, cfg, dropout, &error)?,
             cfg.prior.sample_steps,
             tile,
         )),
         PriorKind::Diffusion => Box::new(DiffusionPrior::new(
-            build_net(p, cfg, dropout),
+            build_net(p, cfg, dropout, &error)?,
             cfg.prior.diffusion_train_steps,
             cfg.prior.sample_steps,
             tile,
         )),
         PriorKind::External => Box::new(ExternalPrior),
+    };
+    Ok(if cfg.prior.net == PriorNet::Torchscript {
+        Box::new(Checked {
+            inner: prior,
+            error,
+        })
+    } else {
+        prior
+    })
+}
+
+/// A prior over a TorchScript network: a call the module failed surfaces as an error of
+/// the sampling call instead of a chunk of zeros.
+struct Checked {
+    inner: Box<dyn Prior>,
+    error: ErrorCell,
+}
+
+impl Checked {
+    fn check(&self) -> Result<()> {
+        let failed = self.error.lock().unwrap_or_else(|p| p.into_inner()).take();
+        match failed {
+            Some(reason) => Err(DiceError::FailedPrecondition(format!(
+                "the TorchScript prior failed: {reason}"
+            ))),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Prior for Checked {
+    fn kind(&self) -> PriorKind {
+        self.inner.kind()
+    }
+
+    fn sample(&self, obs: &Tensor, z: &Tensor) -> Result<Tensor> {
+        let out = self.inner.sample(obs, z);
+        self.check()?;
+        out
+    }
+
+    fn bc_loss(&self, _obs: &Tensor, _chunk: &Tensor, _rng: &mut StdRng) -> Result<Tensor> {
+        Err(DiceError::FailedPrecondition(
+            "a TorchScript prior is frozen: it was trained elsewhere and is not pretrained here"
+                .into(),
+        ))
     }
 }

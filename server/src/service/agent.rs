@@ -154,28 +154,27 @@ fn act_job(
     };
     // `k = 0` on the wire means the agent's default.
     let k = resolve_k(cfg, mode, (req.k > 0).then_some(req.k as usize))?;
+    // Latents may come with any prior; base chunks exactly with an external one.
     let external = cfg.prior.kind == PriorKind::External;
-    let external = match (&req.base_chunks, &req.noise, external) {
-        (None, None, false) => None,
-        (base, _, false) => {
-            // Name the field that was sent (base_chunks first when both were).
+    let rows = |field: &str, t: Option<&pb::Tensor>| -> crate::error::Result<Vec<f32>> {
+        let (n, v) = f32_rows(field, t, &[k, h, a], states == 1)?;
+        convert::expect_rows(field, n, states)?;
+        Ok(v)
+    };
+    let latents = match (&req.base_chunks, &req.noise) {
+        (Some(_), _) if !external => {
             return Err(DiceError::invalid(
-                if base.is_some() {
-                    "base_chunks"
-                } else {
-                    "noise"
-                },
-                "none (this agent's prior is server-side: only an external prior takes \
-                 base_chunks and noise)",
+                "base_chunks",
+                "none (this agent's prior is server-side: it makes the base chunks; \
+                 `noise` alone chooses the latents)",
                 "a tensor",
-            ));
+            ))
         }
-        (base, z, true) => {
-            let (nb, base) = f32_rows("base_chunks", base.as_ref(), &[k, h, a], states == 1)?;
-            convert::expect_rows("base_chunks", nb, states)?;
-            let (nz, z) = f32_rows("noise", z.as_ref(), &[k, h, a], states == 1)?;
-            convert::expect_rows("noise", nz, states)?;
-            Some((z, base))
+        (None, None) if !external => None,
+        (None, Some(z)) if !external => Some((rows("noise", Some(z))?, None)),
+        (base, z) => {
+            let base = rows("base_chunks", base.as_ref())?;
+            Some((rows("noise", z.as_ref())?, Some(base)))
         }
     };
     Ok(ActJob {
@@ -185,7 +184,7 @@ fn act_job(
         k,
         seed: req.seed,
         return_candidates: req.return_candidates,
-        external,
+        latents,
         deadline,
     })
 }

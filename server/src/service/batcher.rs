@@ -10,7 +10,7 @@
 //! exactly one policy version.
 
 use super::stats::ActStats;
-use crate::agent::act::{ActMode, ActOutput, ActRequest, ExternalProposals, Policy};
+use crate::agent::act::{ActMode, ActOutput, ActRequest, Latents, Policy};
 use crate::agent::normalize::Normalizer;
 use crate::agent::{finalize_prior, Nets};
 use crate::config::Config;
@@ -49,8 +49,9 @@ pub struct ActJob {
     pub seed: Option<u64>,
     /// Return every candidate and per-head Q.
     pub return_candidates: bool,
-    /// External proposals `(z, base)`, each `[S * K * C]`.
-    pub external: Option<(Vec<f32>, Vec<f32>)>,
+    /// Caller-chosen latents `[S * K * C]`, with an external prior's base chunks
+    /// `[S * K * C]`.
+    pub latents: Option<(Vec<f32>, Option<Vec<f32>>)>,
     /// Drop the job when it is still queued at this time.
     pub deadline: Option<Instant>,
 }
@@ -91,7 +92,11 @@ struct Entry {
 
 impl Entry {
     fn key(&self) -> (ActMode, usize, bool) {
-        (self.job.mode, self.job.k, self.job.external.is_some())
+        (
+            self.job.mode,
+            self.job.k,
+            matches!(self.job.latents, Some((_, Some(_)))),
+        )
     }
 }
 
@@ -241,7 +246,7 @@ impl Worker {
                     self.device,
                     "act.precision",
                 );
-                let nets = Nets::for_acting(&cfg, self.device, compute);
+                let nets = Nets::for_acting(&cfg, self.device, compute)?;
                 self.snapshot = Some(Snapshot {
                     cfg,
                     norm: u.norm.clone(),
@@ -345,10 +350,10 @@ fn request(job: &ActJob) -> ActRequest<'_> {
         k: Some(job.k),
         seed: job.seed,
         return_candidates: job.return_candidates,
-        external: job
-            .external
-            .as_ref()
-            .map(|(z, base)| ExternalProposals { z, base }),
+        latents: job.latents.as_ref().map(|(z, base)| Latents {
+            z,
+            base: base.as_deref(),
+        }),
     }
 }
 
@@ -390,7 +395,7 @@ mod tests {
             k: 4,
             seed: Some(100 + i as u64),
             return_candidates: true,
-            external: None,
+            latents: None,
             deadline,
         }
     }

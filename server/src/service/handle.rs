@@ -5,7 +5,6 @@ use super::batcher::{BatchLimits, Batcher, PolicyUpdate};
 use super::durable::{AgentMeta, Journal, RestoredSessions, KIND_DEMOS, KIND_PUSH};
 use super::gate::{Quota, QuotaLimits};
 use super::stats::Window;
-use crate::agent::normalize::Normalizer;
 use crate::agent::{Agent, Counters};
 use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
@@ -391,17 +390,13 @@ impl AgentHandle {
             (agent, std::mem::take(&mut eng.pending_demos))
         };
         let result = (|| {
-            let (o, a) = (agent.cfg.task.obs_dim, agent.cfg.task.act_dim);
-            let obs: Vec<f32> = demos.iter().flat_map(|d| d.obs.iter().copied()).collect();
-            let act: Vec<f32> = demos
-                .iter()
-                .flat_map(|d| d.actions.iter().copied())
-                .collect();
-            agent.norm = Normalizer::fit(&obs, o, &act, a)?;
+            agent.norm = crate::agent::demo_normalizer(&agent.cfg, &demos)?;
             if steps > 0 {
                 agent.cfg.pretrain.steps = steps as usize;
             }
-            let chosen = if agent.cfg.prior.kind == PriorKind::External {
+            let frozen =
+                agent.cfg.prior.kind == PriorKind::External || agent.cfg.prior.is_imported();
+            let chosen = if frozen {
                 0
             } else {
                 if let Some(dir) = ckpt_dir {

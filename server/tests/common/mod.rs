@@ -42,7 +42,7 @@ pub fn act_seeded(agent: &mut Agent, obs: &[f32], mode: ActMode, seed: u64) -> A
         k: None,
         seed: Some(seed),
         return_candidates: true,
-        external: None,
+        latents: None,
     };
     agent.act(&req).expect("act")
 }

@@ -9,6 +9,8 @@
 - `serve_env` / `RemoteEnv`: any Gymnasium env as the Env service, and back.
 - `save_episodes` / `load_episodes`: the demo file format.
 - `GYM_IDS`: the Gymnasium ids registered on import (`gym.make("dice_rl/robosuite-lift-v0")`).
+- `dice_rl.vla` (imported on its own; needs torch): your own VLA or latent policy as an
+  external prior (`LatentPolicy`, `TorchFlowPolicy`, `VlaRunner`).
 
 Example:
     >>> import dice_rl

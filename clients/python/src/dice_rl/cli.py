@@ -54,6 +54,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dice_rl import __version__, finetune, tasks
+from dice_rl.client import format_overrides
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.errors import DiceError
 from dice_rl.expert_rollout import rollout
@@ -474,6 +475,20 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("file")
     i.set_defaults(run=_info)
 
+    priors = top.add_parser(
+        "priors", help="bring a prior trained in PyTorch", formatter_class=fmt
+    ).add_subparsers(dest="action", required=True)
+    im = priors.add_parser(
+        "import", help="convert a PyTorch prior into a folder an agent loads",
+        description=_IMPORT_DOC, epilog=_NO_VARS, formatter_class=fmt,
+    )  # fmt: skip
+    im.add_argument("src", help="TorchScript file, or a torch.save'd ResMlpFlow state dict")
+    im.add_argument("out", help="folder to write (prior weights, normalizer.json, prior.toml)")
+    im.add_argument("--normalizer", default=None, help="JSON normalisation statistics")
+    im.add_argument("--kind", choices=("flow", "diffusion"), default="flow")
+    im.add_argument("--sample-steps", type=int, default=None, help="prior.sample_steps")
+    im.set_defaults(run=_import_prior)
+
     f = top.add_parser(
         "finetune", help="pretrain on demos, finetune online, evaluate, plot",
         description=finetune.__doc__, epilog=_FINETUNE_ENV, formatter_class=fmt,
@@ -481,6 +496,28 @@ def build_parser() -> argparse.ArgumentParser:
     finetune.add_arguments(f)
     f.set_defaults(run=finetune.run)
     return parser
+
+
+_IMPORT_DOC = """Converts a prior trained in PyTorch into a folder a dice agent loads.
+
+SRC is a TorchScript module whose forward(t [N], obs [N, obs_dim], x [N, h*A]) returns the
+velocity (flow) or noise estimate (diffusion) on normalised values, or a torch.save'd state
+dict of dice_rl.priors.ResMlpFlow (bare, or under 'state_dict', 'model' or 'ema'). The
+normalisation statistics come from --normalizer or the checkpoint's 'normalizer' entry:
+{"obs": {"lo", "hi"}, "act": {"lo", "hi"}} or obs_min / obs_max / action_min / action_max.
+Then: dice-rl finetune --prior OUT ..., or Agent.create(..., prior_overrides(OUT)).
+"""
+
+
+def _import_prior(args: argparse.Namespace) -> int:
+    from .priors import import_prior
+
+    overrides = import_prior(
+        args.src, args.out, normalizer=args.normalizer, kind=args.kind,
+        sample_steps=args.sample_steps,
+    )  # fmt: skip
+    print(f"wrote {args.out}: " + " ".join(format_overrides(overrides)))
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -316,7 +316,9 @@ def act_request(
         seed: Makes the reply a pure function of (weights, obs, seed).
         return_candidates: Also return every candidate and the per-head Q.
         base_chunks: External prior: raw base chunks [S, K, horizon, act_dim].
-        noise: External prior: the latents that made them, same shape.
+        noise: The latents [S, K, horizon, act_dim]: an external prior's (required,
+            the ones that made `base_chunks`), or for a server-side prior the latents to
+            integrate from instead of those drawn from `seed`.
         request_id: Echoed in the reply.
     """
     if mode not in _MODES:
@@ -579,7 +581,9 @@ class Agent:
             seed: Makes the reply a pure function of (weights, obs, seed).
             return_candidates: Also return every candidate and the per-head Q.
             base_chunks: External prior: raw base chunks [S, K, horizon, act_dim].
-            noise: External prior: the latents that made them, same shape.
+            noise: The latents [S, K, horizon, act_dim]: an external prior's (required,
+                the ones that made `base_chunks`), or for a server-side prior the latents
+                to integrate from instead of those drawn from `seed`.
             request_id: Echoed in the reply.
         """
         req = act_request(

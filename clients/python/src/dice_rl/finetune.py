@@ -265,6 +265,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="config override (repeatable; wins over the preset's defaults)",
     )  # fmt: skip
     p.add_argument("--pretrain-steps", type=int, default=None, help="= -s pretrain.steps=N")
+    p.add_argument(
+        "--prior", default=None, metavar="FOLDER",
+        help="a prior trained elsewhere (`dice-rl priors import`): no BC pretraining here",
+    )  # fmt: skip
     p.add_argument("--demos", default=None, help="demo file (.hdf5 or .pb) instead of --demo-*")
     p.add_argument(
         "--demo-episodes", type=int, default=DEMO_EPISODES, help="successful expert demos"
@@ -738,6 +742,10 @@ def _overrides(args: argparse.Namespace, obs_dim: int, act_dim: int) -> list[str
         "task.obs_dim": obs_dim, "task.act_dim": act_dim, "finetune.num_envs": args.num_envs,
         "seed": args.seed,
     })  # fmt: skip
+    if args.prior is not None:
+        from .priors import prior_overrides  # needs torch: only for an imported prior
+
+        base.update(prior_overrides(args.prior))
     out = [*format_overrides(base), *args.set]
     if args.pretrain_steps is not None:
         out.append(f"pretrain.steps={args.pretrain_steps}")

@@ -48,11 +48,18 @@ class _Rows:
         for name, col in cols.items():
             getattr(self, name).append(np.asarray(col)[keep])
 
+    def __len__(self) -> int:
+        return sum(len(e) for e in self.env_ids)
+
+    def columns(self) -> dict[str, Array]:
+        """Every column concatenated, keyed by `Agent.push`'s argument names."""
+        return {c: np.concatenate(getattr(self, c)) for c in _Rows.__dataclass_fields__}
+
     def push(self, agent: Agent) -> int:
-        n = sum(len(e) for e in self.env_ids)
+        n = len(self)
         if n:
             # By keyword: the column names are `Agent.push`'s argument names.
-            agent.push(**{c: np.concatenate(getattr(self, c)) for c in _Rows.__dataclass_fields__})
+            agent.push(**self.columns())
         return n
 
 
@@ -154,7 +161,7 @@ class VectorRunner:
             envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         )
         self.horizon = agent.horizon
-        _check_spaces(self.single_observation_space, self.single_action_space, agent)
+        self._check_env_spaces()
         self.mode, self.k, self.act_seed = mode, k, act_seed
         self.push_transitions, self.end_on_success = push, end_on_success
         self._bounds = _bounds(self.single_action_space) if clip_actions else None
@@ -269,7 +276,7 @@ class VectorRunner:
             if forced.any():
                 self._reset_envs(forced)
         if self.push_transitions:
-            self.pushed_steps += rows.push(self.agent)
+            self.pushed_steps += self._push_rows(rows)
         infos_out: dict[str, Any] = {
             "episode": ep, "_episode": ended, "final_obs": final_obs, "_final_obs": ended,
             "q": q, "_q": got_chunk,
@@ -326,10 +333,26 @@ class VectorRunner:
 
     # -- plumbing ---------------------------------------------------------------------
 
+    # Hooks a subclass may override (`dice_rl.vla.VlaRunner` does): the env-space check,
+    # the act call's arguments and the push of one `step()`'s rows.
+
+    def _check_env_spaces(self) -> None:
+        """Raises ValueError unless the env's flat spaces match the agent's dims."""
+        _check_spaces(self.single_observation_space, self.single_action_space, self.agent)
+
+    def _act_kwargs(self, obs: Array) -> dict[str, Any]:
+        """`Agent.act`'s arguments (all but `seed`) for the observations `obs` [S, ...]."""
+        return {"obs": obs.reshape(len(obs), -1), "mode": self.mode, "k": self.k}
+
+    def _push_rows(self, rows: _Rows) -> int:
+        """Pushes the steps of one `step()` call; returns how many were pushed."""
+        return rows.push(self.agent)
+
     def _act(self, obs: Array) -> ActResult:
+        kwargs = self._act_kwargs(obs)
         seed = _act_seed(self.act_seed, self.act_calls)
         self.act_calls += 1
-        return self.agent.act(obs.reshape(len(obs), -1), mode=self.mode, k=self.k, seed=seed)
+        return self.agent.act(**kwargs, seed=seed)
 
     def _success(self, infos: dict[str, Any], env_done: Array) -> Array:
         success = vector_success(infos, self.num_envs)
