@@ -4,7 +4,7 @@
 use super::batcher::{BatchLimits, Batcher, PolicyUpdate};
 use super::durable::{AgentMeta, Journal, RestoredSessions, KIND_DEMOS, KIND_PUSH};
 use super::gate::{Quota, QuotaLimits};
-use super::stats::Window;
+use super::stats::{Summary, Window};
 use crate::agent::{Agent, Counters};
 use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
@@ -145,6 +145,44 @@ pub struct Engine {
     pub bounds: Option<(Vec<f32>, Vec<f32>)>,
 }
 
+/// What `GetStats` and the metrics scrape read of the engine: a copy published at the end
+/// of every engine operation ([`AgentHandle::with_agent`], install), so a reader takes a
+/// short lock of its own and never waits for the gradient step holding the engine.
+#[derive(Debug, Clone, Default)]
+pub struct EngineView {
+    /// Counters.
+    pub counters: Counters,
+    /// Demo transitions, online transitions and staged steps.
+    pub replay_sizes: (u64, u64, u64),
+    /// Steps accepted by pushes.
+    pub pushed_steps: u64,
+    /// Pushes acknowledged as duplicates.
+    pub duplicate_pushes: u64,
+    /// Mean of each named loss over the recent gradient steps.
+    pub losses: HashMap<String, f64>,
+    /// Gradient step time, microseconds.
+    pub train_us: Summary,
+}
+
+impl EngineView {
+    fn of(eng: &Engine) -> Self {
+        let mut losses = HashMap::<String, f64>::new();
+        for step in &eng.losses {
+            for (k, v) in step {
+                *losses.entry(k.to_string()).or_default() += v / eng.losses.len() as f64;
+            }
+        }
+        Self {
+            counters: eng.counters.clone(),
+            replay_sizes: eng.replay_sizes,
+            pushed_steps: eng.pushed_steps,
+            duplicate_pushes: eng.duplicate_pushes,
+            losses,
+            train_us: eng.train_us.summary(),
+        }
+    }
+}
+
 /// What both the engine and the lock-free readers see.
 pub struct Flags {
     /// The prior is trained (or loaded, or external and normalised): acting may start.
@@ -194,6 +232,8 @@ pub struct AgentHandle {
     pub quota: Quota,
     /// Write-ahead log and snapshots, when durability is on. Locked after the engine.
     journal: parking_lot::Mutex<Option<Journal>>,
+    /// The engine as of its last operation (locked after the engine, briefly).
+    view: parking_lot::Mutex<EngineView>,
 }
 
 impl AgentHandle {
@@ -236,6 +276,7 @@ impl AgentHandle {
             },
             quota: Quota::new(quota),
             journal: parking_lot::Mutex::new(None),
+            view: parking_lot::Mutex::new(EngineView::default()),
         });
         handle.install(agent, ready);
         let learner = handle.clone();
@@ -289,6 +330,12 @@ impl AgentHandle {
             .grad_steps_due
             .store(agent.grad_steps_due(), Ordering::Relaxed);
         eng.agent = Some(agent);
+        *self.view.lock() = EngineView::of(eng);
+    }
+
+    /// The engine as of its last operation, without waiting for the engine lock.
+    pub fn view(&self) -> EngineView {
+        self.view.lock().clone()
     }
 
     /// Runs `f` on the agent under the engine lock, then refreshes the cached counters.

@@ -141,10 +141,10 @@ pub fn deadline_of(meta: &MetadataMap) -> Option<Instant> {
     Instant::now().checked_add(d.saturating_sub(DEADLINE_MARGIN))
 }
 
-/// The Stats RPC's view of an agent.
+/// The Stats RPC's view of an agent, from the engine's published view and the batcher's stats:
+/// it never waits for a gradient step.
 pub fn stats_of(handle: &AgentHandle) -> pb::AgentStats {
-    let latency = |w: &stats::Window| {
-        let s = w.summary();
+    let latency = |s: stats::Summary| {
         Some(pb::Latency {
             count: s.count,
             p50_us: s.p50,
@@ -152,26 +152,17 @@ pub fn stats_of(handle: &AgentHandle) -> pb::AgentStats {
             mean_us: s.mean,
         })
     };
-    let mut out = {
-        let eng = handle.engine();
-        let mut losses = std::collections::HashMap::<String, f64>::new();
-        for step in &eng.losses {
-            for (k, v) in step {
-                *losses.entry(k.to_string()).or_default() += v / eng.losses.len() as f64;
-            }
-        }
-        let c = &eng.counters;
-        pb::AgentStats {
-            counters: Some(agent::counters(c)),
-            demo_transitions: eng.replay_sizes.0,
-            online_transitions: eng.replay_sizes.1,
-            staged_steps: eng.replay_sizes.2,
-            pushed_steps: eng.pushed_steps,
-            duplicate_pushes: eng.duplicate_pushes,
-            losses,
-            train_step_latency: latency(&eng.train_us),
-            ..Default::default()
-        }
+    let view = handle.view();
+    let mut out = pb::AgentStats {
+        counters: Some(agent::counters(&view.counters)),
+        demo_transitions: view.replay_sizes.0,
+        online_transitions: view.replay_sizes.1,
+        staged_steps: view.replay_sizes.2,
+        pushed_steps: view.pushed_steps,
+        duplicate_pushes: view.duplicate_pushes,
+        losses: view.losses,
+        train_step_latency: latency(view.train_us),
+        ..Default::default()
     };
     let act = handle
         .batcher
@@ -184,8 +175,8 @@ pub fn stats_of(handle: &AgentHandle) -> pb::AgentStats {
     out.mean_batch_rows = act.rows as f64 / act.batches.max(1) as f64;
     out.max_batch_rows = act.max_rows;
     out.act_dropped = act.dropped;
-    out.act_latency = latency(&act.latency_us);
-    out.queue_latency = latency(&act.queue_us);
+    out.act_latency = latency(act.latency_us.summary());
+    out.queue_latency = latency(act.queue_us.summary());
     out
 }
 
