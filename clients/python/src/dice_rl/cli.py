@@ -53,11 +53,11 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from dice_rl import __version__, finetune, tasks
+from dice_rl import __version__, analyze, finetune, tasks
 from dice_rl.client import format_overrides
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.errors import DiceError
-from dice_rl.expert_rollout import rollout
+from dice_rl.expert_rollout import rollout, rollout_images
 from dice_rl.robomimic import (
     ENV_TYPE_GYM,
     ENV_TYPE_ROBOSUITE,
@@ -224,22 +224,29 @@ def _generate(args: argparse.Namespace) -> int:
     tasks.check_task(args.task, "--task")
     if is_hdf5(args.out):
         tasks.require_packages("h5py")
+    pixels = args.obs == "pixels"
+    if pixels and (tasks.parse_task(args.task)[0] != "robosuite" or not is_hdf5(args.out)):
+        raise CliError("--obs pixels: robosuite tasks only, to an .hdf5 / .h5 --out")
     max_attempts = args.max_attempts or 4 * args.episodes + 10
-    env = tasks.make_env(args.task)
+    env = tasks.make_env(args.task, **({"obs": "pixels"} if pixels else {}))
     kept: list[Episode] = []
     states: list[np.ndarray | None] = []
+    images: list[dict[str, np.ndarray]] = []
     attempts = successes = 0
     start = time.perf_counter()
     try:
         expert = tasks.make_expert(args.task, args.noise)
         with tqdm(total=args.episodes, desc=f"demos {args.task}", unit="ep") as bar:
             while len(kept) < args.episodes and attempts < max_attempts:
-                episode, success, sim_states = rollout(env, expert, args.seed + attempts)
+                episode, success, sim_states, frames = rollout_images(
+                    env, expert, args.seed + attempts
+                )
                 attempts += 1
                 successes += success
                 if success or args.keep_failures:
                     kept.append(episode)
                     states.append(sim_states)
+                    images.append(frames)
                     bar.update(1)
                 bar.set_postfix(attempts=attempts)
         if len(kept) < args.episodes:
@@ -248,13 +255,14 @@ def _generate(args: argparse.Namespace) -> int:
                 f"{attempts} attempts (raise --max-attempts or lower --noise)"
             )
         env_args = env_args_for(args.task, env)
+        env_args["env_kwargs"].update(getattr(env.unwrapped, "pixel_kwargs", {}))
     finally:
         env.close()
     obs_keys = obs_keys_for(args.task, int(kept[0].obs.shape[-1]))
     has_states = all(s is not None for s in states)
     _write(
         args.out, kept, env_args=env_args, obs_keys=obs_keys,
-        states=states if has_states else None,
+        states=states if has_states else None, **({"images": images} if pixels else {}),
     )  # fmt: skip
     summary = {
         "episodes": len(kept),
@@ -422,6 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="output file: .hdf5 / .h5 (robomimic layout, sim states) or .pb (dice.v1.Episode)",
     )  # fmt: skip
     g.add_argument("--keep-failures", action="store_true", help="keep unsuccessful episodes")
+    g.add_argument(
+        "--obs", choices=("state", "pixels"), default="state",
+        help="pixels: robosuite camera images too (agentview, eye-in-hand; .hdf5 only)",
+    )  # fmt: skip
     g.add_argument("--max-attempts", type=int, default=None, help="default 4 * episodes + 10")
     g.set_defaults(run=_generate)
 
@@ -487,6 +499,10 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--normalizer", default=None, help="JSON normalisation statistics")
     im.add_argument("--kind", choices=("flow", "diffusion"), default="flow")
     im.add_argument("--sample-steps", type=int, default=None, help="prior.sample_steps")
+    im.add_argument(
+        "--trusted", action="store_true",
+        help="unpickle a state dict fully (numpy arrays in it; runs code: trusted files only)",
+    )  # fmt: skip
     im.set_defaults(run=_import_prior)
 
     f = top.add_parser(
@@ -495,7 +511,19 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     finetune.add_arguments(f)
     f.set_defaults(run=finetune.run)
+
+    a = top.add_parser(
+        "analyze", help="will this prior finetune? coverage, bad-sample entropy, sharpening",
+        description=analyze.__doc__, epilog=_FINETUNE_ENV, formatter_class=fmt,
+    )  # fmt: skip
+    analyze.add_arguments(a)
+    a.set_defaults(run=_analyze)
     return parser
+
+
+def _analyze(args: argparse.Namespace) -> int:
+    """`dice-rl analyze` (`dice_rl.analyze.run`)."""
+    return analyze.run(args)
 
 
 _IMPORT_DOC = """Converts a prior trained in PyTorch into a folder a dice agent loads.
@@ -514,7 +542,7 @@ def _import_prior(args: argparse.Namespace) -> int:
 
     overrides = import_prior(
         args.src, args.out, normalizer=args.normalizer, kind=args.kind,
-        sample_steps=args.sample_steps,
+        sample_steps=args.sample_steps, trusted=args.trusted,
     )  # fmt: skip
     print(f"wrote {args.out}: " + " ".join(format_overrides(overrides)))
     return 0

@@ -200,18 +200,28 @@ def read_normalizer(spec: Mapping[str, Any]) -> dict[str, dict[str, list[float]]
     return out
 
 
-def _load_source(src: Path) -> tuple[str, Any]:
-    """('torchscript', path) for a scripted module, else ('state_dict', the loaded object)."""
+def _load_source(src: Path, trusted: bool) -> tuple[str, Any]:
+    """('torchscript', path) for a scripted module, else ('state_dict', the loaded object).
+
+    A state dict is read with `weights_only=True` (tensors, numbers, strings and containers:
+    no code runs) unless `trusted`.
+    """
     try:
         torch.jit.load(str(src), map_location="cpu")
         return "torchscript", src
     except RuntimeError:
         pass
     try:
-        obj = torch.load(src, map_location="cpu", weights_only=True)
+        obj = torch.load(src, map_location="cpu", weights_only=not trusted)
     except Exception as err:
+        hint = (
+            ""
+            if trusted
+            else "; if it holds numpy arrays and you trust it, pass trusted=True (--trusted)"
+        )
         raise ValueError(
-            f"{src}: expected a TorchScript module or a torch.save'd state dict ({err})"
+            f"{src}: expected a TorchScript module or a torch.save'd state dict "
+            f"({str(err).splitlines()[0]}){hint}"
         ) from None
     return "state_dict", obj
 
@@ -223,6 +233,7 @@ def import_prior(
     normalizer: Mapping[str, Any] | str | Path | None = None,
     kind: str = "flow",
     sample_steps: int | None = None,
+    trusted: bool = False,
 ) -> dict[str, Any]:
     """Converts a prior trained in PyTorch into a folder a dice agent loads.
 
@@ -236,6 +247,8 @@ def import_prior(
             checkpoint's own.
         kind: `flow` (the network is a velocity) or `diffusion` (a noise estimate).
         sample_steps: `prior.sample_steps` to record (None: the preset's).
+        trusted: Read a state dict with `weights_only=False` (needed for numpy arrays in
+            it; unpickling can run code, so only for files you trust).
 
     Returns:
         The `prior.*` overrides for `Agent.create` (also in `out/prior.toml`).
@@ -243,7 +256,7 @@ def import_prior(
     src, out = Path(src), Path(out)
     if kind not in ("flow", "diffusion"):
         raise ValueError(f"kind: expected 'flow' or 'diffusion', got {kind!r}")
-    fmt, obj = _load_source(src)
+    fmt, obj = _load_source(src, trusted)
     state: Mapping[str, torch.Tensor] | None = None
     if fmt == "state_dict":
         if not isinstance(obj, Mapping):
