@@ -22,9 +22,11 @@ def test_each_kept_checkpoint_can_become_the_prior(server, demos):
     cfg = {**SMALL, "pretrain.steps": 300, "pretrain.checkpoint_every": 100}
     agent = dice_rl.Agent.create(server.address, "builtin", cfg)
     try:
+        assert tuple(agent.describe().prior_checkpoints) == ()  # nothing kept before pretraining
         agent.upload_demos(demos)
         done = agent.pretrain(progress=False)
         assert done.checkpoint_steps == (100, 200, 300)
+        assert tuple(agent.describe().prior_checkpoints) == done.checkpoint_steps
         assert done.chosen_step == 300
         last = prior_chunks(agent)
         demo_rows = agent.stats().demo_transitions

@@ -231,6 +231,7 @@ fn info(handle: &AgentHandle) -> pb::AgentInfo {
             .load(std::sync::atomic::Ordering::Acquire),
         pending_demos: eng.pending_demos.len() as u64,
         critic_heads: cfg.critic.ensemble_size as u32,
+        prior_checkpoints: eng.prior_checkpoints.clone(),
     }
 }
 

@@ -129,6 +129,9 @@ pub struct Engine {
     /// The demonstrations pretraining used, kept so `SelectPrior` can rebuild the demo
     /// buffer with another prior checkpoint's proposals.
     pretrain_demos: Vec<Episode>,
+    /// The pretraining checkpoint steps kept for `SelectPrior` (empty until this process
+    /// pretrains the agent).
+    pub prior_checkpoints: Vec<u64>,
     /// Stored seq_nos per push session.
     sessions: HashMap<String, PushSession>,
     /// Steps accepted by pushes.
@@ -253,6 +256,7 @@ impl AgentHandle {
                 agent: None,
                 pending_demos: Vec::new(),
                 pretrain_demos: Vec::new(),
+                prior_checkpoints: Vec::new(),
                 sessions: HashMap::new(),
                 pushed_steps: 0,
                 duplicate_pushes: 0,
@@ -462,7 +466,14 @@ impl AgentHandle {
         match result {
             Ok(r) => {
                 self.install(agent, true);
-                self.engine().pretrain_demos = demos;
+                let mut eng = self.engine();
+                eng.pretrain_demos = demos;
+                eng.prior_checkpoints = ckpt_dir
+                    .map(crate::agent::pretrain_checkpoint_steps)
+                    .unwrap_or_default()
+                    .into_iter()
+                    .map(|s| s as u64)
+                    .collect();
                 Ok(r)
             }
             Err(e) => {

@@ -9,6 +9,8 @@ The layout is robomimic's (`robomimic/scripts/dataset_states_to_obs.py`)::
     data/demo_<i>/dones        int64 [T]: 1 on the last step of a terminated episode
     data/demo_<i>/obs/<key>    float64 [T, d]: observation before action t
     data/demo_<i>/next_obs/<key> float64 [T, d]: observation after it (the final one last)
+    data/demo_<i>/obs/<image>  uint8 [T, H, W, C], optional: camera images (`images=`), gzip
+    data/demo_<i>/next_obs/<image> uint8 [T, H, W, C]
     data/demo_<i>/states       float64 [T, state_dim], optional (simulator states)
     mask/train, mask/valid     demo names (bytes), robomimic's 90/10 split, optional
 
@@ -21,11 +23,13 @@ for external-prior episodes.
 
 Reading concatenates the low-dimensional keys ([T] or [T, d]) into the flat observation,
 in the order asked for, else the `dice_obs_keys` order, else sorted by name (image keys
-are left out unless named, and then refused). Row T is `next_obs[T-1]`; `terminated` is
-`dones[-1]`. Float32 values pass exactly through the float64 datasets. Demos are read as
-stored: robomimic's own datasets may go on for steps after the first reward (the dice-rl
-adapters end an episode at its success step); the server cuts every demo at its first
-reward when `replay.demos_end_at_success` is on (the default).
+are left out unless named, and then refused); `read_hdf5_images` reads the image keys
+(uint8 [T+1, H, W, C] per demo, HWC and the right way up as robomimic stores them).
+Row T is `next_obs[T-1]`; `terminated` is `dones[-1]`. Float32 values pass exactly through
+the float64 datasets. Demos are read as stored: robomimic's own datasets may go on for
+steps after the first reward (the dice-rl adapters end an episode at its success step); the
+server cuts every demo at its first reward when `replay.demos_end_at_success` is on (the
+default).
 
 Example:
     >>> import numpy as np, tempfile, os
@@ -65,6 +69,7 @@ __all__ = [
     "Hdf5FormatError",
     "is_hdf5",
     "read_hdf5",
+    "read_hdf5_images",
     "read_hdf5_layout",
     "write_hdf5",
 ]
@@ -142,6 +147,32 @@ def _check_episodes(episodes: Sequence[Episode]) -> tuple[int, int]:
     return int(obs_dim), int(act_dim)
 
 
+def _check_images(
+    images: Sequence[Mapping[str, npt.ArrayLike]], episodes: Sequence[Episode], low_dim: list[str]
+) -> list[dict[str, npt.NDArray[np.uint8]]]:
+    """The image arrays, checked: uint8 [T+1, H, W, C] per episode, the same keys and sizes."""
+    if len(images) != len(episodes):
+        raise ValueError(f"images: {len(images)} dicts for {len(episodes)} episodes")
+    out: list[dict[str, npt.NDArray[np.uint8]]] = []
+    first: dict[str, tuple[int, ...]] | None = None
+    for i, (frames, ep) in enumerate(zip(images, episodes, strict=True)):
+        arrays = {k: np.asarray(v) for k, v in frames.items()}
+        for key, a in arrays.items():
+            if not key or "/" in key or key in low_dim:
+                raise ValueError(f"images: {key!r} is not a valid image key (or is an obs key)")
+            if a.dtype != np.uint8 or a.ndim != 4 or a.shape[0] != len(ep) + 1:
+                raise ValueError(
+                    f"images[{i}][{key!r}]: {a.dtype} {a.shape}, expected uint8 "
+                    f"[{len(ep) + 1}, H, W, C]"
+                )
+        shapes = {k: a.shape[1:] for k, a in arrays.items()}
+        if first is not None and shapes != first:
+            raise ValueError(f"images[{i}]: keys and sizes {shapes}, images[0] has {first}")
+        first = shapes
+        out.append(arrays)
+    return out
+
+
 def write_hdf5(
     path: str | os.PathLike[str],
     episodes: Sequence[Episode],
@@ -149,6 +180,7 @@ def write_hdf5(
     env_args: Mapping[str, Any],
     obs_keys: Mapping[str, slice] | None = None,
     states: Sequence[npt.ArrayLike] | None = None,
+    images: Sequence[Mapping[str, npt.ArrayLike]] | None = None,
     mask: bool = True,
     valid_fraction: float = 0.1,
     mask_seed: int = 0,
@@ -165,6 +197,9 @@ def write_hdf5(
         obs_keys: Names of the observation parts: key -> slice of the flat observation;
             the slices must cover it exactly once. None: one key, `flat`.
         states: Simulator states per episode, [T, state_dim] each (robomimic's `states`).
+        images: Camera images per episode: key (e.g. `agentview_image`) -> uint8
+            [T+1, H, W, C], the same keys and sizes in every episode; written as
+            `obs/<key>` and `next_obs/<key>` (uint8, gzip, one chunk per frame).
         mask: Write `mask/train` and `mask/valid` (robomimic's train/valid split).
         valid_fraction: Share of the demos in `mask/valid` (robomimic: int(0.1 * N)).
         mask_seed: Seed of the shuffle that picks the validation demos.
@@ -182,6 +217,7 @@ def write_hdf5(
     layout = _layout(obs_keys, obs_dim)
     if states is not None and len(states) != len(episodes):
         raise ValueError(f"states: {len(states)} arrays for {len(episodes)} episodes")
+    frames = None if images is None else _check_images(images, episodes, [k for k, _ in layout])
     target = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)
@@ -201,6 +237,10 @@ def write_hdf5(
                 for key, sl in layout:
                     g.create_dataset(f"obs/{key}", data=ep.obs[:-1, sl].astype(np.float64))
                     g.create_dataset(f"next_obs/{key}", data=ep.obs[1:, sl].astype(np.float64))
+                for key, a in (frames[i] if frames is not None else {}).items():
+                    chunk = (1, *a.shape[1:])
+                    for name, part in ((f"obs/{key}", a[:-1]), (f"next_obs/{key}", a[1:])):
+                        g.create_dataset(name, data=part, chunks=chunk, compression="gzip")
                 if states is not None:
                     s = np.asarray(states[i], dtype=np.float64)
                     if s.ndim != 2 or s.shape[0] != t:
@@ -381,6 +421,62 @@ def read_hdf5_layout(
     spans = zip(keys, bounds[:-1], bounds[1:], strict=True)
     layout = {k: slice(int(a), int(b)) for k, a, b in spans}
     return episodes, env_args, layout
+
+
+def read_hdf5_images(
+    path: str | os.PathLike[str], *, keys: Sequence[str] | None = None
+) -> list[dict[str, npt.NDArray[np.uint8]]]:
+    """The camera images of a robomimic file, per demo in demo-number order.
+
+    Args:
+        path: A robomimic HDF5 file (written by `write_hdf5` with `images`, or by robomimic).
+        keys: Image keys to read; None: every uint8 `obs/<key>` of the first demo with
+            three or more dimensions per step ([T, H, W, C]).
+
+    Returns:
+        Per demo, key -> uint8 [T+1, H, W, C]: `obs/<key>` and the last row of
+        `next_obs/<key>`, as the flat observations are read.
+
+    Raises:
+        Hdf5FormatError: Not an HDF5 file, or an image dataset missing or of the wrong shape.
+    """
+    h5py = _h5py()
+    where_file = os.fspath(path)
+    try:
+        f = h5py.File(where_file, "r")
+    except OSError as err:
+        raise Hdf5FormatError(f"{where_file}: cannot open as HDF5 ({err})") from None
+    with f:
+        data = f.get("data")
+        if data is None:
+            raise Hdf5FormatError(f"{where_file}: missing group `data`")
+        names = _demo_names(where_file, data)
+        if keys is None:
+            obs = data[names[0]].get("obs")
+            if obs is None:
+                raise Hdf5FormatError(f"{where_file}: data/{names[0]}/obs: missing group")
+            keys = sorted(
+                k for k in obs if hasattr(obs[k], "shape") and obs[k].ndim >= 4
+                and obs[k].dtype == np.uint8
+            )  # fmt: skip
+        out = []
+        for name in names:
+            where, g = f"data/{name}", data[name]
+            t = int(_dataset(where_file, g, "actions", where).shape[0])
+            frames = {}
+            for key in keys:
+                cur = _dataset(where_file, g, f"obs/{key}", where)
+                nxt = _dataset(where_file, g, f"next_obs/{key}", where)
+                if cur.ndim < 4 or cur.shape[0] != t or nxt.shape != cur.shape:
+                    raise Hdf5FormatError(
+                        f"{where_file}: {where}/obs/{key}: shape {cur.shape} (next_obs "
+                        f"{nxt.shape}), expected [{t}, H, W, C] in both ({t} actions)"
+                    )
+                frames[key] = np.concatenate(
+                    [np.asarray(cur[()], dtype=np.uint8), np.asarray(nxt[-1:], dtype=np.uint8)]
+                )
+            out.append(frames)
+    return out
 
 
 def read_hdf5(

@@ -191,6 +191,7 @@ class OffscreenRenderer:
 
 
 def _free(context: Any, gl: Any) -> None:
-    """Frees an `MjrContext` and then its GL context."""
+    """Frees an `MjrContext` (in its own GL context, not whichever is current), then that."""
+    gl.make_current()
     context.free()
     gl.free()

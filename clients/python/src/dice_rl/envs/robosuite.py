@@ -1,4 +1,4 @@
-"""robosuite 1.5.2 Lift, Can and Square as Gymnasium envs (state observations, sparse reward).
+"""robosuite 1.5.2 Lift, Can and Square as Gymnasium envs (state or pixel obs, sparse reward).
 
 Every task runs the Panda arm under OSC_POSE (7-D action: a delta position and a delta
 axis-angle in the robot base frame, each in [-1, 1] and scaled by the controller to 5 cm and
@@ -13,8 +13,8 @@ a (height, width, 3) uint8 array (256 x 256 by default) from `camera` (default
 a render mode nothing is rendered or allocated. Rendering only reads the simulation, so it
 does not change the episode.
 
-Observation: one flat float32 vector, in the robomimic low-dim key order
-(`robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, object`):
+Observation (`obs="state"`, the default): one flat float32 vector, in the robomimic low-dim
+key order (`robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, object`):
 
 ===========  ===============  ======================================================
 slice        key              meaning
@@ -34,6 +34,37 @@ read the object pose at the same offsets for every task (`OBJ_POS`, `OBJ_QUAT`).
 relative terms are computed here from the same step's poses, with robosuite's formula:
 robosuite 1.5.2's own `*_to_robot0_eef_*` observables read zero right after a reset (they
 run before the object's pose is in the observation cache).
+
+Pixel observations (`obs="pixels"`): a `gymnasium.spaces.Dict` of
+
+============================  ==========================  ==================================
+key                           space                       meaning
+============================  ==========================  ==================================
+``agentview_image``           uint8 ``(S, S, 3)``, HWC    robomimic's front camera
+``robot0_eye_in_hand_image``  uint8 ``(S, S, 3)``, HWC    the wrist camera
+``proprio``                   float32 ``(9,)``            ``state[0:9]``: eef_pos, eef_quat,
+                                                          gripper_qpos (`PROPRIO`)
+============================  ==========================  ==================================
+
+with `S = image_size` (96 by default). The images are robosuite's own camera observables
+(`use_camera_obs=True`, `camera_names=PIXEL_CAMERAS`, no depth), drawn offscreen by
+robosuite's renderer with its default settings (shadows, reflections, 4x multisampling)
+through its OpenGL context: EGL unless `MUJOCO_GL` is `osmesa` or `glx` (robosuite sets
+`MUJOCO_GL=egl` on import otherwise; without a GPU, Mesa's llvmpipe EGL works, at about 8
+Lift steps per second on one core against about 170 with `obs="state"`:
+`bench/pixels_env.py`). Images are the right way up, row 0 at the top, whatever
+`robosuite.macros.IMAGE_CONVENTION` was when the env was built (robosuite's default
+"opengl" convention gives them bottom row first; they are flipped here as robomimic's
+`EnvRobosuite.get_observation` flips them), and HWC, the layout of robomimic's HDF5 image
+datasets. `proprio` is robomimic's low-dim part of its image configs (`PROPRIO_KEYS`); the
+object pose is left to the images. Rendering is deterministic: the same seed gives the same
+images. The simulation, rewards, success steps and seeding are those of `obs="state"`
+(rendering only reads the simulation): the same seed and actions give the same episode, and
+`state_obs()` returns the state vector of the current step, which the scripted experts read.
+Each pixel env makes its own context current before robosuite draws and frees it (robosuite
+does neither), so several pixel envs in one process do not draw into, or free, each
+other's; close a pixel env rather than drop it (robosuite's finalizer frees its GL objects
+in whichever context is current then).
 
 Episodes (`dice_rl.envs._episode`): the episode ends at the first step at which the task
 succeeds, with reward 1.0 and `terminated=True`; every other step has reward 0.0, so the
@@ -85,8 +116,13 @@ __all__ = [
     "EEF_QUAT",
     "GRIPPER_QPOS",
     "HORIZONS",
+    "IMAGE_SIZE",
     "OBJ_POS",
     "OBJ_QUAT",
+    "OBS_MODES",
+    "PIXEL_CAMERAS",
+    "PROPRIO",
+    "PROPRIO_KEYS",
     "TASKS",
     "RobosuiteEnv",
     "make_robosuite_env",
@@ -98,6 +134,17 @@ EEF_QUAT = slice(3, 7)
 GRIPPER_QPOS = slice(7, 9)
 OBJ_POS = slice(9, 12)
 OBJ_QUAT = slice(12, 16)
+PROPRIO = slice(0, 9)
+"""The `proprio` part of a pixel observation: eef_pos, eef_quat, gripper_qpos."""
+PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+"""robomimic's names of the `proprio` parts, in order (3 + 4 + 2 values)."""
+
+OBS_MODES = ("state", "pixels")
+"""The observation modes (`obs=`): the flat state vector, or camera images and `proprio`."""
+PIXEL_CAMERAS = ("agentview", "robot0_eye_in_hand")
+"""The cameras of `obs="pixels"`; the observation keys are `<camera>_image`."""
+IMAGE_SIZE = 96
+"""Default image height and width of `obs="pixels"`."""
 
 
 @dataclass(frozen=True)
@@ -149,6 +196,21 @@ _FIXED = {
     # The adapter owns the time limit; robosuite's own `done` would raise past its horizon.
     "ignore_done": True,
 }
+# `robosuite.make` settings that `obs="pixels"` fixes too (with `_pixel_kwargs`).
+_PIXEL_FIXED = ("camera_names", "camera_heights", "camera_widths", "camera_depths",
+                "camera_segmentations")  # fmt: skip
+
+
+def _pixel_kwargs(size: int) -> dict[str, Any]:
+    """The `robosuite.make` settings of `obs="pixels"` (they replace `_FIXED`'s renderer ones)."""
+    return {
+        "has_offscreen_renderer": True,
+        "use_camera_obs": True,
+        "camera_names": list(PIXEL_CAMERAS),
+        "camera_heights": size,
+        "camera_widths": size,
+        "camera_depths": False,
+    }
 
 
 def _osc_pose_config() -> dict[str, Any]:
@@ -186,22 +248,28 @@ def _quat_rotate_inv(q: npt.NDArray[np.float64], v: npt.NDArray[np.float64]) -> 
     return _quat_mul(_quat_mul(_conj(q), np.array([*v, 0.0])), q)[:3]
 
 
-class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
+Obs = npt.NDArray[np.float32] | dict[str, npt.NDArray[Any]]
+"""An observation: the flat state vector (`obs="state"`) or the pixel dict (`obs="pixels"`)."""
+
+
+class RobosuiteEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
     """One robosuite task (`lift`, `can` or `square`) behind the Gymnasium API.
 
-    See the module docstring for the observation layout, reward, termination and seeding.
+    See the module docstring for the observation layouts, reward, termination and seeding.
 
     Args:
         name: The task: `lift`, `can` or `square`.
         horizon: Time limit in steps (`truncated` on that step); default `HORIZONS[name]`.
         seed: Seeds the first `reset` that is given no seed.
+        obs: `"state"` (the flat vector) or `"pixels"` (camera images and `proprio`).
+        image_size: Image height and width with `obs="pixels"`.
         render_mode: None (no rendering) or `"rgb_array"` (`render()` returns a frame).
         width: Frame width in pixels.
         height: Frame height in pixels.
         camera: The camera `render()` draws (a robosuite camera name).
         **kwargs: More `robosuite.make` arguments (e.g. `control_freq`); the contract's
-            settings (robot, controller, robosuite's renderers, reward, reset) cannot be
-            overridden.
+            settings (robot, controller, robosuite's renderers, reward, reset; the camera
+            settings with `obs="pixels"`) cannot be overridden.
 
     Example:
         >>> env = RobosuiteEnv("can", horizon=3)
@@ -223,6 +291,8 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         *,
         horizon: int | None = None,
         seed: int | None = None,
+        obs: str = "state",
+        image_size: int = IMAGE_SIZE,
         render_mode: str | None = None,
         width: int = DEFAULT_SIZE,
         height: int = DEFAULT_SIZE,
@@ -231,15 +301,25 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
     ) -> None:
         if name not in TASKS:
             raise ValueError(f"name: expected one of {sorted(TASKS)}, got {name!r}")
-        fixed = sorted(set(kwargs) & {*_FIXED, "controller_configs", "horizon", "seed"})
+        if obs not in OBS_MODES:
+            raise ValueError(f"obs: expected one of {list(OBS_MODES)}, got {obs!r}")
+        pixels = obs == "pixels"
+        if pixels and image_size < 1:
+            raise ValueError(f"image_size: expected >= 1, got {image_size}")
+        owned = {*_FIXED, "controller_configs", "horizon", "seed"}
+        owned |= set(_PIXEL_FIXED) if pixels else set()
+        fixed = sorted(set(kwargs) & owned)
         if fixed:
             raise ValueError(f"kwargs: {fixed} are fixed by the robosuite/{name} task")
         if horizon is not None and horizon < 1:
             raise ValueError(f"horizon: expected >= 1, got {horizon}")
         check_render_mode(render_mode, width, height)
         import robosuite
+        from robosuite import macros
 
         self.task = name
+        self.obs_mode = obs
+        self.image_size = int(image_size)
         self.render_mode = render_mode
         self._frame_size, self._camera = (int(width), int(height)), camera
         # Videos play at the control rate.
@@ -247,12 +327,16 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         self._renderer: OffscreenRenderer | None = None
         self.task_spec = TASKS[name]
         self.horizon = self.task_spec.horizon if horizon is None else int(horizon)
+        settings = {**_FIXED, **(_pixel_kwargs(self.image_size) if pixels else {})}
+        # robosuite fixes its image row order when it builds the camera observables, from this
+        # macro: "opengl" is bottom row first.
+        self._flip = pixels and macros.IMAGE_CONVENTION == "opengl"
         self._sim: Any = robosuite.make(
             self.task_spec.env_name,
             controller_configs=_osc_pose_config(),
             horizon=self.horizon,
             seed=MODEL_SEED,
-            **_FIXED,
+            **settings,
             **kwargs,
         )
         arm = self._sim.robots[0].composite_controller.part_controllers["right"]
@@ -264,9 +348,50 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         if render_mode is not None:
             camera_id(self._sim.sim.model._model, camera)  # a bad name fails here, not later
         obs_dim = 23 if self.task_spec.rel_pose else 19
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
+        self.state_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
+        """The space of `state_obs()` (the observation space of `obs="state"`)."""
+        self.observation_space: gym.spaces.Space[Any] = self.state_space
+        if pixels:
+            size = (self.image_size, self.image_size, 3)
+            image = gym.spaces.Box(0, 255, size, dtype=np.uint8)
+            parts: dict[str, gym.spaces.Space[Any]] = {f"{c}_image": image for c in PIXEL_CAMERAS}
+            n = PROPRIO.stop - PROPRIO.start
+            parts["proprio"] = gym.spaces.Box(-np.inf, np.inf, (n,), dtype=np.float32)
+            self.observation_space = gym.spaces.Dict(parts)
+        self._state = np.zeros(obs_dim, dtype=np.float32)
         self._first_seed = seed
         self._episode = SparseEpisode(self.horizon)
+
+    @property
+    def pixel_kwargs(self) -> dict[str, Any]:
+        """The `robosuite.make` camera settings of this env (`{}` with `obs="state"`)."""
+        return _pixel_kwargs(self.image_size) if self.obs_mode == "pixels" else {}
+
+    def state_obs(self) -> npt.NDArray[np.float32]:
+        """The state vector of the current step (the `obs="state"` observation), a copy.
+
+        With `obs="pixels"` this is what the scripted experts read; it is the same step's
+        simulation as the returned images.
+        """
+        return self._state.copy()
+
+    def _observe(self, d: dict[str, npt.NDArray[Any]]) -> Obs:
+        """The observation of this env's mode from robosuite's observation dict."""
+        self._state = self._obs(d)
+        if self.obs_mode == "state":
+            return self._state.copy()
+        out: dict[str, npt.NDArray[Any]] = {}
+        for cam in PIXEL_CAMERAS:
+            img = d[f"{cam}_image"]
+            out[f"{cam}_image"] = np.ascontiguousarray(img[::-1] if self._flip else img)
+        out["proprio"] = self._state[PROPRIO].copy()
+        return out
+
+    def _make_current(self) -> None:
+        """Makes robosuite's GL context current (pixels): robosuite draws into whichever is."""
+        context = getattr(self._sim.sim, "_render_context_offscreen", None)
+        if context is not None:
+            context.gl_ctx.make_current()
 
     def _obs(self, d: dict[str, npt.NDArray[np.float64]]) -> npt.NDArray[np.float32]:
         """The flat observation (module docstring) from robosuite's observation dict."""
@@ -282,7 +407,7 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+    ) -> tuple[Obs, dict[str, Any]]:
         """Starts an episode; the same `seed` gives the same initial state.
 
         Args:
@@ -299,13 +424,13 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             # In place: the placement samplers hold a reference to this very generator.
             fresh = np.random.default_rng(seed).bit_generator.state
             self._sim.rng.bit_generator.state = fresh
-        obs = self._obs(self._sim.reset())
+        if self.obs_mode == "pixels":
+            self._make_current()
+        obs = self._observe(self._sim.reset())
         self._episode.start()
         return obs, {"success": False}
 
-    def step(
-        self, action: npt.ArrayLike
-    ) -> tuple[npt.NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+    def step(self, action: npt.ArrayLike) -> tuple[Obs, float, bool, bool, dict[str, Any]]:
         """Applies one 7-D action for one control step (50 ms).
 
         Args:
@@ -319,9 +444,11 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         act = np.asarray(action, dtype=np.float64)
         if act.shape != self.action_space.shape:
             raise ValueError(f"action: expected shape {self.action_space.shape}, got {act.shape}")
+        if self.obs_mode == "pixels":
+            self._make_current()
         d, _, _, _ = self._sim.step(act)
         reward, terminated, truncated, info = self._episode.record(self._sim._check_success)
-        return self._obs(d), reward, terminated, truncated, info
+        return self._observe(d), reward, terminated, truncated, info
 
     def render(self) -> npt.NDArray[np.uint8] | None:  # type: ignore[override]
         """The current frame with `render_mode="rgb_array"`, else None (nothing is drawn).
@@ -345,12 +472,21 @@ class RobosuiteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             self._renderer.close()
             self._renderer = None
         if self._sim is not None:
+            if self.obs_mode == "pixels":
+                # robosuite frees its MjrContext in whichever GL context is current: in
+                # another env's, it would delete that env's framebuffers. Freed here, in its
+                # own; robosuite's second free finds nothing left.
+                self._make_current()
+                context = getattr(self._sim.sim, "_render_context_offscreen", None)
+                if context is not None:
+                    context.con.free()
             self._sim.close()
             self._sim = None
             self._episode.over = True
 
     def __repr__(self) -> str:
-        return f"RobosuiteEnv({self.task!r}, horizon={self.horizon})"
+        mode = ", obs='pixels'" if self.obs_mode == "pixels" else ""
+        return f"RobosuiteEnv({self.task!r}, horizon={self.horizon}{mode})"
 
 
 def make_robosuite_env(
@@ -362,8 +498,9 @@ def make_robosuite_env(
         name: The task name.
         horizon: Time limit in steps; default `HORIZONS[name]`.
         seed: Seeds the first `reset` that is given no seed.
-        **kwargs: `render_mode`, `width`, `height`, `camera` (see `RobosuiteEnv`), and more
-            `robosuite.make` arguments (not the contract's fixed settings).
+        **kwargs: `obs`, `image_size`, `render_mode`, `width`, `height`, `camera` (see
+            `RobosuiteEnv`), and more `robosuite.make` arguments (not the contract's fixed
+            settings).
 
     Returns:
         A `RobosuiteEnv`.

@@ -78,7 +78,7 @@ class Counters(_message.Message):
     def __init__(self, grad_steps: _Optional[int] = ..., actor_updates: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., policy_version: _Optional[int] = ..., vector_steps: _Optional[float] = ..., terminated_episodes: _Optional[int] = ...) -> None: ...
 
 class AgentInfo(_message.Message):
-    __slots__ = ("agent_id", "config_toml", "obs_spec", "chunk_spec", "prior_kind", "counters", "policy_version", "ready", "max_k", "default_k", "background_training", "pending_demos", "critic_heads")
+    __slots__ = ("agent_id", "config_toml", "obs_spec", "chunk_spec", "prior_kind", "counters", "policy_version", "ready", "max_k", "default_k", "background_training", "pending_demos", "critic_heads", "prior_checkpoints")
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     CONFIG_TOML_FIELD_NUMBER: _ClassVar[int]
     OBS_SPEC_FIELD_NUMBER: _ClassVar[int]
@@ -92,6 +92,7 @@ class AgentInfo(_message.Message):
     BACKGROUND_TRAINING_FIELD_NUMBER: _ClassVar[int]
     PENDING_DEMOS_FIELD_NUMBER: _ClassVar[int]
     CRITIC_HEADS_FIELD_NUMBER: _ClassVar[int]
+    PRIOR_CHECKPOINTS_FIELD_NUMBER: _ClassVar[int]
     agent_id: str
     config_toml: str
     obs_spec: _tensor_pb2.TensorSpec
@@ -105,7 +106,8 @@ class AgentInfo(_message.Message):
     background_training: bool
     pending_demos: int
     critic_heads: int
-    def __init__(self, agent_id: _Optional[str] = ..., config_toml: _Optional[str] = ..., obs_spec: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., chunk_spec: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., prior_kind: _Optional[str] = ..., counters: _Optional[_Union[Counters, _Mapping]] = ..., policy_version: _Optional[int] = ..., ready: _Optional[bool] = ..., max_k: _Optional[int] = ..., default_k: _Optional[int] = ..., background_training: _Optional[bool] = ..., pending_demos: _Optional[int] = ..., critic_heads: _Optional[int] = ...) -> None: ...
+    prior_checkpoints: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, agent_id: _Optional[str] = ..., config_toml: _Optional[str] = ..., obs_spec: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., chunk_spec: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., prior_kind: _Optional[str] = ..., counters: _Optional[_Union[Counters, _Mapping]] = ..., policy_version: _Optional[int] = ..., ready: _Optional[bool] = ..., max_k: _Optional[int] = ..., default_k: _Optional[int] = ..., background_training: _Optional[bool] = ..., pending_demos: _Optional[int] = ..., critic_heads: _Optional[int] = ..., prior_checkpoints: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class ListAgentsRequest(_message.Message):
     __slots__ = ()
