@@ -9,7 +9,10 @@ Modules of the engine library (`server/src/`), lowest first; a module may import
 `config`:
 
     error, config, device, noise, schedule, optim, nets, replay, prior, agent, envs,
-    train, bench, service
+    train, bench, host, service
+
+and nothing below `service` (the gRPC layer) names tonic: the hosting layer (`host`) and
+the engine return `DiceError`, which only `service` turns into status codes.
 
     python3 scripts/check_layers.py        # prints each violation, exits 1 if any
 """
@@ -42,8 +45,11 @@ ENGINE_LAYERS = [
     "envs",
     "train",
     "bench",
+    "host",
     "service",
 ]
+TRANSPORT = "service"
+TONIC = re.compile(r"\btonic::")
 # Modules every layer may use: the error type and the config structs. `error.rs` gathers
 # every module's error type into `DiceError`, so its own imports are not checked.
 SHARED = {"error", "config"}
@@ -84,6 +90,10 @@ def module_violations() -> list[str]:
         for n, line in enumerate(file.read_text().splitlines(), 1):
             if line.lstrip().startswith("//"):
                 continue
+            if own != TRANSPORT and TONIC.search(line):
+                out.append(
+                    f"{file.relative_to(ROOT)}:{n}: {own} names tonic (only {TRANSPORT} may)"
+                )
             for dep in IMPORT.findall(line):
                 if dep == own or dep in SHARED or dep not in rank:
                     continue

@@ -5,6 +5,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+# LIBERO (robosuite 1.4.0, mujoco 2.3.7) in its own venv `.venv-libero` for
+# tests/python/test_libero.py: about 45 s cold (2.1 GB), 4 s when present.
+bash scripts/setup_libero.sh
+export DICE_REQUIRE_LIBERO=1
 
 export PATH="$PWD/.venv/bin:$PATH"
 export LIBTORCH_USE_PYTORCH=1

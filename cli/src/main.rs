@@ -9,7 +9,7 @@ use dice_client::{run_finetune, FinetuneOptions};
 use dice_server::bench::{bench_learner_case, CASES};
 use dice_server::config::Config;
 use dice_server::device::{describe, DeviceChoice};
-use dice_server::service::batcher::BatchLimits;
+use dice_server::host::batcher::BatchLimits;
 use dice_server::service::env::EnvService;
 use dice_server::service::{
     serve_agents, serve_agents_with_metrics, serve_env, settings::ServerSettings, shutdown_signal,

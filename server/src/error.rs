@@ -28,6 +28,9 @@ pub enum DiceError {
     /// A limit was hit (queue full, too many agents, message too large).
     #[error("resource exhausted: {0}")]
     ResourceExhausted(String),
+    /// What the request needs is going away (an agent deleted while the request waited).
+    #[error("unavailable: {0}")]
+    Unavailable(String),
     /// The request's deadline passed before it was served.
     #[error("deadline exceeded: {0}")]
     DeadlineExceeded(String),

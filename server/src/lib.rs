@@ -12,6 +12,7 @@ pub mod config;
 pub mod device;
 pub mod envs;
 pub mod error;
+pub mod host;
 pub mod nets;
 pub mod noise;
 pub mod optim;

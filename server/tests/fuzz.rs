@@ -6,10 +6,10 @@ mod common;
 
 use dice_proto::pb;
 use dice_server::agent::normalize::Normalizer;
+use dice_server::host::wal::{Wal, WalOptions};
 use dice_server::replay::Step;
 use dice_server::service::convert::{self, Dims};
 use dice_server::service::settings::FsyncPolicy;
-use dice_server::service::wal::{Wal, WalOptions};
 use dice_server::Agent;
 use proptest::prelude::*;
 use prost::Message;

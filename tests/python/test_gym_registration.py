@@ -45,7 +45,8 @@ def test_registering_imports_no_simulator() -> None:
     out = python(
         "import json, sys, gymnasium as gym, dice_rl.envs\n"
         "ids = [i for i in gym.envs.registry if i.startswith('dice_rl/')]\n"
-        "sims = [m for m in ('robosuite', 'metaworld', 'mujoco') if m in sys.modules]\n"
+        "sims = ('robosuite', 'metaworld', 'dm_control', 'mujoco')\n"
+        "sims = [m for m in sims if m in sys.modules]\n"
         "print(json.dumps({'ids': ids, 'sims': sims}))"
     )
     got = json.loads(out)
@@ -54,6 +55,7 @@ def test_registering_imports_no_simulator() -> None:
     assert {LIFT, PICK_PLACE, "dice_rl/robosuite-can-v0", "dice_rl/robosuite-square-v0"} <= set(
         got["ids"]
     )
+    assert "dice_rl/dm_control-reacher-easy-v0" in got["ids"]  # more in test_dm_control_render
 
 
 def test_a_module_prefixed_id_needs_no_import_of_dice_rl() -> None:

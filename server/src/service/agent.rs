@@ -1,17 +1,17 @@
 //! The `dice.v1.Agent` gRPC service. Each handler validates, converts, calls the engine
 //! (on a blocking thread when it computes) and maps errors through `status_of`.
 
-use super::batcher::ActJob;
 use super::convert::{self, f32_rows, spec, Dims};
-use super::durable::demos_record;
 use super::gate::{Gate, Work};
-use super::handle::AgentHandle;
-use super::registry::{check_name, dir_bytes, AgentSource, Registry};
 use super::{deadline_of, status_of, ServeOptions};
 use crate::agent::act::{resolve_k, rollout_mode, ActMode};
 use crate::agent::Counters;
 use crate::config::{Config, PriorKind, PRESETS};
 use crate::error::DiceError;
+use crate::host::batcher::ActJob;
+use crate::host::durable::demos_record;
+use crate::host::handle::AgentHandle;
+use crate::host::registry::{check_name, dir_bytes, AgentSource, Registry};
 use dice_proto::pb::{self, agent_server};
 use dice_proto::tensor::{f32_tensor, i64_tensor};
 use futures::StreamExt;
@@ -83,9 +83,9 @@ impl AgentService {
         let job = act_job(&handle.config(), &handle, &req, deadline).map_err(status_of)?;
         self.check_rows("obs", job.states)?;
         let _permit = if wait {
-            handle.quota.acquire(job.states).await?
+            handle.quota.acquire(job.states).await.map_err(status_of)?
         } else {
-            handle.quota.try_acquire(job.states)?
+            handle.quota.try_acquire(job.states).map_err(status_of)?
         };
         let submitted = handle.batcher.submit(job);
         let reply = match deadline {
@@ -459,7 +459,7 @@ impl agent_server::Agent for AgentService {
         let _work = self.admit()?;
         let req = req.into_inner();
         let handle = self.agent(&req.agent_id)?;
-        let _permit = handle.quota.try_acquire(0)?;
+        let _permit = handle.quota.try_acquire(0).map_err(status_of)?;
         if req.session.is_empty() || req.session.len() > 128 {
             return Err(status_of(DiceError::invalid(
                 "session",
@@ -487,7 +487,7 @@ impl agent_server::Agent for AgentService {
         let _work = self.admit()?;
         let req = req.into_inner();
         let handle = self.agent(&req.agent_id)?;
-        let _permit = handle.quota.try_acquire(0)?;
+        let _permit = handle.quota.try_acquire(0).map_err(status_of)?;
         if !(1..=MAX_TRAIN_STEPS).contains(&req.steps) {
             return Err(status_of(DiceError::invalid(
                 "steps",

@@ -1,13 +1,15 @@
 //! Tensors on the wire <-> host vectors, with validation against the expected shape.
 //! Every error names the field, what was expected and what arrived.
 
-use super::handle::PushedStep;
 use crate::config::{Config, PriorKind};
 use crate::error::{DiceError, Result};
+use crate::host::durable::{KIND_DEMOS, KIND_PUSH};
+use crate::host::handle::{AgentHandle, PushedStep};
 use crate::replay::Episode;
 use dice_proto::pb::{self, DType};
 #[cfg(test)]
 use dice_proto::tensor::{f32_tensor, i64_tensor};
+use prost::Message;
 
 /// A tensor's element type, shape and element count, checked against its byte length.
 fn header<'a>(
@@ -334,6 +336,38 @@ pub fn pushed_steps(req: &pb::PushTransitionsRequest, d: Dims) -> Result<Vec<Pus
                 .flatten(),
         })
         .collect())
+}
+
+/// Applies one log record through the live validation and ingestion path.
+pub fn apply_record(handle: &AgentHandle, kind: u8, payload: &[u8]) -> Result<()> {
+    let cfg = handle.config();
+    match kind {
+        KIND_PUSH => {
+            let req = pb::PushTransitionsRequest::decode(payload)
+                .map_err(|e| DiceError::invalid("log record", "a PushTransitionsRequest", e))?;
+            let steps = pushed_steps(&req, Dims::of(&cfg))?;
+            handle.push(&req.session, req.seq_no, &steps, None)?;
+        }
+        KIND_DEMOS => {
+            let mut buf = payload;
+            let mut episodes = Vec::new();
+            while !buf.is_empty() {
+                let ep = pb::Episode::decode_length_delimited(&mut buf)
+                    .map_err(|e| DiceError::invalid("log record", "Episode messages", e))?;
+                let field = format!("episodes[{}]", episodes.len());
+                episodes.push(episode(&field, Some(&ep), Dims::of(&cfg))?);
+            }
+            handle.add_demos(episodes, None)?;
+        }
+        other => {
+            return Err(DiceError::invalid(
+                "log record kind",
+                format!("{KIND_DEMOS} (demos) or {KIND_PUSH} (push)"),
+                other,
+            ))
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

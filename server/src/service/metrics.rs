@@ -14,9 +14,9 @@
 //! Nothing here is on the act path: the collector reads the same snapshots as `GetStats`,
 //! on a blocking thread, when scraped.
 
-use super::handle::AgentHandle;
-use super::registry::Registry;
-use super::stats::ROW_BUCKETS;
+use crate::host::handle::AgentHandle;
+use crate::host::registry::Registry;
+use crate::host::stats::ROW_BUCKETS;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::{Html, IntoResponse};
@@ -284,7 +284,7 @@ struct AgentSnapshot {
     background: bool,
     stats: pb::AgentStats,
     queued: u64,
-    rows_hist: super::stats::Histogram,
+    rows_hist: crate::host::stats::Histogram,
     rows: u64,
 }
 

@@ -1,30 +1,27 @@
-//! The gRPC transport: the Agent and Env services, request validation, the dynamic
-//! batcher, health and reflection. The engine never sees proto types: handlers convert
-//! and validate here, and engine errors become status codes in [`status_of`].
+//! The gRPC transport over the hosting layer (`crate::host`): the Agent and Env services,
+//! request conversion and validation, admission, auth, settings, metrics, health and
+//! reflection. Neither the engine nor the hosting layer sees tonic: handlers validate and
+//! convert here, call the host, and its errors become status codes in [`status_of`].
 
 pub mod agent;
 pub mod auth;
-pub mod batcher;
 pub mod convert;
-pub mod durable;
 pub mod env;
 pub mod gate;
-pub mod handle;
-mod learner;
 pub mod metrics;
+#[cfg(test)]
+mod recovery_tests;
 pub mod reflection;
-pub mod registry;
 pub mod settings;
-pub mod stats;
-pub mod wal;
 
 use crate::error::DiceError;
+use crate::host::batcher::BatchLimits;
+use crate::host::durable::FsyncPolicy;
+use crate::host::handle::AgentHandle;
+use crate::host::registry::{Registry, RegistryOptions};
 use anyhow::Context;
-use batcher::BatchLimits;
 use dice_proto::pb;
-use handle::AgentHandle;
-use registry::{Registry, RegistryOptions};
-use settings::{FsyncPolicy, ServerSettings};
+use settings::ServerSettings;
 use std::borrow::Borrow;
 use std::future::Future;
 use std::path::PathBuf;
@@ -80,6 +77,7 @@ pub fn status_of(e: impl Borrow<DiceError>) -> Status {
         DiceError::AlreadyExists(_) => Code::AlreadyExists,
         DiceError::ResourceExhausted(_) => Code::ResourceExhausted,
         DiceError::DeadlineExceeded(_) => Code::DeadlineExceeded,
+        DiceError::Unavailable(_) => Code::Unavailable,
         DiceError::Io { .. } | DiceError::Corrupt { .. } | DiceError::Torch(_) => Code::Internal,
         DiceError::Replay(_) | DiceError::Env(_) => Code::InvalidArgument,
     };
@@ -144,7 +142,7 @@ pub fn deadline_of(meta: &MetadataMap) -> Option<Instant> {
 /// The Stats RPC's view of an agent, from the engine's published view and the batcher's stats:
 /// it never waits for a gradient step.
 pub fn stats_of(handle: &AgentHandle) -> pb::AgentStats {
-    let latency = |s: stats::Summary| {
+    let latency = |s: crate::host::stats::Summary| {
         Some(pb::Latency {
             count: s.count,
             p50_us: s.p50,
@@ -270,7 +268,7 @@ pub async fn serve_agents_with_metrics(
 
     if resume {
         let reg = registry.clone();
-        let recovered = tokio::task::spawn_blocking(move || reg.recover())
+        let recovered = tokio::task::spawn_blocking(move || reg.recover(&convert::apply_record))
             .await
             .context("recovery task")?
             .context("resuming the durable agents")?;
@@ -317,7 +315,7 @@ fn registry_for(opts: &ServeOptions) -> anyhow::Result<Registry> {
     let s = &opts.settings;
     let durability = (s.durability.enabled || opts.resume).then(|| s.durability.clone());
     if durability.is_some() && !opts.resume {
-        let existing = durable::agent_dirs(&opts.data_dir)?;
+        let existing = crate::host::durable::agent_dirs(&opts.data_dir)?;
         anyhow::ensure!(
             existing.is_empty(),
             "{} already holds {} durable agent(s); continue them with `dice serve --resume {}` \
@@ -332,7 +330,7 @@ fn registry_for(opts: &ServeOptions) -> anyhow::Result<Registry> {
         data_dir: opts.data_dir.clone(),
         device: opts.device,
         limits: opts.limits,
-        quota: gate::QuotaLimits {
+        quota: crate::host::quota::QuotaLimits {
             max_concurrent_requests: l.max_concurrent_requests,
             max_queued_rows: l.max_queued_rows,
             max_staged_steps: l.max_staged_steps,
@@ -378,7 +376,7 @@ async fn drain(gate: &gate::Gate, registry: &Arc<Registry>, timeout: Duration) {
 }
 
 /// Flushes logs on the `interval` fsync policy and writes periodic snapshots.
-async fn durability_loop(registry: Arc<Registry>, s: settings::DurabilitySettings) {
+async fn durability_loop(registry: Arc<Registry>, s: crate::host::durable::DurabilitySettings) {
     let tick = match s.fsync {
         FsyncPolicy::Interval => Duration::from_millis(s.fsync_interval_ms.clamp(1, 1000)),
         _ => Duration::from_secs(1),

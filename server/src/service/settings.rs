@@ -26,6 +26,7 @@
 
 use super::auth::{Auth, Principal, Role, Token};
 use crate::error::{DiceError, Result};
+pub use crate::host::durable::{DurabilitySettings, FsyncPolicy};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -109,50 +110,6 @@ impl Default for LimitSettings {
             max_queued_rows: 16_384,
             max_agents: 64,
             max_staged_steps: 1_000_000,
-        }
-    }
-}
-
-/// When appended log records reach the disk.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum FsyncPolicy {
-    /// fsync before every acknowledgement: survives power loss.
-    Always,
-    /// fsync every `fsync_interval_ms` from a background task: a power cut can lose that
-    /// window; a crashed or killed process loses nothing (the data is in the page cache).
-    Interval,
-    /// Never fsync: survives process crashes, not power loss.
-    Never,
-}
-
-/// `[durability]`.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DurabilitySettings {
-    /// Log every acknowledged push and demo upload and take snapshots.
-    pub enabled: bool,
-    /// When log writes reach the disk.
-    pub fsync: FsyncPolicy,
-    /// Period of the `interval` policy.
-    pub fsync_interval_ms: u64,
-    /// A log segment is closed and a new one started past this size.
-    pub segment_bytes: u64,
-    /// Seconds between snapshots of an agent with new data (0: only at shutdown).
-    pub snapshot_every_s: u64,
-    /// Snapshots kept per agent (the log is kept back to the oldest).
-    pub keep_snapshots: usize,
-}
-
-impl Default for DurabilitySettings {
-    fn default() -> Self {
-        Self {
-            enabled: false,
-            fsync: FsyncPolicy::Always,
-            fsync_interval_ms: 100,
-            segment_bytes: 64 << 20,
-            snapshot_every_s: 300,
-            keep_snapshots: 2,
         }
     }
 }

@@ -313,8 +313,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument(
         "--video-size", type=int, default=256, metavar="PX",
-        help="width and height of the --video frames of robosuite and Meta-World tasks "
-        "(a multiple of 16, or the encoder pads it)",
+        help="width and height of the --video frames of robosuite, Meta-World and "
+        "dm_control tasks (a multiple of 16, or the encoder pads it)",
     )  # fmt: skip
     p.add_argument(
         "--no-tensorboard", action="store_true",
@@ -828,7 +828,7 @@ def run(args: argparse.Namespace) -> int:
     if args.video:
         family = tasks.parse_task(args.task)[0]
         size = {"width": args.video_size, "height": args.video_size}
-        sized = family in ("robosuite", "metaworld")  # other envs have their own size
+        sized = family in ("robosuite", "metaworld", "dm_control")  # gym/ envs: their own
         videos = _Videos(args.task, out / "videos", log, **(size if sized else {}))
     # A new event file per invocation that drops what earlier files logged from its first
     # step on: everything for a fresh run, what came after the checkpoint on resume.

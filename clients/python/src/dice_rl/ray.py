@@ -86,7 +86,7 @@ of one (`served_envs`)."""
 _PROBE_SEQ = 2**64 - 1
 """A `seq_no` past any session's window: refused, with the next expected one named."""
 _NEXT_SEQ = re.compile(r"expected (\d+) \(the next\)")
-"""How the server's FAILED_PRECONDITION names it (server/src/service/handle.rs)."""
+"""How the server's FAILED_PRECONDITION names it (server/src/host/handle.rs)."""
 
 
 def _import_ray() -> Any:

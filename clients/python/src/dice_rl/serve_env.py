@@ -3,8 +3,10 @@
 A thin command line over `dice_rl.env_server.serve_env` (which does the serving): it
 serves `gymnasium.make(--env-id)`, or the task env `dice_rl.tasks.make_env(--task)` (e.g.
 `robosuite/lift`, `dm_control/reacher-easy`; checked before anything is built), at
-`--addr`. (`dice_rl.server` is unrelated: it starts the Rust agent server, `dice serve`, as
-a subprocess.)
+`--addr`. LIBERO tasks (`libero/libero_object/0`) are served from their own venv:
+`.venv-libero/bin/python -m dice_rl.serve_env --task libero/...` (`scripts/setup_libero.sh`).
+(`dice_rl.server` is unrelated: it starts the Rust agent server, `dice serve`, as a
+subprocess.)
 
 Prints exactly one line, ``listening on HOST:PORT`` (flushed), once serving, and stops on
 SIGTERM or SIGINT. ``--token-env NAME`` (repeatable) requires the bearer token held by that

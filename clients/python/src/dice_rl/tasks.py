@@ -11,6 +11,11 @@ Ids are `family/name`:
   `dice_rl.envs.dm_control.TASKS`): dm_control suite and manipulation (Jaco) state tasks
   with a documented sparse success (`dice_rl.envs.dm_control`), scripted experts for the
   reacher, point_mass and Jaco reach / lift tasks;
+- `libero/<suite>/<task>`, e.g. `libero/libero_object/0`: a LIBERO task (`libero_spatial`,
+  `libero_object`, `libero_goal`, `libero_10`; task index or name) with state observations
+  and LIBERO's own success check (`dice_rl.envs.libero`). LIBERO pins robosuite 1.4.0, so
+  it runs only in its own venv (`bash scripts/setup_libero.sh`: `.venv-libero`), served
+  from there with `.venv-libero/bin/python -m dice_rl.serve_env --task libero/...`;
 - `gym/<id>`: any registered Gymnasium env that reports success in `info`.
 
 `default_preset(task)` names the server's config preset of a task (`lift`, `can`, `square`,
@@ -56,9 +61,13 @@ INSTALL: dict[str, str] = {
     "imageio": "pip install 'dice-rl[data]'",
     "imageio_ffmpeg": "pip install 'dice-rl[data]'",
     "ray": "pip install 'dice-rl[ray]'",
+    # robosuite 1.4.0 under LIBERO clashes with robosuite 1.5.2: a venv of its own.
+    "libero": "bash scripts/setup_libero.sh (LIBERO runs in its own venv, .venv-libero; "
+    "serve a task from there: .venv-libero/bin/python -m dice_rl.serve_env --task "
+    "libero/libero_object/0, and connect with RemoteEnv or dice finetune --env-endpoint)",
 }
 
-FAMILIES = ("robosuite", "metaworld", "dm_control", "gym")
+FAMILIES = ("robosuite", "metaworld", "dm_control", "libero", "gym")
 PRESETS: dict[str, str] = {
     "robosuite/lift": "lift",
     "robosuite/can": "can",
@@ -100,6 +109,10 @@ def task_names(family: str) -> list[str]:
         from dice_rl.envs.dm_control import TASKS as DM_CONTROL_TASKS
 
         return sorted(DM_CONTROL_TASKS)
+    if family == "libero":
+        from dice_rl.envs.libero import task_names as libero_names
+
+        return libero_names()
     return sorted(gym.envs.registry)
 
 
@@ -146,7 +159,7 @@ def require_packages(*names: str) -> None:
 def task_packages(task: str) -> tuple[str, ...]:
     """The optional packages the env adapter of `task` imports."""
     family, _ = parse_task(task)
-    packages = {"robosuite": ("robosuite",), "metaworld": ("metaworld",)}
+    packages = {"robosuite": ("robosuite",), "metaworld": ("metaworld",), "libero": ("libero",)}
     return {**packages, "dm_control": ("dm_control",)}.get(family, ())
 
 
@@ -182,6 +195,10 @@ def make_env(task: str, **kwargs: Any) -> gym.Env[Any, Any]:
         from dice_rl.envs.dm_control import make_dm_control_env
 
         return make_dm_control_env(name, **kwargs)
+    if family == "libero":
+        from dice_rl.envs.libero import make_libero_env
+
+        return make_libero_env(name, **kwargs)
     return gym.make(name, **kwargs)
 
 

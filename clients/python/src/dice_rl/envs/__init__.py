@@ -1,14 +1,17 @@
-"""Gymnasium adapters for real simulators: robosuite and Meta-World, registered with Gymnasium.
+"""Gymnasium adapters for real simulators (robosuite, Meta-World, dm_control), registered.
 
-`dice_rl.envs.robosuite` and `dice_rl.envs.metaworld` import their simulator lazily:
-`import dice_rl.envs` needs only Gymnasium.
+`dice_rl.envs.robosuite`, `dice_rl.envs.metaworld` and `dice_rl.envs.dm_control` import
+their simulator lazily: `import dice_rl.envs` needs only Gymnasium.
 
 Importing this package (`import dice_rl` does) registers one Gymnasium id per task
-(`GYM_IDS`), without importing robosuite or Meta-World:
+(`GYM_IDS`), without importing robosuite, Meta-World or dm_control:
 
 - `dice_rl/robosuite-lift-v0`, `dice_rl/robosuite-can-v0`, `dice_rl/robosuite-square-v0`;
 - `dice_rl/metaworld-<name>` for every Meta-World v3 env name, e.g.
-  `dice_rl/metaworld-pick-place-v3`.
+  `dice_rl/metaworld-pick-place-v3`;
+- `dice_rl/dm_control-<domain>-<task>-v0` for every dm_control task of the adapter, e.g.
+  `dice_rl/dm_control-reacher-easy-v0`,
+  `dice_rl/dm_control-manipulation-lift_brick_features-v0`.
 
 `gym.make(id, **kwargs)` builds `dice_rl.tasks.make_env(task, **kwargs)` (so `horizon`,
 `seed`, `render_mode="rgb_array"`, `width`, `height`, `camera` are the adapter's) inside a
@@ -30,7 +33,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-__all__ = ["GYM_IDS", "METAWORLD_V3_NAMES", "register_envs"]
+__all__ = ["DM_CONTROL_NAMES", "GYM_IDS", "METAWORLD_V3_NAMES", "register_envs"]
 
 NAMESPACE = "dice_rl"
 """The Gymnasium namespace of the registered ids."""
@@ -55,9 +58,18 @@ so that registering does not import Meta-World (a test keeps the two equal)."""
 ROBOSUITE_NAMES = ("lift", "can", "square")
 """The robosuite tasks (`dice_rl.envs.robosuite.TASKS`)."""
 
+DM_CONTROL_NAMES = (
+    "reacher-easy", "reacher-hard", "point_mass-easy", "ball_in_cup-catch", "finger-turn_easy",
+    "finger-turn_hard", "manipulation-reach_site_features", "manipulation-reach_duplo_features",
+    "manipulation-lift_brick_features",
+)  # fmt: skip
+"""The dm_control tasks (`dice_rl.envs.dm_control.TASKS`, in its order; a test keeps the
+two equal)."""
+
 GYM_IDS: dict[str, str] = {
     **{f"robosuite/{n}": f"{NAMESPACE}/robosuite-{n}-v0" for n in ROBOSUITE_NAMES},
     **{f"metaworld/{n}": f"{NAMESPACE}/metaworld-{n}" for n in METAWORLD_V3_NAMES},
+    **{f"dm_control/{n}": f"{NAMESPACE}/dm_control-{n}-v0" for n in DM_CONTROL_NAMES},
 }
 """Task id (`dice_rl.tasks`) -> its registered Gymnasium id."""
 

@@ -62,9 +62,9 @@ def camera_id(model: Any, camera: str) -> int:
 def gl_backend() -> str:
     """The OpenGL backend rendering uses: `MUJOCO_GL`, else `egl` on Linux, else the default.
 
-    `MUJOCO_GL=disable` reads as unset: a render mode asks for frames explicitly, and
-    `dice_rl.envs.dm_control` sets `disable` on import (to keep dm_control from probing for
-    a display), which would otherwise turn rendering off for the whole process.
+    `MUJOCO_GL=disable` reads as unset: a render mode asks for frames explicitly (that
+    setting turns off dm_control's and `mujoco.Renderer`'s own backends, which the
+    adapters do not use).
     """
     backend = os.environ.get("MUJOCO_GL", "").lower().strip()
     if backend and backend not in _OFF:
@@ -187,7 +187,14 @@ class OffscreenRenderer:
 
     def close(self) -> None:
         """Frees the GL context; calling it again does nothing."""
-        self._finalizer()
+        # Detached and called here, not by calling the finalizer: once weakref's own exit
+        # hook has run (at exit it can run before `_close_live`, when it was registered
+        # after it), a finalizer called does nothing, and the context would be freed
+        # after its backend's exit hook, with a traceback.
+        detached = self._finalizer.detach()
+        if detached is not None:
+            _, free, args, _ = detached
+            free(*args)
 
 
 def _free(context: Any, gl: Any) -> None:

@@ -78,9 +78,25 @@ from the fixed `MODEL_SEED`, so every process (every subprocess env of a vector 
 the same model and the same seed gives the same episode anywhere. The global numpy RNG is
 left alone.
 
-Nothing is rendered (`render_modes` is empty). dm_control is imported on the first env
-built, with its GLFW "no display" warning silenced (it probes for an OpenGL backend at import;
-`MUJOCO_GL` is left as it is).
+Rendering (opt-in): `render_mode="rgb_array"` makes `render()` return the current frame,
+a (height, width, 3) uint8 array (256 x 256 by default) from `camera`, by default the
+task's first camera, dm_control's `camera_id=0` (`DEFAULT_CAMERAS`: ``fixed`` for reacher
+and point_mass, a top-down view; ``cam0`` for ball_in_cup and finger; ``front_close`` for
+the manipulation tasks). It is drawn offscreen by `dice_rl.envs._render` from the
+`Physics`' MuJoCo model and data (EGL on Linux unless `MUJOCO_GL` says otherwise; Mesa's
+llvmpipe without a GPU), with the same camera and model visuals as dm_control's
+`physics.render(height, width, camera_id)` but shadows and reflections off. Not through
+`physics.render`: dm_control fixes its OpenGL backend when it is first imported (GLFW,
+which needs a display, unless `MUJOCO_GL` was set by then), and draws 3-7x slower under
+software rendering. The renderer (a GL context, the model's meshes and textures) is made at
+the first `render()` call, and again at the first one after each reset of a manipulation
+task (composer compiles a new model at every reset; about 0.2 s); without a render mode
+nothing is rendered or allocated.
+Rendering only reads the simulation, so the same seed and actions give the same episode
+with or without it; videos play at the control rate (`metadata["render_fps"]`: 50 or 25).
+
+dm_control is imported on the first env built, with its GLFW "no display" warning silenced
+(it probes for an OpenGL backend at import; `MUJOCO_GL` is left as it is).
 
 Example:
     >>> from dice_rl.envs.dm_control import make_dm_control_env
@@ -103,8 +119,16 @@ import numpy as np
 import numpy.typing as npt
 
 from dice_rl.envs._episode import SparseEpisode
+from dice_rl.envs._render import (
+    DEFAULT_SIZE,
+    RENDER_MODES,
+    OffscreenRenderer,
+    camera_id,
+    check_render_mode,
+)
 
 __all__ = [
+    "DEFAULT_CAMERAS",
     "HORIZONS",
     "MODEL_SEED",
     "TASKS",
@@ -210,6 +234,15 @@ TASKS: dict[str, TaskSpec] = {
     ),
 }
 HORIZONS: dict[str, int] = {name: spec.horizon for name, spec in TASKS.items()}
+DEFAULT_CAMERAS: dict[str, str] = {
+    "reacher": "fixed",
+    "point_mass": "fixed",
+    "ball_in_cup": "cam0",
+    "finger": "cam0",
+    MANIPULATION: "front_close",
+}
+"""Domain -> the camera `render()` draws by default: the model's first (dm_control's
+`camera_id=0`, its pixel wrapper's default)."""
 
 
 def obs_slices(name: str) -> dict[str, slice]:
@@ -256,6 +289,11 @@ class DmControlEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         name: A `TASKS` name, e.g. `reacher-easy` or `manipulation-reach_site_features`.
         horizon: Time limit in steps (`truncated` on that step); default `HORIZONS[name]`.
         seed: Seeds the first `reset` that is given no seed.
+        render_mode: None (no rendering) or `"rgb_array"` (`render()` returns a frame).
+        width: Frame width in pixels.
+        height: Frame height in pixels.
+        camera: The camera `render()` draws (a camera name of the task's model); default
+            `DEFAULT_CAMERAS[domain]`.
 
     Example:
         >>> env = DmControlEnv("manipulation-reach_site_features", horizon=3)
@@ -266,17 +304,40 @@ class DmControlEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         >>> env.close()
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Gymnasium's attribute)
+    metadata: dict[str, Any] = {  # noqa: RUF012 (Gymnasium's attribute)
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 50,  # the suite's control rate; per env: 1 / control_timestep
+    }
 
-    def __init__(self, name: str, *, horizon: int | None = None, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        *,
+        horizon: int | None = None,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        width: int = DEFAULT_SIZE,
+        height: int = DEFAULT_SIZE,
+        camera: str | None = None,
+    ) -> None:
         if name not in TASKS:
             raise ValueError(f"name: expected one of {sorted(TASKS)}, got {name!r}")
         if horizon is not None and horizon < 1:
             raise ValueError(f"horizon: expected >= 1, got {horizon}")
+        check_render_mode(render_mode, width, height)
         self.task = name
         self.task_spec = TASKS[name]
         self.horizon = self.task_spec.horizon if horizon is None else int(horizon)
+        self.render_mode = render_mode
+        self._frame_size = (int(width), int(height))
+        self._camera = DEFAULT_CAMERAS[self.task_spec.domain] if camera is None else camera
+        self._renderer: OffscreenRenderer | None = None
+        self._rendered_model: Any = None  # the `mujoco.MjModel` the renderer draws
         self._dm: Any = build_dm_env(name)
+        # Videos play at the control rate.
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self._dm.control_timestep())}
+        if render_mode is not None:
+            camera_id(self._dm.physics.model.ptr, self._camera)  # a bad name fails here
         keys = {k for k, _ in self.task_spec.obs_keys}
         if keys != set(self._dm.observation_spec()):
             raise RuntimeError(
@@ -369,8 +430,33 @@ class DmControlEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             truncated = self._episode.over = True
         return self._obs(ts.observation), reward, terminated, truncated, info
 
+    def render(self) -> npt.NDArray[np.uint8] | None:  # type: ignore[override]
+        """The current frame with `render_mode="rgb_array"`, else None (nothing is drawn).
+
+        Returns:
+            A new (height, width, 3) uint8 array from `camera`.
+        """
+        if self.render_mode is None:
+            return None
+        if self._dm is None:
+            raise RuntimeError("render: the env is closed")
+        physics = self._dm.physics
+        model = physics.model.ptr
+        if self._renderer is not None and self._rendered_model is not model:
+            # composer compiles a new model at every reset (the manipulation tasks).
+            self._renderer.close()
+            self._renderer = None
+        if self._renderer is None:
+            width, height = self._frame_size
+            self._renderer = OffscreenRenderer(model, width, height, self._camera)
+            self._rendered_model = model
+        return self._renderer.render(physics.data.ptr)
+
     def close(self) -> None:
-        """Frees the simulator; calling it again does nothing."""
+        """Frees the simulator (and the renderer); calling it again does nothing."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = self._rendered_model = None
         if self._dm is not None:
             self._dm.close()
             self._dm = None
@@ -381,7 +467,14 @@ class DmControlEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
 
 
 def make_dm_control_env(
-    name: str, *, horizon: int | None = None, seed: int | None = None
+    name: str,
+    *,
+    horizon: int | None = None,
+    seed: int | None = None,
+    render_mode: str | None = None,
+    width: int = DEFAULT_SIZE,
+    height: int = DEFAULT_SIZE,
+    camera: str | None = None,
 ) -> DmControlEnv:
     """The dm_control task `name` (e.g. `reacher-easy`) as a Gymnasium env.
 
@@ -389,8 +482,16 @@ def make_dm_control_env(
         name: A `TASKS` name.
         horizon: Time limit in steps; default `HORIZONS[name]`.
         seed: Seeds the first `reset` that is given no seed.
+        render_mode: None (no rendering) or `"rgb_array"` (`render()` returns a frame).
+        width: Frame width in pixels.
+        height: Frame height in pixels.
+        camera: The camera `render()` draws; default the task's first
+            (`DEFAULT_CAMERAS`).
 
     Returns:
         A `DmControlEnv`.
     """
-    return DmControlEnv(name, horizon=horizon, seed=seed)
+    return DmControlEnv(
+        name, horizon=horizon, seed=seed, render_mode=render_mode, width=width, height=height,
+        camera=camera,
+    )  # fmt: skip

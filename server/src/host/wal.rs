@@ -8,7 +8,7 @@
 //! truncates that segment there and moves any later segment aside (`*.damaged`), so the
 //! log keeps everything before the damage and appends continue cleanly after it.
 
-use super::settings::FsyncPolicy;
+use super::durable::FsyncPolicy;
 use crate::error::{DiceError, Result};
 use std::fs::{File, OpenOptions};
 use std::io::{BufReader, Read, Write};

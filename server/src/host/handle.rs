@@ -3,7 +3,7 @@
 
 use super::batcher::{BatchLimits, Batcher, PolicyUpdate};
 use super::durable::{AgentMeta, Journal, RestoredSessions, KIND_DEMOS, KIND_PUSH};
-use super::gate::{Quota, QuotaLimits};
+use super::quota::{Quota, QuotaLimits};
 use super::stats::{Summary, Window};
 use crate::agent::{Agent, Counters};
 use crate::config::{Config, PriorKind};

@@ -14,9 +14,7 @@
 //! to a temporary folder and renamed, so a visible one is complete; the newest that fails
 //! its checks is reported (naming the file) and the next older one is used instead.
 
-use super::convert::{self, Dims};
 use super::handle::{AgentHandle, PushSession};
-use super::settings::{DurabilitySettings, FsyncPolicy};
 use super::wal::{dir_entries, Wal, WalOptions};
 use crate::agent::Agent;
 use crate::config::Config;
@@ -27,6 +25,50 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// When appended log records reach the disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FsyncPolicy {
+    /// fsync before every acknowledgement: survives power loss.
+    Always,
+    /// fsync every `fsync_interval_ms` from a background task: a power cut can lose that
+    /// window; a crashed or killed process loses nothing (the data is in the page cache).
+    Interval,
+    /// Never fsync: survives process crashes, not power loss.
+    Never,
+}
+
+/// `[durability]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DurabilitySettings {
+    /// Log every acknowledged push and demo upload and take snapshots.
+    pub enabled: bool,
+    /// When log writes reach the disk.
+    pub fsync: FsyncPolicy,
+    /// Period of the `interval` policy.
+    pub fsync_interval_ms: u64,
+    /// A log segment is closed and a new one started past this size.
+    pub segment_bytes: u64,
+    /// Seconds between snapshots of an agent with new data (0: only at shutdown).
+    pub snapshot_every_s: u64,
+    /// Snapshots kept per agent (the log is kept back to the oldest).
+    pub keep_snapshots: usize,
+}
+
+impl Default for DurabilitySettings {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            fsync: FsyncPolicy::Always,
+            fsync_interval_ms: 100,
+            segment_bytes: 64 << 20,
+            snapshot_every_s: 300,
+            keep_snapshots: 2,
+        }
+    }
+}
 
 /// Log record: an `UploadDemos` call, as length-delimited `dice.v1.Episode` messages.
 pub const KIND_DEMOS: u8 = 1;
@@ -414,12 +456,17 @@ pub struct RestoredSessions {
     pub duplicate_pushes: u64,
 }
 
-/// Replays `dir`'s log from `from` into `handle` and attaches the journal.
+/// Applies one log record (`kind`, payload) to an agent: the decoding and the live
+/// validation and ingestion path belong to the conversion side (`service::convert`).
+pub type ApplyRecord = dyn Fn(&AgentHandle, u8, &[u8]) -> Result<()> + Send + Sync;
+
+/// Replays `dir`'s log from `from` into `handle` through `apply` and attaches the journal.
 pub fn replay_log(
     handle: &AgentHandle,
     dir: PathBuf,
     from: Option<u64>,
     settings: &DurabilitySettings,
+    apply_record: &ApplyRecord,
 ) -> Result<(u64, Option<String>)> {
     let start = from.unwrap_or(0);
     let grad_steps = handle.engine().counters.grad_steps;
@@ -438,38 +485,6 @@ pub fn replay_log(
     }
     handle.attach_journal(journal);
     Ok((rec.applied, damage))
-}
-
-/// Applies one log record through the live validation and ingestion path.
-fn apply_record(handle: &AgentHandle, kind: u8, payload: &[u8]) -> Result<()> {
-    let cfg = handle.config();
-    match kind {
-        KIND_PUSH => {
-            let req = pb::PushTransitionsRequest::decode(payload)
-                .map_err(|e| DiceError::invalid("log record", "a PushTransitionsRequest", e))?;
-            let steps = convert::pushed_steps(&req, Dims::of(&cfg))?;
-            handle.push(&req.session, req.seq_no, &steps, None)?;
-        }
-        KIND_DEMOS => {
-            let mut buf = payload;
-            let mut episodes = Vec::new();
-            while !buf.is_empty() {
-                let ep = pb::Episode::decode_length_delimited(&mut buf)
-                    .map_err(|e| DiceError::invalid("log record", "Episode messages", e))?;
-                let field = format!("episodes[{}]", episodes.len());
-                episodes.push(convert::episode(&field, Some(&ep), Dims::of(&cfg))?);
-            }
-            handle.add_demos(episodes, None)?;
-        }
-        other => {
-            return Err(DiceError::invalid(
-                "log record kind",
-                format!("{KIND_DEMOS} (demos) or {KIND_PUSH} (push)"),
-                other,
-            ))
-        }
-    }
-    Ok(())
 }
 
 /// Encodes an `UploadDemos` call's episodes as a log record.
