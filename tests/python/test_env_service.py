@@ -476,6 +476,29 @@ def test_python_serve_env_step_needs_a_running_episode_and_leaves_the_env_alone(
     assert env.steps == executed
 
 
+def test_an_envs_instruction_travels_in_the_spec_and_none_is_empty():
+    class Instructed(gym.Wrapper):
+        instruction = "put the pole upright"
+
+    with dice_rl.serve_env(Instructed(gym.make("InvertedPendulum-v5"))) as server:
+        remote = dice_rl.RemoteEnv(server.address)
+        assert remote.instruction == "put the pole upright"
+        assert remote.text == {"instruction": "put the pole upright"}
+        remote.close()
+    with dice_rl.serve_env(gym.make("InvertedPendulum-v5")) as server:
+        remote = dice_rl.RemoteEnv(server.address)
+        assert remote.instruction is None and remote.text == {}
+        remote.close()
+    proc, address = serve_builtin_env()  # the Rust Env service: no text
+    try:
+        remote = dice_rl.RemoteEnv(address)
+        assert remote.instruction is None and remote.text == {}
+        remote.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
 def test_runners_refuse_envs_whose_spaces_do_not_match_the_agent(agent):
     # Pendulum: obs (3,), act (1,); the agent: obs 6, act 2. A ValueError, not an assert
     # (which `python -O` would drop), naming both shapes and a valid override.

@@ -9,6 +9,8 @@ the server trains nothing of it. The built-in task runs as `dice serve-env` behi
 from __future__ import annotations
 
 import doctest
+import subprocess
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -22,7 +24,7 @@ from torch import nn
 import dice_rl
 from dice_rl import vla
 
-from conftest import SMALL, new_agent, serve_builtin_env
+from conftest import CHILD_ENV, SMALL, new_agent, serve_builtin_env
 
 H, A, OBS, LATENT, M = 4, 2, 6, 8, 4
 
@@ -348,3 +350,20 @@ def test_dims_and_prior_kind_are_checked_before_anything_is_sent(server, demos):
     finally:
         agent.delete()
         plain.delete()
+
+
+def test_a_torch_optimizer_after_software_rendering_does_not_crash() -> None:
+    # Triton (in the torch wheel) loaded after Mesa's llvmpipe segfaulted at the first
+    # optimizer; the adapters now load it before their GL context (envs/_render.py).
+    code = (
+        "from dice_rl.envs.dm_control import make_dm_control_env\n"
+        "e = make_dm_control_env('reacher-easy', render_mode='rgb_array', width=16, height=16)\n"
+        "e.reset(seed=0); assert e.render().shape == (16, 16, 3)\n"
+        "import torch\n"
+        "torch.optim.Adam([torch.nn.Parameter(torch.zeros(2))])\n"
+        "print('ok')\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=CHILD_ENV
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]

@@ -273,6 +273,7 @@ mod tests {
                 ..Default::default()
             }),
             max_episode_steps: 60,
+            text: Default::default(),
         }
     }
 

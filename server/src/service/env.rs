@@ -60,6 +60,7 @@ impl env_server::Env for EnvService {
             observation: Some(observation),
             action: Some(action),
             max_episode_steps: env.max_steps() as u32,
+            text: Default::default(),
         }))
     }
 

@@ -41,9 +41,18 @@ from dice_rl.errors import from_rpc_error
 from dice_rl.success import is_success  # also still importable from here (older code)
 from dice_rl.tensor import box_from_spec, spec_from_box, to_numpy, to_tensor
 
-__all__ = ["EnvServer", "RemoteEnv", "ServerTls", "numeric_info", "serve_env"]
+__all__ = ["EnvServer", "RemoteEnv", "ServerTls", "env_text", "numeric_info", "serve_env"]
 
 _MIN_TOKEN_BYTES = 16
+
+
+def env_text(env: gym.Env[Any, Any]) -> dict[str, str]:
+    """What `EnvSpec.text` carries for `env`: a string `instruction` on it or a wrapper."""
+    try:
+        value = env.get_wrapper_attr("instruction")
+    except AttributeError:
+        value = None
+    return {"instruction": value} if isinstance(value, str) else {}
 
 
 @dataclass(frozen=True)
@@ -145,6 +154,7 @@ class _EnvServicer(env_pb2_grpc.EnvServicer):
             observation=spec_from_box("obs", flat_obs),
             action=spec_from_box("action", flat_act),
             max_episode_steps=(spec.max_episode_steps or 0) if spec is not None else 0,
+            text=env_text(env),
         )
         self.lock = threading.Lock()
         self.in_episode = False
@@ -389,6 +399,10 @@ class RemoteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         self.observation_space = box_from_spec(self.env_spec.observation)  # type: ignore[assignment]
         self.action_space = box_from_spec(self.env_spec.action)  # type: ignore[assignment]
         self.max_episode_steps = int(self.env_spec.max_episode_steps) or None
+        self.text: dict[str, str] = dict(self.env_spec.text)
+        """What the served env states once (`EnvSpec.text`), e.g. `instruction`."""
+        self.instruction: str | None = self.text.get("instruction")
+        """The served env's language instruction, if it has one."""
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

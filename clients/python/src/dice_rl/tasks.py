@@ -15,7 +15,9 @@ Ids are `family/name`:
   `libero_object`, `libero_goal`, `libero_10`; task index or name) with state observations
   and LIBERO's own success check (`dice_rl.envs.libero`). LIBERO pins robosuite 1.4.0, so
   it runs only in its own venv (`bash scripts/setup_libero.sh`: `.venv-libero`), served
-  from there with `.venv-libero/bin/python -m dice_rl.serve_env --task libero/...`;
+  from there with `.venv-libero/bin/python -m dice_rl.serve_env --task libero/...`; a
+  scripted pick-and-place expert for the libero_object and libero_spatial tasks
+  (`dice_rl.experts.libero`);
 - `gym/<id>`: any registered Gymnasium env that reports success in `info`.
 
 `default_preset(task)` names the server's config preset of a task (`lift`, `can`, `square`,
@@ -229,7 +231,8 @@ def make_expert(task: str, noise_std: float = 0.0) -> Expert:
     """The scripted expert of `task`.
 
     Args:
-        task: Task id, e.g. `robosuite/can` or `metaworld/assembly-v3`.
+        task: Task id, e.g. `robosuite/can`, `metaworld/assembly-v3` or
+            `libero/libero_object/1`.
         noise_std: Std of the Gaussian noise on the arm dimensions (the gripper stays clean).
 
     Raises:
@@ -250,7 +253,11 @@ def make_expert(task: str, noise_std: float = 0.0) -> Expert:
         from dice_rl.experts.dm_control import make_dm_control_expert
 
         return make_dm_control_expert(name, noise_std)
+    if family == "libero":
+        from dice_rl.experts.libero import make_libero_expert
+
+        return make_libero_expert(name, noise_std)
     raise ValueError(
-        f"task: no scripted expert for {task!r} "
-        "(experts exist for robosuite/*, metaworld/*, some dm_control/*)"
+        f"task: no scripted expert for {task!r} (experts exist for robosuite/*, "
+        "metaworld/*, some dm_control/*, libero/libero_object/*, libero/libero_spatial/*)"
     )

@@ -17,6 +17,8 @@ sizes.
 from __future__ import annotations
 
 import atexit
+import contextlib
+import functools
 import os
 import sys
 import weakref
@@ -74,8 +76,24 @@ def gl_backend() -> str:
     return "cgl" if sys.platform == "darwin" else "glfw"
 
 
+@functools.cache
+def load_triton_before_gl() -> None:
+    """Imports Triton, when installed, before the first GL context of the process.
+
+    The torch wheel brings Triton, which bundles its own LLVM; Mesa's software renderer
+    (llvmpipe, what EGL gives without a GPU) loads the system's. Triton's C extension
+    loaded after Mesa's LLVM crashes the process (a segfault at the first
+    `torch.optim` optimizer, which imports `torch._dynamo` and with it Triton); loaded
+    first, both work. So every adapter that makes a GL context calls this first.
+    """
+    # No Triton (no torch, or a CPU-only wheel): nothing to clash with.
+    with contextlib.suppress(ImportError):
+        import triton  # noqa: F401
+
+
 def _gl_context(width: int, height: int) -> Any:
     """A current offscreen GL context of at least `width` x `height` from `gl_backend()`."""
+    load_triton_before_gl()
     backend = gl_backend()
     try:
         if backend == "egl":

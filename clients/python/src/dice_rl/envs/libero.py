@@ -61,9 +61,10 @@ steps are not part of the episode. `reset()` without a seed goes on to the next 
 state; the constructor's `seed` picks the first one (default 0). So evaluation seeds
 0..49 are the benchmark's 50 init states, and the same seed gives the same episode. The
 reset info is `{"success": False, "init_state": i, "instruction": ...}`; the instruction is
-also the attribute `instruction`. Over the Env service only numeric info travels (so
-`init_state`); a client gets the instruction from the task id with `instruction(task)`,
-which needs no LIBERO. The adapter leaves the global numpy RNG as it was (robosuite 1.4.0
+also the attribute `instruction`. Over the Env service numeric info travels with every
+reset and step (so `init_state`), and the instruction once, in the spec
+(`RemoteEnv.instruction`, from `EnvSpec.text`); `instruction(task)` gives it from the task
+id without LIBERO. The adapter leaves the global numpy RNG as it was (robosuite 1.4.0
 draws object placements from it during a reset, before the init state replaces them).
 
 Rendering (opt-in): `render_mode="rgb_array"` makes `render()` return the current frame,

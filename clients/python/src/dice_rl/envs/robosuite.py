@@ -107,6 +107,7 @@ from dice_rl.envs._render import (
     OffscreenRenderer,
     camera_id,
     check_render_mode,
+    load_triton_before_gl,
 )
 
 __all__ = [
@@ -331,6 +332,8 @@ class RobosuiteEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         # robosuite fixes its image row order when it builds the camera observables, from this
         # macro: "opengl" is bottom row first.
         self._flip = pixels and macros.IMAGE_CONVENTION == "opengl"
+        if pixels:
+            load_triton_before_gl()  # robosuite makes a GL context of its own
         self._sim: Any = robosuite.make(
             self.task_spec.env_name,
             controller_configs=_osc_pose_config(),

@@ -25,13 +25,15 @@ _sym_db = _symbol_database.Default()
 from dice_rl._proto.dice.v1 import tensor_pb2 as dice_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x11\x64ice/v1/env.proto\x12\x07\x64ice.v1\x1a\x14\x64ice/v1/tensor.proto\"\x10\n\x0eGetSpecRequest\"\x83\x01\n\x07\x45nvSpec\x12\x0e\n\x06\x65nv_id\x18\x01 \x01(\t\x12(\n\x0bobservation\x18\x02 \x01(\x0b\x32\x13.dice.v1.TensorSpec\x12#\n\x06\x61\x63tion\x18\x03 \x01(\x0b\x32\x13.dice.v1.TensorSpec\x12\x19\n\x11max_episode_steps\x18\x04 \x01(\r\"*\n\x0cResetRequest\x12\x11\n\x04seed\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\x07\n\x05_seed\"\x8a\x01\n\rResetResponse\x12\x1c\n\x03obs\x18\x01 \x01(\x0b\x32\x0f.dice.v1.Tensor\x12.\n\x04info\x18\x02 \x03(\x0b\x32 .dice.v1.ResetResponse.InfoEntry\x1a+\n\tInfoEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"/\n\x0bStepRequest\x12 \n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x0f.dice.v1.Tensor\"\xeb\x01\n\x0cStepResponse\x12%\n\x0cobservations\x18\x01 \x01(\x0b\x32\x0f.dice.v1.Tensor\x12 \n\x07rewards\x18\x02 \x01(\x0b\x32\x0f.dice.v1.Tensor\x12\x12\n\nterminated\x18\x03 \x01(\x08\x12\x11\n\ttruncated\x18\x04 \x01(\x08\x12-\n\x04info\x18\x05 \x03(\x0b\x32\x1f.dice.v1.StepResponse.InfoEntry\x12\x0f\n\x07success\x18\x06 \x01(\x08\x1a+\n\tInfoEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x0e\n\x0c\x43loseRequest\"\x0f\n\rCloseResponse2\xe0\x01\n\x03\x45nv\x12\x34\n\x07GetSpec\x12\x17.dice.v1.GetSpecRequest\x1a\x10.dice.v1.EnvSpec\x12\x36\n\x05Reset\x12\x15.dice.v1.ResetRequest\x1a\x16.dice.v1.ResetResponse\x12\x33\n\x04Step\x12\x14.dice.v1.StepRequest\x1a\x15.dice.v1.StepResponse\x12\x36\n\x05\x43lose\x12\x15.dice.v1.CloseRequest\x1a\x16.dice.v1.CloseResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x11\x64ice/v1/env.proto\x12\x07\x64ice.v1\x1a\x14\x64ice/v1/tensor.proto\"\x10\n\x0eGetSpecRequest\"\xda\x01\n\x07\x45nvSpec\x12\x0e\n\x06\x65nv_id\x18\x01 \x01(\t\x12(\n\x0bobservation\x18\x02 \x01(\x0b\x32\x13.dice.v1.TensorSpec\x12#\n\x06\x61\x63tion\x18\x03 \x01(\x0b\x32\x13.dice.v1.TensorSpec\x12\x19\n\x11max_episode_steps\x18\x04 \x01(\r\x12(\n\x04text\x18\x05 \x03(\x0b\x32\x1a.dice.v1.EnvSpec.TextEntry\x1a+\n\tTextEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"*\n\x0cResetRequest\x12\x11\n\x04seed\x18\x01 \x01(\x04H\x00\x88\x01\x01\x42\x07\n\x05_seed\"\x8a\x01\n\rResetResponse\x12\x1c\n\x03obs\x18\x01 \x01(\x0b\x32\x0f.dice.v1.Tensor\x12.\n\x04info\x18\x02 \x03(\x0b\x32 .dice.v1.ResetResponse.InfoEntry\x1a+\n\tInfoEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"/\n\x0bStepRequest\x12 \n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x0f.dice.v1.Tensor\"\xeb\x01\n\x0cStepResponse\x12%\n\x0cobservations\x18\x01 \x01(\x0b\x32\x0f.dice.v1.Tensor\x12 \n\x07rewards\x18\x02 \x01(\x0b\x32\x0f.dice.v1.Tensor\x12\x12\n\nterminated\x18\x03 \x01(\x08\x12\x11\n\ttruncated\x18\x04 \x01(\x08\x12-\n\x04info\x18\x05 \x03(\x0b\x32\x1f.dice.v1.StepResponse.InfoEntry\x12\x0f\n\x07success\x18\x06 \x01(\x08\x1a+\n\tInfoEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x0e\n\x0c\x43loseRequest\"\x0f\n\rCloseResponse2\xe0\x01\n\x03\x45nv\x12\x34\n\x07GetSpec\x12\x17.dice.v1.GetSpecRequest\x1a\x10.dice.v1.EnvSpec\x12\x36\n\x05Reset\x12\x15.dice.v1.ResetRequest\x1a\x16.dice.v1.ResetResponse\x12\x33\n\x04Step\x12\x14.dice.v1.StepRequest\x1a\x15.dice.v1.StepResponse\x12\x36\n\x05\x43lose\x12\x15.dice.v1.CloseRequest\x1a\x16.dice.v1.CloseResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'dice.v1.env_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
+  _globals['_ENVSPEC_TEXTENTRY']._loaded_options = None
+  _globals['_ENVSPEC_TEXTENTRY']._serialized_options = b'8\001'
   _globals['_RESETRESPONSE_INFOENTRY']._loaded_options = None
   _globals['_RESETRESPONSE_INFOENTRY']._serialized_options = b'8\001'
   _globals['_STEPRESPONSE_INFOENTRY']._loaded_options = None
@@ -39,23 +41,25 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_GETSPECREQUEST']._serialized_start=52
   _globals['_GETSPECREQUEST']._serialized_end=68
   _globals['_ENVSPEC']._serialized_start=71
-  _globals['_ENVSPEC']._serialized_end=202
-  _globals['_RESETREQUEST']._serialized_start=204
-  _globals['_RESETREQUEST']._serialized_end=246
-  _globals['_RESETRESPONSE']._serialized_start=249
-  _globals['_RESETRESPONSE']._serialized_end=387
-  _globals['_RESETRESPONSE_INFOENTRY']._serialized_start=344
-  _globals['_RESETRESPONSE_INFOENTRY']._serialized_end=387
-  _globals['_STEPREQUEST']._serialized_start=389
-  _globals['_STEPREQUEST']._serialized_end=436
-  _globals['_STEPRESPONSE']._serialized_start=439
-  _globals['_STEPRESPONSE']._serialized_end=674
-  _globals['_STEPRESPONSE_INFOENTRY']._serialized_start=344
-  _globals['_STEPRESPONSE_INFOENTRY']._serialized_end=387
-  _globals['_CLOSEREQUEST']._serialized_start=676
-  _globals['_CLOSEREQUEST']._serialized_end=690
-  _globals['_CLOSERESPONSE']._serialized_start=692
-  _globals['_CLOSERESPONSE']._serialized_end=707
-  _globals['_ENV']._serialized_start=710
-  _globals['_ENV']._serialized_end=934
+  _globals['_ENVSPEC']._serialized_end=289
+  _globals['_ENVSPEC_TEXTENTRY']._serialized_start=246
+  _globals['_ENVSPEC_TEXTENTRY']._serialized_end=289
+  _globals['_RESETREQUEST']._serialized_start=291
+  _globals['_RESETREQUEST']._serialized_end=333
+  _globals['_RESETRESPONSE']._serialized_start=336
+  _globals['_RESETRESPONSE']._serialized_end=474
+  _globals['_RESETRESPONSE_INFOENTRY']._serialized_start=431
+  _globals['_RESETRESPONSE_INFOENTRY']._serialized_end=474
+  _globals['_STEPREQUEST']._serialized_start=476
+  _globals['_STEPREQUEST']._serialized_end=523
+  _globals['_STEPRESPONSE']._serialized_start=526
+  _globals['_STEPRESPONSE']._serialized_end=761
+  _globals['_STEPRESPONSE_INFOENTRY']._serialized_start=431
+  _globals['_STEPRESPONSE_INFOENTRY']._serialized_end=474
+  _globals['_CLOSEREQUEST']._serialized_start=763
+  _globals['_CLOSEREQUEST']._serialized_end=777
+  _globals['_CLOSERESPONSE']._serialized_start=779
+  _globals['_CLOSERESPONSE']._serialized_end=794
+  _globals['_ENV']._serialized_start=797
+  _globals['_ENV']._serialized_end=1021
 # @@protoc_insertion_point(module_scope)

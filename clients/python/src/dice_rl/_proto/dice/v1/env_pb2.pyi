@@ -12,16 +12,25 @@ class GetSpecRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class EnvSpec(_message.Message):
-    __slots__ = ("env_id", "observation", "action", "max_episode_steps")
+    __slots__ = ("env_id", "observation", "action", "max_episode_steps", "text")
+    class TextEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     ACTION_FIELD_NUMBER: _ClassVar[int]
     MAX_EPISODE_STEPS_FIELD_NUMBER: _ClassVar[int]
+    TEXT_FIELD_NUMBER: _ClassVar[int]
     env_id: str
     observation: _tensor_pb2.TensorSpec
     action: _tensor_pb2.TensorSpec
     max_episode_steps: int
-    def __init__(self, env_id: _Optional[str] = ..., observation: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., max_episode_steps: _Optional[int] = ...) -> None: ...
+    text: _containers.ScalarMap[str, str]
+    def __init__(self, env_id: _Optional[str] = ..., observation: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., max_episode_steps: _Optional[int] = ..., text: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
     __slots__ = ("seed",)
