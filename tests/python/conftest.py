@@ -22,7 +22,12 @@ import numpy as np
 import pytest
 
 import dice_rl
+from dice_rl.envs._render import load_triton_before_gl
 from dice_rl.server import read_listening_line
+
+# Before any test loads a simulator or GL library: Triton (the torch wheel's) loaded after
+# another LLVM (Mesa's llvmpipe) crashes the process at the first torch optimizer.
+load_triton_before_gl()
 
 REPO = Path(__file__).resolve().parents[2]
 # One intra-op thread per process: the reference machine has two cores, and the server,

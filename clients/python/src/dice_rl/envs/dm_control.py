@@ -125,6 +125,7 @@ from dice_rl.envs._render import (
     OffscreenRenderer,
     camera_id,
     check_render_mode,
+    load_triton_before_gl,
 )
 
 __all__ = [
@@ -265,6 +266,7 @@ def build_dm_env(name: str) -> Any:
         (manipulation).
     """
     spec = TASKS[name]
+    load_triton_before_gl()  # dm_control loads a GL library when imported
     with warnings.catch_warnings():
         # dm_control probes GLFW at import; without a display that only warns.
         warnings.filterwarnings("ignore", module="glfw")

@@ -315,6 +315,7 @@ class RobosuiteEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         if horizon is not None and horizon < 1:
             raise ValueError(f"horizon: expected >= 1, got {horizon}")
         check_render_mode(render_mode, width, height)
+        load_triton_before_gl()
         import robosuite
         from robosuite import macros
 
@@ -332,8 +333,6 @@ class RobosuiteEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         # robosuite fixes its image row order when it builds the camera observables, from this
         # macro: "opengl" is bottom row first.
         self._flip = pixels and macros.IMAGE_CONVENTION == "opengl"
-        if pixels:
-            load_triton_before_gl()  # robosuite makes a GL context of its own
         self._sim: Any = robosuite.make(
             self.task_spec.env_name,
             controller_configs=_osc_pose_config(),
