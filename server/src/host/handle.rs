@@ -138,19 +138,16 @@ pub struct Engine {
     pub pushed_steps: u64,
     /// Pushes acknowledged as duplicates.
     pub duplicate_pushes: u64,
-    /// Named losses of recent gradient steps.
-    pub losses: VecDeque<Vec<(&'static str, f64)>>,
-    /// Gradient step time, microseconds.
-    pub train_us: Window,
     /// Demo transitions, online transitions and staged steps as of the last operation.
     pub replay_sizes: (u64, u64, u64),
     /// Per-coordinate action bounds of the demos (once the normaliser is fitted).
     pub bounds: Option<(Vec<f32>, Vec<f32>)>,
 }
 
-/// What `GetStats` and the metrics scrape read of the engine: a copy published at the end
-/// of every engine operation ([`AgentHandle::with_agent`], install), so a reader takes a
-/// short lock of its own and never waits for the gradient step holding the engine.
+/// What `GetStats` and the metrics scrape read of the engine: a copy of its counters
+/// published at the end of every engine operation ([`AgentHandle::with_agent`], install),
+/// so a reader takes a short lock of its own and never waits for the gradient step
+/// holding the engine.
 #[derive(Debug, Clone, Default)]
 pub struct EngineView {
     /// Counters.
@@ -161,28 +158,50 @@ pub struct EngineView {
     pub pushed_steps: u64,
     /// Pushes acknowledged as duplicates.
     pub duplicate_pushes: u64,
-    /// Mean of each named loss over the recent gradient steps.
-    pub losses: HashMap<String, f64>,
-    /// Gradient step time, microseconds.
-    pub train_us: Summary,
 }
 
 impl EngineView {
     fn of(eng: &Engine) -> Self {
-        let mut losses = HashMap::<String, f64>::new();
-        for step in &eng.losses {
-            for (k, v) in step {
-                *losses.entry(k.to_string()).or_default() += v / eng.losses.len() as f64;
-            }
-        }
         Self {
             counters: eng.counters.clone(),
             replay_sizes: eng.replay_sizes,
             pushed_steps: eng.pushed_steps,
             duplicate_pushes: eng.duplicate_pushes,
-            losses,
-            train_us: eng.train_us.summary(),
         }
+    }
+}
+
+/// The recent gradient steps' losses and times, written after each step under a lock of
+/// their own (not the engine's) and reduced only when read.
+#[derive(Debug, Default)]
+pub struct TrainRecord {
+    losses: VecDeque<Vec<(&'static str, f64)>>,
+    step_us: Window,
+}
+
+impl TrainRecord {
+    fn record(&mut self, named: &[(&'static str, f64)], us: f64) {
+        self.step_us.push(us);
+        if self.losses.len() == LOSS_WINDOW {
+            self.losses.pop_front();
+        }
+        self.losses.push_back(named.to_vec());
+    }
+
+    /// Mean of each named loss over the recent gradient steps.
+    pub fn mean_losses(&self) -> HashMap<String, f64> {
+        let mut out = HashMap::<String, f64>::new();
+        for step in &self.losses {
+            for (k, v) in step {
+                *out.entry(k.to_string()).or_default() += v / self.losses.len() as f64;
+            }
+        }
+        out
+    }
+
+    /// Gradient step time, microseconds.
+    pub fn step_us(&self) -> Summary {
+        self.step_us.summary()
     }
 }
 
@@ -237,6 +256,8 @@ pub struct AgentHandle {
     journal: parking_lot::Mutex<Option<Journal>>,
     /// The engine as of its last operation (locked after the engine, briefly).
     view: parking_lot::Mutex<EngineView>,
+    /// Recent gradient steps (locked after the engine, briefly).
+    pub train_record: parking_lot::Mutex<TrainRecord>,
 }
 
 impl AgentHandle {
@@ -260,8 +281,6 @@ impl AgentHandle {
                 sessions: HashMap::new(),
                 pushed_steps: 0,
                 duplicate_pushes: 0,
-                losses: VecDeque::new(),
-                train_us: Window::default(),
                 bounds: None,
                 replay_sizes: (0, 0, 0),
             }),
@@ -281,6 +300,7 @@ impl AgentHandle {
             quota: Quota::new(quota),
             journal: parking_lot::Mutex::new(None),
             view: parking_lot::Mutex::new(EngineView::default()),
+            train_record: parking_lot::Mutex::new(TrainRecord::default()),
         });
         handle.install(agent, ready);
         let learner = handle.clone();
@@ -581,8 +601,8 @@ impl AgentHandle {
         self.require_ready()?;
         let mut sums: Vec<(String, f64)> = Vec::new();
         for _ in 0..steps {
-            self.with_agent(|agent, eng| {
-                let named = train_once(agent, eng)?;
+            self.with_agent(|agent, _| {
+                let named = train_once(agent, &self.train_record)?;
                 if sums.is_empty() {
                     sums = named.iter().map(|(k, _)| (k.to_string(), 0.0)).collect();
                 }
@@ -726,15 +746,16 @@ fn as_step(s: &PushedStep) -> Step<'_> {
     }
 }
 
-/// One gradient step with its bookkeeping.
-pub(super) fn train_once(agent: &mut Agent, eng: &mut Engine) -> Result<Vec<(&'static str, f64)>> {
+/// One gradient step, recorded in `record`.
+pub(super) fn train_once(
+    agent: &mut Agent,
+    record: &parking_lot::Mutex<TrainRecord>,
+) -> Result<Vec<(&'static str, f64)>> {
     let t0 = Instant::now();
     let named = agent.train_step()?.named();
-    eng.train_us.push(t0.elapsed().as_micros() as f64);
-    if eng.losses.len() == LOSS_WINDOW {
-        eng.losses.pop_front();
-    }
-    eng.losses.push_back(named.clone());
+    record
+        .lock()
+        .record(&named, t0.elapsed().as_micros() as f64);
     Ok(named)
 }
 

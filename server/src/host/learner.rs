@@ -46,12 +46,12 @@ impl AgentHandle {
         let mut since_publish = 0u64;
         while !self.flags.stopped.load(Ordering::Acquire) {
             let lag = if self.flags.background.load(Ordering::Acquire) && self.ready() {
-                self.with_agent(|agent, eng| {
+                self.with_agent(|agent, _| {
                     let lag = agent
                         .grad_steps_due()
                         .saturating_sub(agent.counters.grad_steps);
                     if lag > 0 {
-                        train_once(agent, eng)?;
+                        train_once(agent, &self.train_record)?;
                         since_publish += 1;
                     }
                     if since_publish > 0 && (lag <= 1 || since_publish >= PUBLISH_EVERY_STEPS) {

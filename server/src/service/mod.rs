@@ -151,6 +151,10 @@ pub fn stats_of(handle: &AgentHandle) -> pb::AgentStats {
         })
     };
     let view = handle.view();
+    let (losses, train_us) = {
+        let record = handle.train_record.lock();
+        (record.mean_losses(), record.step_us())
+    };
     let mut out = pb::AgentStats {
         counters: Some(agent::counters(&view.counters)),
         demo_transitions: view.replay_sizes.0,
@@ -158,8 +162,8 @@ pub fn stats_of(handle: &AgentHandle) -> pb::AgentStats {
         staged_steps: view.replay_sizes.2,
         pushed_steps: view.pushed_steps,
         duplicate_pushes: view.duplicate_pushes,
-        losses: view.losses,
-        train_step_latency: latency(view.train_us),
+        losses,
+        train_step_latency: latency(train_us),
         ..Default::default()
     };
     let act = handle
