@@ -378,30 +378,32 @@ pub fn dir_bytes(dir: &Path) -> u64 {
         .unwrap_or(0)
 }
 
+/// A small CPU registry under `dir` for tests (here and in the service's).
+#[cfg(test)]
+pub(crate) fn test_registry(dir: &Path, durability: Option<DurabilitySettings>) -> Registry {
+    Registry::new(RegistryOptions {
+        data_dir: dir.to_path_buf(),
+        device: Device::Cpu,
+        limits: BatchLimits {
+            max_rows: 64,
+            max_wait_us: 0,
+        },
+        quota: QuotaLimits {
+            max_concurrent_requests: 8,
+            max_queued_rows: 1024,
+            max_staged_steps: 10_000,
+        },
+        max_agents: 4,
+        durability,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn registry(dir: &Path) -> Registry {
-        registry_with(dir, None)
-    }
-
-    fn registry_with(dir: &Path, durability: Option<DurabilitySettings>) -> Registry {
-        Registry::new(RegistryOptions {
-            data_dir: dir.to_path_buf(),
-            device: Device::Cpu,
-            limits: BatchLimits {
-                max_rows: 64,
-                max_wait_us: 0,
-            },
-            quota: QuotaLimits {
-                max_concurrent_requests: 8,
-                max_queued_rows: 1024,
-                max_staged_steps: 10_000,
-            },
-            max_agents: 4,
-            durability,
-        })
+        test_registry(dir, None)
     }
 
     #[test]

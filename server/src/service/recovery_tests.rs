@@ -4,31 +4,9 @@
 
 use crate::config::Config;
 use crate::error::{DiceError, Result};
-use crate::host::batcher::BatchLimits;
 use crate::host::durable::{self, DurabilitySettings};
 use crate::host::handle::AgentHandle;
-use crate::host::quota::QuotaLimits;
-use crate::host::registry::{AgentSource, Registry, RegistryOptions};
-use std::path::Path;
-use tch::Device;
-
-fn registry_with(dir: &Path, durability: Option<DurabilitySettings>) -> Registry {
-    Registry::new(RegistryOptions {
-        data_dir: dir.to_path_buf(),
-        device: Device::Cpu,
-        limits: BatchLimits {
-            max_rows: 64,
-            max_wait_us: 0,
-        },
-        quota: QuotaLimits {
-            max_concurrent_requests: 8,
-            max_queued_rows: 1024,
-            max_staged_steps: 10_000,
-        },
-        max_agents: 4,
-        durability,
-    })
-}
+use crate::host::registry::{test_registry, AgentSource};
 
 /// Pushes `n` random steps of env 0 (an episode ends every 5th step of the session) as
 /// the service does: the request is converted, logged and applied.
@@ -101,7 +79,7 @@ fn a_durable_agent_resumes_with_every_stored_push_once_and_its_window() {
     .to_vec();
     let cfg = Config::resolve("builtin", &ov).unwrap();
     let (o, a) = (cfg.task.obs_dim, cfg.task.act_dim);
-    let reg = registry_with(&dir, Some(settings.clone()));
+    let reg = test_registry(&dir, Some(settings.clone()));
     let h = reg
         .create("d", AgentSource::Config(Box::new(cfg.clone())), false)
         .unwrap();
@@ -137,7 +115,7 @@ fn a_durable_agent_resumes_with_every_stored_push_once_and_its_window() {
     drop(reg);
 
     // "kill -9": nothing more was written; resume from the snapshot + 2 log records.
-    let reg = registry_with(&dir, Some(settings.clone()));
+    let reg = test_registry(&dir, Some(settings.clone()));
     let rec = reg.recover(&super::convert::apply_record).unwrap();
     assert_eq!(rec.len(), 1);
     assert_eq!(rec[0].replayed, 2, "{}", rec[0]);
@@ -171,7 +149,7 @@ fn a_durable_agent_resumes_with_every_stored_push_once_and_its_window() {
     let mut bytes = std::fs::read(&staging).unwrap();
     bytes.push(0);
     std::fs::write(&staging, bytes).unwrap();
-    let reg = registry_with(&dir, Some(settings));
+    let reg = test_registry(&dir, Some(settings));
     let rec = reg.recover(&super::convert::apply_record).unwrap();
     assert_eq!(rec[0].skipped_snapshots.len(), 1, "{}", rec[0]);
     assert!(
