@@ -23,20 +23,12 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 dice=${DICE_BIN:-target/release/dice}
 [[ -x $dice ]] || { echo "no $dice: run bash scripts/setup.sh first" >&2; exit 1; }
 out=$(mktemp -d)
-RUST_LOG=${RUST_LOG:-warn} "$dice" --threads "${THREADS:-2}" serve --addr 127.0.0.1:0 \
-  --data-dir "$out/data" --metrics-addr 127.0.0.1:0 > "$out/serve.out" 2> "$out/serve.log" &
-pid=$!
-trap 'kill "$pid" 2>/dev/null || true; wait "$pid" 2>/dev/null || true; rm -rf "$out"' EXIT
-for _ in $(seq 300); do
-  addr=$(sed -n 's/^listening on //p' "$out/serve.out")
-  [[ -n $addr ]] && break
-  sleep 0.1
-done
-[[ -n ${addr:-} ]] || { echo "dice serve did not start:" >&2; cat "$out/serve.log" >&2; exit 1; }
-metrics=$(sed -n 's|^metrics on http://\([^/]*\)/metrics.*|\1|p' "$out/serve.out")
+trap 'rm -rf "$out"' EXIT
+# The bench starts its own `dice serve` (this binary, metrics on, a scratch data folder),
+# waits for its address and measures its RSS; RUST_LOG reaches it too.
 scrape=()
-[[ -n ${SCRAPE:-} ]] && scrape=(--scrape "$metrics")
-RUST_LOG=${RUST_LOG:-warn} "$dice" --threads 1 bench load --server "$addr" --server-pid "$pid" \
+[[ -n ${SCRAPE:-} ]] && scrape=(--scrape)
+RUST_LOG=${RUST_LOG:-warn} "$dice" --threads 1 bench load --server-threads "${THREADS:-2}" \
   "${scrape[@]}" "$@" > "$out/report.json"
 python3 - "$out/report.json" <<'PY'
 import json, sys

@@ -546,9 +546,13 @@ impl BenchServe {
 /// Arguments of `dice bench load`.
 #[derive(clap::Args)]
 struct BenchLoad {
-    /// Server address.
+    /// Address of a running server. Without it, the bench starts its own `dice serve`
+    /// (this binary, a scratch data folder, metrics on) and measures its RSS.
     #[arg(long)]
-    server: String,
+    server: Option<String>,
+    /// libtorch threads of the server the bench starts (without `--server`).
+    #[arg(long, default_value_t = 2)]
+    server_threads: usize,
     /// Concurrent clients.
     #[arg(long, default_value_t = 64)]
     clients: usize,
@@ -559,7 +563,8 @@ struct BenchLoad {
     /// last 20 minutes of a 30-minute run).
     #[arg(long, default_value_t = 1_200.0)]
     rss_window: f64,
-    /// Server process id, for its RSS (0: not measured).
+    /// Process id of the `--server`, for its RSS (0: not measured; the bench's own
+    /// server is always measured).
     #[arg(long, default_value_t = 0)]
     server_pid: u32,
     /// Replay capacity of the load agent (small, so the run fills it in about a
@@ -572,10 +577,11 @@ struct BenchLoad {
     /// Seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Also scrape `http://HOST:PORT/metrics` (a server started with `--metrics-addr`)
-    /// every `--scrape-every-ms`, during alternate `--scrape-phase-s` windows, and report
-    /// the act p99 with and without scraping side by side.
-    #[arg(long, value_name = "HOST:PORT")]
+    /// Also scrape `http://HOST:PORT/metrics` (a server started with `--metrics-addr`;
+    /// `--scrape` alone: the bench's own server) every `--scrape-every-ms`, during
+    /// alternate `--scrape-phase-s` windows, and report the act p99 with and without
+    /// scraping side by side.
+    #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "")]
     scrape: Option<String>,
     /// Milliseconds between scrapes while scraping (Prometheus' default interval is 15 s;
     /// 1,000 is a harsh case).
@@ -590,6 +596,7 @@ impl BenchLoad {
     fn run(self) -> Result<()> {
         let Self {
             server,
+            server_threads,
             clients,
             seconds,
             rss_window,
@@ -601,6 +608,21 @@ impl BenchLoad {
             scrape_every_ms,
             scrape_phase_s,
         } = self;
+        // The bench's own server lives (and is killed, its folder removed) until the end.
+        let (server, server_pid, scrape, _local) = match server {
+            Some(addr) => {
+                if scrape.as_deref() == Some("") {
+                    anyhow::bail!("--scrape: expected HOST:PORT of the --server's metrics");
+                }
+                (addr, server_pid, scrape, None)
+            }
+            None => {
+                let local = bench::LocalServer::start(server_threads)?;
+                let scrape = scrape.map(|_| local.metrics_addr.clone());
+                let addr = local.process.addr().to_string();
+                (addr, local.process.id(), scrape, Some(local))
+            }
+        };
         let opts = LoadOptions {
             server,
             connect: dice_client::ConnectOptions { token, tls: None },

@@ -2,8 +2,9 @@
 //! reflection, the advertised message size limit (and its status code), graceful shutdown.
 
 use dice_client::pb;
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use dice_client::ServiceProcess;
+use std::process::{Command, Stdio};
+use std::time::Duration;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
@@ -11,9 +12,9 @@ use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
 use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
 use tonic_reflection::pb::v1::ServerReflectionRequest;
 
-/// `dice serve` on a free port; killed on drop unless it was stopped.
+/// `dice serve` on a free port in a scratch data folder; killed on drop.
 struct Server {
-    child: Child,
+    process: ServiceProcess,
     addr: String,
     _dir: tempdir::Dir,
 }
@@ -33,42 +34,24 @@ impl Server {
         static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
         let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let dir = std::env::temp_dir().join(format!("dice-transport-{}-{n}", std::process::id()));
-        let mut child = Command::new(env!("CARGO_BIN_EXE_dice"))
-            .args([
-                "--threads",
-                "1",
-                "serve",
-                "--addr",
-                "127.0.0.1:0",
-                "--data-dir",
-            ])
-            .arg(&dir)
-            .args(["--max-message-bytes", &max_message_bytes.to_string()])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("dice serve starts");
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().expect("piped stdout"))
-            .read_line(&mut line)
-            .expect("a line on stdout");
-        let addr = line
-            .trim()
-            .strip_prefix("listening on ")
-            .unwrap_or_else(|| panic!("expected `listening on ADDR`, got {line:?}"))
-            .to_string();
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_dice"));
+        cmd.args([
+            "--threads",
+            "1",
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--data-dir",
+        ])
+        .arg(&dir)
+        .args(["--max-message-bytes", &max_message_bytes.to_string()])
+        .stderr(Stdio::null());
+        let process = ServiceProcess::spawn(cmd, Duration::from_secs(120)).expect("dice serve");
         Self {
-            child,
-            addr: format!("http://{addr}"),
+            addr: process.endpoint(),
+            process,
             _dir: tempdir::Dir(dir),
         }
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
     }
 }
 
@@ -154,9 +137,9 @@ fn oversize_messages_are_refused_with_resource_exhausted_and_the_limit_is_advert
 #[test]
 fn sigterm_stops_the_server_cleanly() {
     let mut server = Server::start(1 << 20);
-    let pid = server.child.id().to_string();
+    let pid = server.process.id().to_string();
     let killed = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
     assert!(killed.success());
-    let status = server.child.wait().unwrap();
+    let status = server.process.wait().unwrap();
     assert!(status.success(), "exit status {status:?}");
 }

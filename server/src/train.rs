@@ -56,7 +56,7 @@ pub fn evaluate(
         let ids: Vec<usize> = (0..episodes).filter(|&i| running[i]).collect();
         let flat: Vec<f32> = ids.iter().flat_map(|&i| obs[i].iter().copied()).collect();
         let req = ActRequest {
-            obs: &flat,
+            obs: flat.as_slice().into(),
             mode,
             k: None,
             seed: Some(seed_for(seed_base, chunk_idx)),
@@ -198,7 +198,7 @@ pub fn finetune(agent: &mut Agent, progress: bool) -> Result<f64> {
         // Seeded by the env-step counter, so a resumed run never reuses a latent stream.
         let seed = seed_for(agent.cfg.seed ^ 0xAC7, agent.counters.env_steps);
         let out = agent.act(&ActRequest {
-            obs: &flat,
+            obs: flat.as_slice().into(),
             mode,
             k: None,
             seed: Some(seed),

@@ -109,7 +109,7 @@ fn training_after_a_checkpoint_continues_bit_identically() {
     let obs = start_obs(3);
     let unseeded = |agent: &mut Agent| {
         let req = dice_server::agent::act::ActRequest {
-            obs: &obs,
+            obs: obs.as_slice().into(),
             mode: ActMode::BestOfN,
             k: None,
             seed: None,

@@ -173,7 +173,7 @@ fn inprocess_ms(dir: &Path, device: tch::Device, k: u32) -> Result<f64> {
     for i in 0..60 {
         let t0 = Instant::now();
         agent.act(&ActRequest {
-            obs: &obs,
+            obs: obs.as_slice().into(),
             mode: ActMode::BestOfN,
             k: Some(k as usize),
             seed: Some(i),

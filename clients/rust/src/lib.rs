@@ -5,6 +5,7 @@
 //! - [`RemoteEnv`]: a Gymnasium-compatible Env service, replies checked against its spec.
 //! - [`pb`], [`tensor`], [`demos`]: the wire contract, re-exported from `dice-proto`.
 //! - [`driver`]: the training loop behind `dice finetune --env-endpoint ADDR ...`.
+//! - [`ServiceProcess`]: a local `dice serve` / `dice serve-env` process and its address.
 
 #![warn(missing_docs)]
 
@@ -15,6 +16,7 @@ pub mod client;
 pub mod driver;
 pub mod env;
 pub mod error;
+pub mod process;
 pub mod transitions;
 
 pub use act::{act_request, ActOutcome};
@@ -22,4 +24,5 @@ pub use client::{AgentClient, AuthChannel, Bearer, ConnectOptions, TlsOptions};
 pub use driver::{run_finetune, FinetuneOptions, FinetuneReport};
 pub use env::{EnvSpecInfo, RemoteEnv, StepOutcome};
 pub use error::ClientError;
+pub use process::{ServiceProcess, SpawnError};
 pub use transitions::Transitions;

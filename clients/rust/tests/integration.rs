@@ -54,7 +54,7 @@ async fn client_round_trip_against_the_binary() {
     let dir = Scratch::new("round-trip");
     let (server, env_svc) = (serve(&dir.0), serve_env(&dir.0, "env"));
     let demos = read_episodes(write_demos(&dir.0, 12)).expect("read demos");
-    let client = AgentClient::connect(&server.addr).await.expect("connect");
+    let client = AgentClient::connect(server.addr()).await.expect("connect");
     let si = client.server_info();
     assert!(
         si.max_message_bytes > 0 && si.presets.iter().any(|p| p == "builtin"),
@@ -113,7 +113,7 @@ async fn client_round_trip_against_the_binary() {
     let info = client.describe(&id).await.expect("describe");
     assert!(info.ready && info.pending_demos == 0, "{info:?}");
 
-    let env = RemoteEnv::connect(&env_svc.addr)
+    let env = RemoteEnv::connect(env_svc.addr())
         .await
         .expect("connect env");
     assert_eq!((env.spec().obs_dim, env.spec().act_dim), (6, 2));
@@ -251,8 +251,8 @@ async fn run_finetune_against_two_env_services() {
     let envs = [serve_env(&dir.0, "env0"), serve_env(&dir.0, "env1")];
     let demos = write_demos(&dir.0, 20);
     let opts = FinetuneOptions {
-        server: server.addr.clone(),
-        env_endpoints: envs.iter().map(|e| e.addr.clone()).collect(),
+        server: server.addr().to_string(),
+        env_endpoints: envs.iter().map(|e| e.addr().to_string()).collect(),
         preset: "builtin".into(),
         // The preset starts learning at 1000 env steps; this budget is smaller.
         overrides: vec![
@@ -284,7 +284,7 @@ async fn run_finetune_against_two_env_services() {
         assert!(s.is_some_and(|s| (0.0..=1.0).contains(&s)), "{report:?}");
     }
     assert!((0.0..=1.0).contains(&report.train_success));
-    let client = AgentClient::connect(&server.addr).await.expect("connect");
+    let client = AgentClient::connect(server.addr()).await.expect("connect");
     let stats = client.stats(&report.agent_id).await.expect("stats");
     println!("{stats:?}");
     let c = stats.counters.unwrap_or_default();

@@ -208,12 +208,12 @@ async fn call(c: &mut Raw<AuthChannel>, rpc: &str) -> Code {
 async fn every_rpc_checks_the_token_and_its_role() {
     let dir = Scratch::new("auth");
     let server = serve_with(&dir.0, &tokens_toml(&dir.0));
-    let mut none = raw(&server.addr, None).await;
-    let mut wrong = raw(&server.addr, Some("not-a-token-0123456789")).await;
+    let mut none = raw(server.addr(), None).await;
+    let mut wrong = raw(server.addr(), Some("not-a-token-0123456789")).await;
     let mut by_role = [
-        raw(&server.addr, Some(ACTOR)).await,
-        raw(&server.addr, Some(TRAINER)).await,
-        raw(&server.addr, Some(ADMIN)).await,
+        raw(server.addr(), Some(ACTOR)).await,
+        raw(server.addr(), Some(TRAINER)).await,
+        raw(server.addr(), Some(ADMIN)).await,
     ];
     for (rpc, need) in RPCS {
         assert_eq!(
@@ -239,7 +239,7 @@ async fn every_rpc_checks_the_token_and_its_role() {
         }
     }
     // Health stays open for probes; errors never echo a token.
-    let health = health_without_token(&server.addr)
+    let health = health_without_token(server.addr())
         .await
         .expect("health without a token");
     assert_eq!(
@@ -260,7 +260,7 @@ async fn every_rpc_checks_the_token_and_its_role() {
     }
     // The typed client takes a token too.
     let typed = AgentClient::connect_with(
-        &server.addr,
+        server.addr(),
         &ConnectOptions {
             token: Some(ADMIN.into()),
             tls: None,
@@ -269,7 +269,7 @@ async fn every_rpc_checks_the_token_and_its_role() {
     .await
     .expect("connect with the admin token");
     assert!(typed.list_agents().await.expect("list").is_empty());
-    assert!(AgentClient::connect(&server.addr).await.is_err());
+    assert!(AgentClient::connect(server.addr()).await.is_err());
 }
 
 /// A CA and, signed by it, a server certificate for localhost/127.0.0.1 and a client one.
@@ -334,7 +334,7 @@ async fn tls_connects_with_trust_and_refuses_without() {
     let pki = make_pki("dice");
     let other = make_pki("other");
     let server = serve_with(&dir.0, &tls_toml(&dir.0, &pki, false));
-    let ok = AgentClient::connect_with(&server.addr, &tls_opts(Some(&pki.ca), None))
+    let ok = AgentClient::connect_with(server.addr(), &tls_opts(Some(&pki.ca), None))
         .await
         .expect("TLS with the right CA");
     assert!(ok.list_agents().await.unwrap().is_empty());
@@ -344,7 +344,7 @@ async fn tls_connects_with_trust_and_refuses_without() {
         ("plaintext", ConnectOptions::default()),
     ] {
         assert!(
-            AgentClient::connect_with(&server.addr, &opts)
+            AgentClient::connect_with(server.addr(), &opts)
                 .await
                 .is_err(),
             "{what} must not connect"
@@ -358,13 +358,13 @@ async fn tls_connects_with_trust_and_refuses_without() {
     let server = serve_with(&dir.0, &config);
     let mut with_cert = tls_opts(Some(&pki.ca), Some(&pki.client));
     assert!(
-        AgentClient::connect_with(&server.addr, &with_cert)
+        AgentClient::connect_with(server.addr(), &with_cert)
             .await
             .is_err(),
         "auth still applies over TLS"
     );
     with_cert.token = Some(ACTOR.into());
-    let c = AgentClient::connect_with(&server.addr, &with_cert)
+    let c = AgentClient::connect_with(server.addr(), &with_cert)
         .await
         .expect("mutual TLS with a token");
     assert!(c.list_agents().await.unwrap().is_empty());
@@ -377,7 +377,7 @@ async fn tls_connects_with_trust_and_refuses_without() {
     ] {
         opts.token = Some(ACTOR.into());
         assert!(
-            AgentClient::connect_with(&server.addr, &opts)
+            AgentClient::connect_with(server.addr(), &opts)
                 .await
                 .is_err(),
             "{what} must not connect"
@@ -407,7 +407,7 @@ async fn the_env_service_takes_the_same_tokens_and_tls() {
     use dice_client::RemoteEnv;
     let dir = Scratch::new("env-auth");
     let server = serve_env_with(&dir.0, &tokens_toml(&dir.0));
-    let err = RemoteEnv::connect(&server.addr)
+    let err = RemoteEnv::connect(server.addr())
         .await
         .expect_err("no token must not connect");
     let msg = format!("{err:#}").to_lowercase();
@@ -419,25 +419,27 @@ async fn the_env_service_takes_the_same_tokens_and_tls() {
         token: Some("not-a-token-0123456789".into()),
         tls: None,
     };
-    assert!(RemoteEnv::connect_with(&server.addr, &wrong).await.is_err());
+    assert!(RemoteEnv::connect_with(server.addr(), &wrong)
+        .await
+        .is_err());
     // Any valid token may step an env, the actor's included.
     let actor = ConnectOptions {
         token: Some(ACTOR.into()),
         tls: None,
     };
-    let env = RemoteEnv::connect_with(&server.addr, &actor)
+    let env = RemoteEnv::connect_with(server.addr(), &actor)
         .await
         .expect("an actor token connects");
     assert_eq!(env.reset(Some(1)).await.expect("reset").len(), 6);
     // Health stays open for probes.
-    let health = health_without_token(&server.addr).await;
+    let health = health_without_token(server.addr()).await;
     assert!(health.is_ok(), "{health:?}");
     drop(server);
 
     let dir = Scratch::new("env-tls");
     let pki = make_pki("env");
     let server = serve_env_with(&dir.0, &tls_toml(&dir.0, &pki, false));
-    let env = RemoteEnv::connect_with(&server.addr, &tls_opts(Some(&pki.ca), None))
+    let env = RemoteEnv::connect_with(server.addr(), &tls_opts(Some(&pki.ca), None))
         .await
         .expect("TLS with the right CA");
     assert_eq!(env.spec().obs_dim, 6);
@@ -446,7 +448,7 @@ async fn the_env_service_takes_the_same_tokens_and_tls() {
         ("no trusted CA", tls_opts(None, None)),
     ] {
         assert!(
-            RemoteEnv::connect_with(&server.addr, &opts).await.is_err(),
+            RemoteEnv::connect_with(server.addr(), &opts).await.is_err(),
             "{what} must not connect"
         );
     }

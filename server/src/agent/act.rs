@@ -9,6 +9,7 @@ use crate::error::{DiceError, Result};
 use crate::noise;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 use tch::Tensor;
 
 /// How a chunk is chosen.
@@ -24,19 +25,22 @@ pub enum ActMode {
 }
 
 /// Latents chosen by the caller instead of drawn from the seed, and, for an external
-/// prior, the base chunks the client's prior made from them.
+/// prior, the base chunks the client's prior made from them. Borrowed by in-process
+/// callers, owned when the request waits in a batcher's queue.
+#[derive(Debug, Clone)]
 pub struct Latents<'a> {
     /// Latents `[S * K * C]`.
-    pub z: &'a [f32],
+    pub z: Cow<'a, [f32]>,
     /// Raw (unnormalised) base chunks `[S * K * C]`: required exactly when the prior is
     /// external.
-    pub base: Option<&'a [f32]>,
+    pub base: Option<Cow<'a, [f32]>>,
 }
 
 /// One acting call on `S` states.
+#[derive(Debug, Clone)]
 pub struct ActRequest<'a> {
-    /// Raw observations `[S * obs_dim]`.
-    pub obs: &'a [f32],
+    /// Raw observations `[S * obs_dim]` (borrowed in process, owned in a batcher's queue).
+    pub obs: Cow<'a, [f32]>,
     /// Selection mode.
     pub mode: ActMode,
     /// Candidates per state for best-of-N (`None`: the config's `act.k`).
@@ -141,50 +145,55 @@ fn external_of(req: &ActRequest<'_>) -> bool {
     req.latents.as_ref().is_some_and(|l| l.base.is_some())
 }
 
-impl Policy<'_> {
-    /// Checks one request against the config: returns `(states S, candidates K)`.
-    pub fn shape_of(&self, req: &ActRequest<'_>) -> Result<(usize, usize)> {
-        let (o, c) = (self.cfg.task.obs_dim, self.cfg.chunk_dim());
-        if req.obs.is_empty() || !req.obs.len().is_multiple_of(o) {
-            return Err(DiceError::invalid(
-                "obs",
-                format!("a non-empty multiple of obs_dim = {o} values"),
-                req.obs.len(),
-            ));
-        }
-        let s = req.obs.len() / o;
-        let k = resolve_k(self.cfg, req.mode, req.k)?;
-        let external = self.nets.prior.kind() == PriorKind::External;
-        let base = req.latents.as_ref().and_then(|l| l.base);
-        if base.is_some() != external {
-            return Err(DiceError::invalid(
-                "base_chunks",
-                if external {
-                    format!("S={s} x K={k} base chunks from the client (the prior is external)")
-                } else {
-                    "none (the prior is server-side: it makes the base chunks)".into()
-                },
-                if base.is_some() { "a tensor" } else { "none" },
-            ));
-        }
-        let want = s * k * c;
-        if let Some(l) = &req.latents {
-            for (field, len) in [
-                ("noise", l.z.len()),
-                ("base_chunks", base.map_or(want, <[f32]>::len)),
-            ] {
-                if len != want {
-                    return Err(DiceError::invalid(
-                        field,
-                        format!("{want} values (S={s} x K={k} x {c})"),
-                        len,
-                    ));
-                }
+/// Checks one request against the agent's config: returns `(states S, candidates K)`.
+/// The one home of the request rules (obs rows, K, base chunks exactly with an external
+/// prior, latent sizes): the service checks a request with it before queueing it, the
+/// engine again for in-process callers.
+pub fn check_request(cfg: &Config, req: &ActRequest<'_>) -> Result<(usize, usize)> {
+    let (o, c) = (cfg.task.obs_dim, cfg.chunk_dim());
+    if req.obs.is_empty() || !req.obs.len().is_multiple_of(o) {
+        return Err(DiceError::invalid(
+            "obs",
+            format!("a non-empty multiple of obs_dim = {o} values"),
+            req.obs.len(),
+        ));
+    }
+    let s = req.obs.len() / o;
+    let k = resolve_k(cfg, req.mode, req.k)?;
+    let external = cfg.prior.kind == PriorKind::External;
+    let base = req.latents.as_ref().and_then(|l| l.base.as_deref());
+    if base.is_some() != external {
+        return Err(DiceError::invalid(
+            "base_chunks",
+            if external {
+                format!("S={s} x K={k} base chunks from the client (the prior is external)")
+            } else {
+                "none (this agent's prior is server-side: it makes the base chunks; `noise` \
+                 alone chooses the latents)"
+                    .into()
+            },
+            if base.is_some() { "a tensor" } else { "none" },
+        ));
+    }
+    let want = s * k * c;
+    if let Some(l) = &req.latents {
+        for (field, len) in [
+            ("noise", l.z.len()),
+            ("base_chunks", base.map_or(want, <[f32]>::len)),
+        ] {
+            if len != want {
+                return Err(DiceError::invalid(
+                    field,
+                    format!("{want} values (S={s} x K={k} x {c})"),
+                    len,
+                ));
             }
         }
-        Ok((s, k))
     }
+    Ok((s, k))
+}
 
+impl Policy<'_> {
     /// Acts on several requests in one forward pass. They must share the mode, `K` and
     /// whether proposals are external; request `i` draws its latents from `seeds[i]`, so
     /// its output does not depend on what it was batched with.
@@ -197,7 +206,7 @@ impl Policy<'_> {
         let mut sizes = Vec::with_capacity(reqs.len());
         let (mut obs, mut z, mut base) = (Vec::new(), Vec::new(), Vec::new());
         for (req, seed) in reqs.iter().zip(seeds) {
-            let (s, k_req) = self.shape_of(req)?;
+            let (s, k_req) = check_request(self.cfg, req)?;
             if sizes.is_empty() {
                 k = k_req;
             }
@@ -209,11 +218,11 @@ impl Policy<'_> {
                 ));
             }
             sizes.push(s);
-            obs.extend_from_slice(req.obs);
+            obs.extend_from_slice(&req.obs);
             match &req.latents {
                 Some(l) => {
-                    z.extend_from_slice(l.z);
-                    base.extend_from_slice(l.base.unwrap_or_default());
+                    z.extend_from_slice(&l.z);
+                    base.extend_from_slice(l.base.as_deref().unwrap_or_default());
                 }
                 None => z.extend(noise::gaussian_values(*seed, s * k * c)),
             }

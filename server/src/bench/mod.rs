@@ -243,7 +243,7 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
     let obs64: Vec<f32> = vec![0.1; 23 * 64];
     let act = |agent: &mut Agent, obs: &[f32]| {
         let req = ActRequest {
-            obs,
+            obs: obs.into(),
             mode: ActMode::BestOfN,
             k: Some(16),
             seed: None,

@@ -10,7 +10,7 @@
 //! exactly one policy version.
 
 use super::stats::ActStats;
-use crate::agent::act::{ActMode, ActOutput, ActRequest, Latents, Policy};
+use crate::agent::act::{ActMode, ActOutput, ActRequest, Policy};
 use crate::agent::normalize::Normalizer;
 use crate::agent::{finalize_prior, Nets};
 use crate::config::Config;
@@ -34,24 +34,13 @@ pub struct BatchLimits {
     pub max_wait_us: u64,
 }
 
-/// One validated act call.
+/// One validated act call, queued: the engine's request with its data owned.
 #[derive(Debug, Clone)]
 pub struct ActJob {
-    /// Raw observations `[S * obs_dim]`.
-    pub obs: Vec<f32>,
-    /// States `S`.
+    /// The request; its `k` is resolved (`Some`), so jobs batch by their real K.
+    pub request: ActRequest<'static>,
+    /// States `S` in it.
     pub states: usize,
-    /// Mode.
-    pub mode: ActMode,
-    /// Candidates per state.
-    pub k: usize,
-    /// Latent seed (`None`: drawn by the batcher).
-    pub seed: Option<u64>,
-    /// Return every candidate and per-head Q.
-    pub return_candidates: bool,
-    /// Caller-chosen latents `[S * K * C]`, with an external prior's base chunks
-    /// `[S * K * C]`.
-    pub latents: Option<(Vec<f32>, Option<Vec<f32>>)>,
     /// Drop the job when it is still queued at this time.
     pub deadline: Option<Instant>,
 }
@@ -91,12 +80,10 @@ struct Entry {
 }
 
 impl Entry {
-    fn key(&self) -> (ActMode, usize, bool) {
-        (
-            self.job.mode,
-            self.job.k,
-            matches!(self.job.latents, Some((_, Some(_)))),
-        )
+    fn key(&self) -> (ActMode, Option<usize>, bool) {
+        let r = &self.job.request;
+        let external = r.latents.as_ref().is_some_and(|l| l.base.is_some());
+        (r.mode, r.k, external)
     }
 }
 
@@ -288,7 +275,7 @@ impl Worker {
         }
         let seeds: Vec<u64> = live
             .iter()
-            .map(|e| e.job.seed.unwrap_or_else(|| self.rng.random()))
+            .map(|e| e.job.request.seed.unwrap_or_else(|| self.rng.random()))
             .collect();
         let t0 = Instant::now();
         let outputs = match &self.snapshot {
@@ -302,9 +289,8 @@ impl Worker {
                     nets: &snap.nets,
                     version: snap.version,
                 };
-                let reqs: Vec<ActRequest<'_>> = live.iter().map(|e| request(&e.job)).collect();
-                let refs: Vec<&ActRequest<'_>> = reqs.iter().collect();
-                policy.act_batch(&refs, &seeds)
+                let reqs: Vec<&ActRequest<'_>> = live.iter().map(|e| &e.job.request).collect();
+                policy.act_batch(&reqs, &seeds)
             }
         };
         let compute_us = t0.elapsed().as_micros() as u64;
@@ -343,20 +329,6 @@ impl Worker {
     }
 }
 
-fn request(job: &ActJob) -> ActRequest<'_> {
-    ActRequest {
-        obs: &job.obs,
-        mode: job.mode,
-        k: Some(job.k),
-        seed: job.seed,
-        return_candidates: job.return_candidates,
-        latents: job.latents.as_ref().map(|(z, base)| Latents {
-            z,
-            base: base.as_deref(),
-        }),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -389,13 +361,15 @@ mod tests {
 
     fn job(i: usize, deadline: Option<Instant>) -> ActJob {
         ActJob {
-            obs: (0..6).map(|j| ((i * 6 + j) as f32 * 0.37).sin()).collect(),
+            request: ActRequest {
+                obs: (0..6).map(|j| ((i * 6 + j) as f32 * 0.37).sin()).collect(),
+                mode: ActMode::BestOfN,
+                k: Some(4),
+                seed: Some(100 + i as u64),
+                return_candidates: true,
+                latents: None,
+            },
             states: 1,
-            mode: ActMode::BestOfN,
-            k: 4,
-            seed: Some(100 + i as u64),
-            return_candidates: true,
-            latents: None,
             deadline,
         }
     }
@@ -410,7 +384,7 @@ mod tests {
             let j = job(i, None);
             let alone = agent
                 .policy()
-                .act_batch(&[&request(&j)], &[j.seed.unwrap()])
+                .act_batch(&[&j.request], &[j.request.seed.unwrap()])
                 .unwrap();
             assert_eq!(out.chosen, alone[0].chosen);
             for (a, b) in out.chunks.iter().zip(&alone[0].chunks) {

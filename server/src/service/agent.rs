@@ -4,9 +4,9 @@
 use super::convert::{self, f32_rows, spec, Dims};
 use super::gate::{Gate, Work};
 use super::{deadline_of, status_of, ServeOptions};
-use crate::agent::act::{resolve_k, rollout_mode, ActMode};
+use crate::agent::act::{self, resolve_k, rollout_mode, ActMode, ActRequest, Latents};
 use crate::agent::Counters;
-use crate::config::{Config, PriorKind, PRESETS};
+use crate::config::{Config, PRESETS};
 use crate::error::DiceError;
 use crate::host::batcher::ActJob;
 use crate::host::durable::demos_record;
@@ -16,6 +16,7 @@ use dice_proto::pb::{self, agent_server};
 use dice_proto::tensor::{f32_tensor, i64_tensor};
 use futures::StreamExt;
 use prost::Message;
+use std::borrow::Cow;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
@@ -152,39 +153,39 @@ fn act_job(
             ))
         }
     };
-    // `k = 0` on the wire means the agent's default.
+    // `k = 0` on the wire means the agent's default; the wire shapes of the latents and
+    // base chunks are read with the resolved K.
     let k = resolve_k(cfg, mode, (req.k > 0).then_some(req.k as usize))?;
-    // Latents may come with any prior; base chunks exactly with an external one.
-    let external = cfg.prior.kind == PriorKind::External;
-    let rows = |field: &str, t: Option<&pb::Tensor>| -> crate::error::Result<Vec<f32>> {
-        let (n, v) = f32_rows(field, t, &[k, h, a], states == 1)?;
+    let rows = |field: &str, t: &pb::Tensor| -> crate::error::Result<Cow<'static, [f32]>> {
+        let (n, v) = f32_rows(field, Some(t), &[k, h, a], states == 1)?;
         convert::expect_rows(field, n, states)?;
-        Ok(v)
+        Ok(Cow::Owned(v))
     };
-    let latents = match (&req.base_chunks, &req.noise) {
-        (Some(_), _) if !external => {
-            return Err(DiceError::invalid(
-                "base_chunks",
-                "none (this agent's prior is server-side: it makes the base chunks; \
-                 `noise` alone chooses the latents)",
-                "a tensor",
-            ))
-        }
-        (None, None) if !external => None,
-        (None, Some(z)) if !external => Some((rows("noise", Some(z))?, None)),
-        (base, z) => {
-            let base = rows("base_chunks", base.as_ref())?;
-            Some((rows("noise", z.as_ref())?, Some(base)))
+    // Base chunks without noise decode to empty latents, which `check_request` refuses by
+    // name (the base chunks first, when the prior is server-side).
+    let latents = match (&req.noise, &req.base_chunks) {
+        (None, None) => None,
+        (z, base) => {
+            let base = base.as_ref().map(|b| rows("base_chunks", b)).transpose()?;
+            let z = z
+                .as_ref()
+                .map_or(Ok(Cow::Owned(Vec::new())), |z| rows("noise", z))?;
+            Some(Latents { z, base })
         }
     };
-    Ok(ActJob {
-        obs,
-        states,
+    let request = ActRequest {
+        obs: Cow::Owned(obs),
         mode,
-        k,
+        k: Some(k),
         seed: req.seed,
         return_candidates: req.return_candidates,
         latents,
+    };
+    // Every rule on the request (external prior <=> base chunks included) lives there.
+    act::check_request(cfg, &request)?;
+    Ok(ActJob {
+        request,
+        states,
         deadline,
     })
 }

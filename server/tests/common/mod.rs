@@ -37,7 +37,7 @@ pub fn demos(n: usize, seed: u64) -> Vec<Episode> {
 /// Seeded best-of-N act on a few fixed observations.
 pub fn act_seeded(agent: &mut Agent, obs: &[f32], mode: ActMode, seed: u64) -> ActOutput {
     let req = ActRequest {
-        obs,
+        obs: obs.into(),
         mode,
         k: None,
         seed: Some(seed),

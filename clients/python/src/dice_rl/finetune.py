@@ -407,14 +407,24 @@ def _load_demos(args: argparse.Namespace, log: _Log) -> list[Episode]:
 
 
 def evaluate(
-    agent: Agent, envs: gym.vector.VectorEnv, mode: ActMode, episodes: int, seed: int = EVAL_SEED
+    agent: Agent,
+    envs: gym.vector.VectorEnv,
+    mode: ActMode,
+    episodes: int,
+    seed: int = EVAL_SEED,
+    k: int | None = None,
 ) -> float:
     """The success rate of `evaluate_episodes` (same arguments)."""
-    return float(evaluate_episodes(agent, envs, mode, episodes, seed).mean())
+    return float(evaluate_episodes(agent, envs, mode, episodes, seed, k).mean())
 
 
 def evaluate_episodes(
-    agent: Agent, envs: gym.vector.VectorEnv, mode: ActMode, episodes: int, seed: int = EVAL_SEED
+    agent: Agent,
+    envs: gym.vector.VectorEnv,
+    mode: ActMode,
+    episodes: int,
+    seed: int = EVAL_SEED,
+    k: int | None = None,
 ) -> npt.NDArray[np.int64]:
     """Success (0 / 1) of each episode from seed `seed + i`, i < `episodes`, no push.
 
@@ -429,8 +439,9 @@ def evaluate_episodes(
         mode: Act mode, e.g. "prior_only" or "best_of_n".
         episodes: Number of episodes.
         seed: Seed of episode 0.
+        k: Candidates per best-of-N act (None: the agent's `act.k`).
     """
-    return evaluate_recorded(agent, envs, mode, episodes, 0, seed)[0]
+    return evaluate_recorded(agent, envs, mode, episodes, 0, seed, k)[0]
 
 
 def evaluate_recorded(
@@ -440,6 +451,7 @@ def evaluate_recorded(
     episodes: int,
     record: int,
     seed: int = EVAL_SEED,
+    k: int | None = None,
 ) -> tuple[npt.NDArray[np.int64], list[npt.NDArray[np.float32]]]:
     """`evaluate_episodes`, plus the actions the first `record` episodes executed.
 
@@ -452,7 +464,7 @@ def evaluate_recorded(
         for i < min(`record`, `episodes`).
     """
     log = _ActionLog(envs) if record > 0 else None
-    runner = VectorRunner(log or envs, agent, mode=mode, push=False, act_seed=0)
+    runner = VectorRunner(log or envs, agent, mode=mode, k=k, push=False, act_seed=0)
     n, outcomes, actions = envs.num_envs, [], []
     for start in range(0, episodes, n):
         want = min(n, episodes - start)

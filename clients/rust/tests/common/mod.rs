@@ -2,9 +2,8 @@
 //! services that print `listening on ADDR`.
 #![allow(dead_code)]
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 /// The `dice` binary, or a panic that says how to build it.
@@ -48,52 +47,18 @@ impl Drop for Scratch {
 }
 
 /// A running `dice` service, killed on drop.
-pub struct Service {
-    pub child: Child,
-    pub addr: String,
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
+pub type Service = dice_client::ServiceProcess;
 
 /// Starts `dice <args>` and waits for its `listening on ADDR` line; stderr goes to `log`.
 pub fn spawn_service(args: &[&str], log: &Path) -> Service {
     let stderr = std::fs::File::create(log).expect("create log file");
-    let mut child = Command::new(dice_bin())
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(stderr)
-        .spawn()
-        .unwrap_or_else(|e| panic!("spawning dice {args:?}: {e}"));
-    let stdout = child.stdout.take().expect("piped stdout");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut lines = BufReader::new(stdout).lines();
-        let _ = tx.send(lines.next());
-        // Keep draining so the service never blocks on a full pipe.
-        for _ in lines {}
-    });
-    let mut service = Service {
-        child,
-        addr: String::new(),
-    };
-    let line = match rx.recv_timeout(Duration::from_secs(120)) {
-        Ok(Some(Ok(line))) => line,
-        other => panic!(
-            "dice {args:?} printed no `listening on` line ({other:?}); its log {}:\n{}",
+    let mut cmd = Command::new(dice_bin());
+    cmd.args(args).stderr(stderr);
+    Service::spawn(cmd, Duration::from_secs(120)).unwrap_or_else(|e| {
+        panic!(
+            "dice {args:?}: {e}; its log {}:\n{}",
             log.display(),
             std::fs::read_to_string(log).unwrap_or_default()
-        ),
-    };
-    service.addr = line
-        .strip_prefix("listening on ")
-        .unwrap_or_else(|| panic!("dice {args:?}: expected `listening on ADDR`, got {line:?}"))
-        .trim()
-        .to_string();
-    service
+        )
+    })
 }

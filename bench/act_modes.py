@@ -1,0 +1,129 @@
+"""Where a finetuned policy's success comes from: the prior, the residual, or the selection.
+
+Loads the last checkpoint of a `dice-rl finetune` run folder into a local `dice serve` and
+evaluates it on the run's fixed evaluation seeds (1,000,000 + i, the seeds of every
+evaluation in the run) in each act mode:
+
+- `prior_only`: the frozen prior, one latent (the run's prior, on the same seeds);
+- `residual`: prior plus residual, one latent (what the residual adds on its own);
+- `best_of_n` at each `--k`: K latents, the candidate with the highest min-over-heads Q
+  (what choosing among candidates adds, and whether more candidates would add more).
+
+Every mode sees the same episodes (seeded resets, seeded act calls), so the differences
+are paired. Prints a table, writes JSON and a bar chart with binomial standard errors.
+
+    python bench/act_modes.py runs/lift-40k-s2 --episodes 100 --k 1 4 16 64 \\
+        --out bench/results/lift-40k-s2-act-modes.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from dice_rl import Agent, launch_server
+from dice_rl.client import ActMode
+from dice_rl.finetune import EVAL_SEED, _make_envs, evaluate_episodes
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    p.add_argument("run", type=Path, help="a `dice-rl finetune` output folder")
+    p.add_argument(
+        "--episodes", type=int, default=100, help="evaluation episodes per mode"
+    )
+    p.add_argument(
+        "--k", type=int, nargs="+", default=[1, 4, 16, 64], help="best-of-N sizes"
+    )
+    p.add_argument("--num-envs", type=int, default=4, help="parallel evaluation envs")
+    p.add_argument(
+        "--checkpoint", default=None, help="checkpoint name (default: the run's last)"
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="JSON path (a PNG is written beside)"
+    )
+    args = p.parse_args(argv)
+    if args.episodes < 1 or min(args.k) < 1 or args.num_envs < 1:
+        raise SystemExit("--episodes, --k and --num-envs must be >= 1")
+    state = json.loads((args.run / "state.json").read_text())
+    task, checkpoint = state["task"], args.checkpoint or state["checkpoint"]
+    out = args.out or args.run / "act_modes.json"
+    modes: list[tuple[str, ActMode, int | None]] = [
+        ("prior_only", "prior_only", None),
+        ("residual", "residual", None),
+    ] + [(f"best_of_{k}", "best_of_n", k) for k in args.k]
+    rows: list[dict[str, Any]] = []
+    with (args.run / "act_modes.log").open("a") as log_file:
+        server = launch_server(args.run / "server", threads=2, stderr=log_file)
+    envs = _make_envs(task, min(args.num_envs, args.episodes), args.num_envs > 1)
+    try:
+        with Agent.create(server.address, checkpoint=checkpoint) as agent:
+            for label, mode, k in modes:
+                t0 = time.perf_counter()
+                outcomes = evaluate_episodes(
+                    agent, envs, mode, args.episodes, EVAL_SEED, k
+                )
+                rate = float(outcomes.mean())
+                se = float(np.sqrt(rate * (1 - rate) / len(outcomes)))
+                rows.append({
+                    "mode": label, "act_mode": mode, "k": k, "success": rate, "se": se,
+                    "episodes": len(outcomes), "outcomes": outcomes.tolist(),
+                    "wall_s": round(time.perf_counter() - t0, 1),
+                })  # fmt: skip
+                print(
+                    f"{label:<12} {rate:.3f} +- {se:.3f}  ({rows[-1]['wall_s']} s)",
+                    flush=True,
+                )
+    finally:
+        envs.close()
+        server.close()
+    base = rows[0]["outcomes"]
+    for row in rows:  # paired with the prior: episodes won and lost on the same seeds
+        row["won_vs_prior"] = int(sum(a > b for a, b in zip(row["outcomes"], base)))
+        row["lost_vs_prior"] = int(sum(a < b for a, b in zip(row["outcomes"], base)))
+    report = {
+        "run": str(args.run), "task": task, "checkpoint": checkpoint,
+        "eval_seed": EVAL_SEED, "rows": rows,
+    }  # fmt: skip
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=1) + "\n")
+    _plot(out.with_suffix(".png"), report)
+    print(json.dumps({r["mode"]: r["success"] for r in rows}))
+    return 0
+
+
+def _plot(path: Path, report: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = report["rows"]
+    fig, ax = plt.subplots(figsize=(1.2 * len(rows) + 2, 3.6))
+    x = np.arange(len(rows))
+    ax.bar(x, [r["success"] for r in rows], yerr=[r["se"] for r in rows], capsize=4)
+    ax.set_xticks(x, [r["mode"] for r in rows])
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel(f"success ({rows[0]['episodes']} fixed seeds)")
+    ax.set_title(f"{report['task']}: {report['checkpoint']}", fontsize=9)
+    for i, r in enumerate(rows):
+        ax.text(
+            i,
+            min(r["success"] + r["se"] + 0.02, 1.0),
+            f"{r['success']:.2f}",
+            ha="center",
+        )
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
