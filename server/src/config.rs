@@ -712,6 +712,17 @@ impl Config {
     pub fn chunk_dim(&self) -> usize {
         self.task.horizon * self.task.act_dim
     }
+
+    /// Proposals per state a client sends with every demo and pushed step: the replay's
+    /// `proposal_cache` (M) when the prior is external, else 0 (a server-side prior makes
+    /// its own when an episode is committed). The one home of that rule.
+    pub fn client_proposals(&self) -> usize {
+        if self.prior.kind == PriorKind::External {
+            self.replay.proposal_cache
+        } else {
+            0
+        }
+    }
 }
 
 /// Recursively merges `over` into `base` (tables merge, everything else replaces).

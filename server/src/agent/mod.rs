@@ -435,11 +435,7 @@ impl Agent {
         // Server-side priors get their proposals at commit (one prior call per episode);
         // an external prior's come with every pushed step.
         let stager = EpisodeStager::new(&replay::ReplayConfig {
-            proposals: if cfg.prior.kind == PriorKind::External {
-                rcfg.proposals
-            } else {
-                0
-            },
+            proposals: cfg.client_proposals(),
             ..rcfg.clone()
         })?;
         let batch = Batch::new(&rcfg, l.batch_size);

@@ -1,7 +1,7 @@
 //! Tensors on the wire <-> host vectors, with validation against the expected shape.
 //! Every error names the field, what was expected and what arrived.
 
-use crate::config::{Config, PriorKind};
+use crate::config::Config;
 use crate::error::{DiceError, Result};
 use crate::host::durable::{KIND_DEMOS, KIND_PUSH};
 use crate::host::handle::{AgentHandle, PushedStep};
@@ -195,11 +195,7 @@ impl Dims {
             obs: cfg.task.obs_dim,
             act: cfg.task.act_dim,
             horizon: cfg.task.horizon,
-            proposals: if cfg.prior.kind == PriorKind::External {
-                cfg.replay.proposal_cache
-            } else {
-                0
-            },
+            proposals: cfg.client_proposals(),
         }
     }
 }
