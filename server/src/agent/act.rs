@@ -351,4 +351,70 @@ mod tests {
         assert_eq!(at(10.0, 99), ActMode::Residual);
         assert_eq!(at(10.0, 100), ActMode::BestOfN);
     }
+
+    #[test]
+    fn check_request_names_the_field_that_breaks_a_rule() {
+        let server_side = Config::resolve("builtin", &[]).unwrap();
+        let external = Config::resolve(
+            "builtin",
+            &[
+                r#"prior.kind="external""#.into(),
+                "replay.proposal_cache=2".into(),
+            ],
+        )
+        .unwrap();
+        let (o, c) = (server_side.task.obs_dim, server_side.chunk_dim());
+        let obs = vec![0.0; 2 * o];
+        let z = vec![0.0; 2 * 3 * c];
+        let req = |obs: &[f32], k, latents: Option<Latents<'static>>| ActRequest {
+            obs: obs.to_vec().into(),
+            mode: ActMode::BestOfN,
+            k: Some(k),
+            seed: None,
+            return_candidates: false,
+            latents,
+        };
+        let with = |z: &[f32], base: Option<&[f32]>| {
+            Some(Latents {
+                z: z.to_vec().into(),
+                base: base.map(|b| b.to_vec().into()),
+            })
+        };
+        let field = |cfg: &Config, r: &ActRequest<'_>| match check_request(cfg, r) {
+            Err(DiceError::InvalidArgument { field, .. }) => field,
+            other => panic!("expected an invalid argument, got {other:?}"),
+        };
+        assert_eq!(
+            check_request(&server_side, &req(&obs, 3, None)).unwrap(),
+            (2, 3)
+        );
+        assert_eq!(
+            check_request(&server_side, &req(&obs, 3, with(&z, None))).unwrap(),
+            (2, 3)
+        );
+        assert_eq!(field(&server_side, &req(&obs[1..], 3, None)), "obs");
+        assert_eq!(field(&server_side, &req(&obs, 0, None)), "k");
+        assert_eq!(
+            field(&server_side, &req(&obs, 3, with(&z[1..], None))),
+            "noise"
+        );
+        // Base chunks exactly with an external prior.
+        assert_eq!(
+            field(&server_side, &req(&obs, 3, with(&z, Some(&z)))),
+            "base_chunks"
+        );
+        assert_eq!(field(&external, &req(&obs, 3, None)), "base_chunks");
+        assert_eq!(
+            field(&external, &req(&obs, 3, with(&z, None))),
+            "base_chunks"
+        );
+        assert_eq!(
+            field(&external, &req(&obs, 3, with(&z, Some(&z[c..])))),
+            "base_chunks"
+        );
+        assert_eq!(
+            check_request(&external, &req(&obs, 3, with(&z, Some(&z)))).unwrap(),
+            (2, 3)
+        );
+    }
 }
