@@ -1,7 +1,9 @@
-"""`dice_rl.analyze` / `dice-rl analyze`: coverage, bad-sample entropy, sharpening, sweeps.
+"""`dice_rl.analyze` / `dice-rl analyze`: coverage, bad-sample entropy, sharpening, sweeps,
+contraction.
 
 The pure helpers against hand computations, the critic metrics on a real agent over
-loopback, and the rollout sweep of pretraining checkpoints against `dice serve-env`.
+loopback, the rollout sweep of pretraining checkpoints against `dice serve-env`, and the
+contraction of nearby starts on robosuite Lift (a tiny lift agent, a few steps).
 """
 
 from __future__ import annotations
@@ -19,9 +21,12 @@ import pytest
 
 import dice_rl
 from dice_rl import analyze as an
+from dice_rl import finetune as ft
+from dice_rl import tasks
 from dice_rl._proto.dice.v1 import agent_pb2, agent_pb2_grpc
 from dice_rl.cli import main
 from dice_rl.client import open_channel
+from dice_rl.expert_rollout import rollout
 
 from conftest import builtin_expert, new_agent, serve_builtin_env
 
@@ -143,9 +148,10 @@ def test_samples_are_the_prior_from_the_given_latents_with_the_acting_reduction(
     assert prior.q_heads.shape == (5, 12, 8)  # the builtin preset's 5 critic heads
     # `q` is the min over heads (learner.reduction = "min"), as best-of-N scores.
     np.testing.assert_allclose(an.reduce_heads(prior.q_heads, "min"), prior.q, rtol=1e-6)
-    # Batching does not change the samples; the latents choose them.
+    # Batching does not change the samples (up to float rounding: a 1-row and a 96-row
+    # GEMM may take different kernels, e.g. on AMD CPUs); the latents choose them.
     one = trained.act(anchors.obs[3], mode="prior_only", noise=z[3, 5][None, None])
-    np.testing.assert_array_equal(one.chunks[0], prior.chunks[3, 5])
+    np.testing.assert_allclose(one.chunks[0], prior.chunks[3, 5], rtol=1e-5, atol=1e-6)
     assert not np.allclose(prior.chunks, fine.chunks)  # the residual is not zero
 
 
@@ -366,3 +372,196 @@ def test_the_rollout_estimator_counts_successes_and_keeps_first_chunks(builtin_e
     assert not success.any()
     ent, per = an.bad_entropy(first, ~success)
     assert ent == 0.0 and per == [0.0, 0.0, 0.0]  # identical (zero) first chunks
+
+
+# -- contraction --------------------------------------------------------------------
+
+LIFT = "robosuite/lift"
+# A tiny lift agent: the contraction needs a robosuite simulator (the builtin task's state
+# lives in the Rust env service, which cannot be perturbed).
+TINY_LIFT = {
+    "seed": 0, "pretrain.steps": 10, "pretrain.batch_size": 32, "prior.width": 16,
+    "prior.blocks": 1, "actor.hidden": [16, 16], "critic.hidden": [16, 16],
+    "critic.ensemble_size": 2, "act.k": 4, "actor.zero_init": False,
+}  # fmt: skip
+
+
+def test_contraction_curve_matches_a_hand_computation() -> None:
+    # |a_t - b_t|^2 = 1, 4, 0 (the longer trajectory is cut to the shorter one).
+    a = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [9.0, 9.0]])
+    b = np.array([[1.0, 0.0], [1.0, 2.0], [0.0, 0.0]])
+    assert an.squared_distances(a, b).tolist() == [1.0, 4.0, 0.0]
+    assert an.contraction_curve(a, b).tolist() == [1.0, 4.0, 0.0]
+    # Min-max normalised to [-1, 1]: x -> x - 1 and y -> y / 2 - 1 on these bounds, so the
+    # y gap of 2 counts 1; a constant coordinate (range < 1e-6) maps to 0 and drops out.
+    low, high = np.array([0.0, 0.0]), np.array([2.0, 4.0])
+    assert an.contraction_curve(a[:2], b[:2], low, high).tolist() == [1.0, 1.0]
+    flat = np.array([2.0, 0.0])
+    assert an.contraction_curve(a[:2], b[:2], low, flat).tolist() == [1.0, 0.0]
+    # c(0) is exactly 1 by construction.
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        x, y = rng.normal(size=(2, 5, 19)) * rng.uniform(1e-6, 1e3)
+        assert an.contraction_curve(x, y)[0] == 1.0
+    # Identical starts: no division by zero, an error naming the field.
+    with pytest.raises(ValueError, match=r"^starts: expected \|s_0 - s'_0\|\^2 > 0"):
+        an.contraction_curve(a, a)
+    with pytest.raises(ValueError, match=r"^starts: .* got 0.0"):
+        an.contraction_curve(a[:2], [[0.0, 5.0], [1.0, 1.0]], low, np.array([2.0, 0.0]))
+    # Per t over the pairs that reach it: counts, mean, median, interquartile range.
+    s = an.summarize_curves([[1.0, 0.5, 0.25], [1.0, 2.0], [1.0]], 3)
+    assert s["count"] == [3, 2, 1, 0]
+    assert s["mean"][:3] == [1.0, 1.25, 0.25] and s["median"][:3] == [1.0, 1.25, 0.25]
+    assert (s["q25"][1], s["q75"][1]) == (0.875, 1.625)  # numpy's linear percentiles
+    assert all(math.isnan(s[k][3]) for k in ("mean", "median", "q25", "q75"))
+
+
+def test_observation_bounds_are_the_agents_the_demos_or_none(trained, demos) -> None:
+    info = trained.describe()
+    assert not info.obs_spec.low  # the server reports no observation bounds (yet): raw
+    assert an.observation_bounds(info, demos) == (None, None, "raw")
+    low, high, source = an.observation_bounds(info, demos, "demos")
+    every = np.concatenate([ep.obs for ep in demos])
+    assert source == "demos"
+    np.testing.assert_array_equal(low, every.min(0))
+    np.testing.assert_array_equal(high, every.max(0))
+    spec = agent_pb2.AgentInfo()
+    spec.obs_spec.shape[:] = [-1, 2]
+    spec.obs_spec.low[:], spec.obs_spec.high[:] = [0.0, 1.0], [2.0, 3.0]
+    low, high, source = an.observation_bounds(spec, demos)
+    assert source == "obs_spec" and low.tolist() == [0.0, 1.0] and high.tolist() == [2.0, 3.0]
+    assert an.observation_bounds(spec, demos, "raw") == (None, None, "raw")
+    with pytest.raises(ValueError, match=r"^bounds: 'demos' needs demonstrations, got none"):
+        an.observation_bounds(info, [], "demos")
+    with pytest.raises(ValueError, match=r"^bounds: expected one of \['agent', 'demos', 'raw'\]"):
+        an.observation_bounds(info, demos, "obs")
+
+
+@pytest.fixture(scope="module")
+def lift_env() -> Iterator[gym.Env]:
+    env = ft._quiet_env(LIFT)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def lift_agent(server, lift_env) -> Iterator[tuple[dice_rl.Agent, list[dice_rl.Episode]]]:
+    """A tiny pretrained lift agent and its 2 clean expert demos."""
+    expert = tasks.make_expert(LIFT, 0.0)
+    lift_demos = [rollout(lift_env, expert, seed)[0] for seed in range(2)]
+    agent = dice_rl.Agent.create(server.address, "lift", TINY_LIFT)
+    agent.upload_demos(lift_demos)
+    agent.pretrain(progress=False)
+    yield agent, lift_demos
+    agent.delete()
+
+
+def test_a_perturbed_start_is_the_reset_moved_by_delta(lift_env, builtin_envs, trained) -> None:
+    sim = lift_env.unwrapped._sim
+    init = np.array(sim.robots[0].init_qpos)
+    action = np.array([0.5, -0.3, 0.2, 0.0, 0.0, 0.1, -1.0], np.float32)
+
+    def episode(obs0: np.ndarray) -> np.ndarray:
+        return np.array([obs0, *[lift_env.step(action)[0] for _ in range(4)]])
+
+    plain = episode(lift_env.reset(seed=7)[0])
+    same = an.reset_perturbed(lift_env, seed=7, delta=0.0, rng=np.random.default_rng(1))
+    np.testing.assert_array_equal(episode(same), plain)  # delta 0: exactly the reset's episode
+    moved = an.reset_perturbed(lift_env, seed=7, delta=0.01, rng=np.random.default_rng(1))
+    again = an.reset_perturbed(lift_env, seed=7, delta=0.01, rng=np.random.default_rng(1))
+    np.testing.assert_array_equal(moved, again)
+    diff = np.abs(moved - plain[0])
+    assert diff[0:3].max() > 1e-4 and diff[9:11].min() > 0  # the arm (eef) and the cube x, y
+    assert diff[7:9].max() == 0 and diff[11] == 0  # the fingers and the cube's height stay
+    assert diff.max() < 0.1
+    # Only that reset is changed: the robot's init_qpos and the env's reset are restored.
+    np.testing.assert_array_equal(sim.robots[0].init_qpos, init)
+    assert "_reset_internal" not in vars(sim)
+    np.testing.assert_array_equal(lift_env.reset(seed=7)[0], plain[0])
+    # An env whose simulator state cannot be set: refused, naming the task.
+    with pytest.raises(ValueError, match=r"^task: 'builtin' cannot be perturbed"):
+        an.contraction(None, "builtin", env=builtin_envs.envs[0], pairs=1, policies=["expert"])
+    # An agent of another task.
+    with pytest.raises(ValueError, match=r"^task: 'robosuite/lift' has obs_dim 19 and act_dim 7, "
+                       r"expected the agent's 6 and 2"):  # fmt: skip
+        an.contraction(trained, LIFT, env=lift_env, pairs=1)
+
+
+def test_contraction_on_lift_has_one_curve_per_policy_from_c0_1(lift_agent, lift_env) -> None:
+    agent, lift_demos = lift_agent
+    kw = {"env": lift_env, "pairs": 2, "steps": 6, "demos": lift_demos, "bounds": "demos"}
+    result = an.contraction(agent, LIFT, **kw)
+    assert list(result["policies"]) == ["prior", "finetuned", "residual", "expert"]
+    assert result["reset_seeds"] == [an.RESET_SEED, an.RESET_SEED + 1]
+    assert (result["pairs"], result["steps"], result["delta"]) == (2, 6, an.CONTRACTION_DELTA)
+    assert result["normalisation"] == "demos" and result["t"] == list(range(7))
+    assert len(result["start_sq_distance"]) == 2 and min(result["start_sq_distance"]) > 0
+    assert result["skipped_pairs"] == []
+    modes = {name: rec["mode"] for name, rec in result["policies"].items()}
+    assert modes == {
+        "prior": "prior_only", "finetuned": "best_of_n", "residual": "residual",
+        "expert": "scripted expert",
+    }  # fmt: skip
+    for rec in result["policies"].values():
+        assert rec["count"] == [2] * 7  # no episode ends within 6 steps
+        assert rec["mean"][0] == rec["median"][0] == rec["q25"][0] == rec["q75"][0] == 1.0
+        assert all(v > 0 for v in rec["median"])
+        assert [e["steps"] for e in rec["episodes"]] == [[6, 6], [6, 6]]
+    # Same seeds, same latents: the same numbers.
+    prior = an.contraction(agent, LIFT, policies=["prior"], **kw)["policies"]["prior"]
+    assert prior == result["policies"]["prior"]
+    # Bad arguments name themselves; identical starts (delta 0) are refused.
+    with pytest.raises(ValueError, match=r"^delta: expected a finite number > 0, got 0"):
+        an.contraction(agent, LIFT, **{**kw, "delta": 0.0})
+    with pytest.raises(ValueError, match=r"^pairs: expected an integer >= 1, got 0"):
+        an.contraction(agent, LIFT, **{**kw, "pairs": 0})
+    with pytest.raises(ValueError, match=r"^policies: expected distinct names"):
+        an.contraction(agent, LIFT, policies=["prior", "best"], **kw)
+
+
+def test_the_cli_writes_the_contraction_of_a_finetune_run(
+    server, lift_agent, tmp_path: Path, capsys
+) -> None:
+    agent, lift_demos = lift_agent
+    agent.save("analyze-lift")
+    run = tmp_path / "run"
+    shutil.copytree(server.data_dir / "checkpoints" / "analyze-lift",
+                    run / "server" / "checkpoints" / "analyze-lift")  # fmt: skip
+    (run / "state.json").write_text(json.dumps({"checkpoint": "analyze-lift", "task": LIFT}))
+    dice_rl.save_episodes(run / "demos.pb", lift_demos)
+    argv = ["analyze", "--run", str(run), "--no-critic", "--contraction-pairs", "1"]
+    argv += ["--contraction-steps", "4", "--contraction-policies", "prior,expert", "--quiet"]
+    assert main(argv) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["contraction"]["prior"]["t"] == 4
+    assert summary["contraction"]["expert"]["count"] == 1
+    result = json.loads((run / "analysis" / "analysis.json").read_text())
+    part = result["contraction"]
+    assert "critic" not in result and part["task"] == LIFT  # the run's task
+    # The agent reports no observation bounds: raw observations, and the JSON says so.
+    assert (part["pairs"], part["steps"], part["normalisation"]) == (1, 4, "raw")
+    assert "raw observations" in part["normalisation_definition"]
+    assert list(part["policies"]) == ["prior", "expert"]
+    assert part["policies"]["prior"]["median"][0] == 1.0
+    png = (run / "analysis" / "contraction.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not (run / "analysis" / "sharpening.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--task", LIFT, "--contraction-delta", "0"],
+         "--contraction-delta: expected a finite number > 0, got 0.0"),
+        (["--task", LIFT, "--contraction-policies", "prior,bogus"],
+         "--contraction-policies: expected distinct names of ['prior', 'finetuned'"),
+        ([], "--contraction-pairs: needs --task"),
+        (["--task", LIFT, "--contraction-bounds", "demos"],
+         "--contraction-bounds: 'demos' needs --demos (or --run's demos.pb)"),
+    ],
+)  # fmt: skip
+def test_the_cli_names_a_bad_contraction_flag(trained, tmp_path, capsys, extra, message) -> None:
+    argv = ["analyze", "--server", trained.address, "--agent", trained.agent_id, "--no-critic"]
+    argv += ["--contraction-pairs", "1", "--out", str(tmp_path), "--quiet", *extra]
+    assert main(argv) == 2
+    assert f"dice-rl: error: {message}" in capsys.readouterr().err

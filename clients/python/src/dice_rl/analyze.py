@@ -1,7 +1,8 @@
-r"""`dice-rl analyze`: will this prior finetune? Coverage, bad-sample entropy, sharpening.
+r"""`dice-rl analyze`: will this prior finetune? Coverage, BadEnt, sharpening, contraction.
 
-The finetunability analyses of the DICE-RL paper (its section on pretraining choices),
-measured on an agent of a dice server. Definitions, as implemented:
+The finetunability analyses of the DICE-RL paper (its section on pretraining choices) and
+its contraction analysis, measured on an agent of a dice server. Definitions, as
+implemented:
 
 - **Anchors** are demonstration states: every `anchor_every`-th state `s_t` (t = 0,
   anchor_every, ...) of every demonstration, each demo first cut at its first positive
@@ -54,9 +55,40 @@ succeeds, BadCov its complement; BadEnt the entropy (as above) of the first chun
 failed rollouts of each reset seed, over the seeds with at least 2 failures. The agent's
 prior is restored afterwards (found by comparing the prior's chunks on fixed latents).
 
+**Contraction** (rollouts on a robosuite task, `contraction`): does a policy bring nearby
+starts together?
+
+- **Pairs of starts**: pair i (i < `pairs`) starts at s_0 = `reset(seed=reset_seed + i)`
+  (`RESET_SEED + i` by default, apart from `finetune`'s seeds 1,000,000 + i and
+  2,000,000 + i) and at s'_0, the same reset perturbed (`reset_perturbed`): `N(0, delta^2)`
+  noise (default `delta` 0.01), drawn with `np.random.default_rng([seed, 4, i])`, added to
+  every arm joint of the robot's `init_qpos` for that reset (rad; robosuite's own joint
+  noise from the seed comes on top, and its controllers start there) and to the x, y (m)
+  and the yaw about world z (rad) of every free joint (the objects), inside robosuite's
+  reset, before it forwards the simulator and reads the observations. The objects'
+  heights and other rotations, the gripper fingers and all velocities are kept.
+- **Same randomness**: each policy runs from s_0 and from s'_0 for up to `steps` env steps
+  (default: the task's horizon). `prior` (act mode `prior_only`), `finetuned` (`best_of_n`,
+  the evaluation mode, K = `act.k`) and `residual` act on latents `z ~ N(0, I)` of shape
+  [ceil(steps / h), K, h, A] from `np.random.default_rng([seed, 3, i])`: act call j (at
+  step j*h) of both rollouts gets `z[j]` (all K candidates for best-of-N, the first one
+  otherwise), each chunk clipped to the action space. `expert` is the task's scripted
+  expert (`tasks.make_expert`) with noise std `expert_noise` (default 0: the clean
+  expert), its noise seeded `reset_seed + i` in both rollouts.
+- **c(t)** `= |n(s_t) - n(s'_t)|^2 / |n(s_0) - n(s'_0)|^2` on the env's observation vectors,
+  for t = 0 .. T, T = `steps` or the step at which the first of the two episodes ends
+  (success or time limit); c(0) = 1. `n` is the identity (`"raw"`: the agent reports no
+  observation bounds, and its policies see raw observations) unless the agent reports
+  bounds (`"obs_spec"`) or `bounds="demos"` asks for the demos' per-coordinate min / max;
+  then `n(x) = 2 (x - lo) / (hi - lo) - 1`, a coordinate of range < 1e-6 mapping to 0. A
+  pair whose starts are at distance 0 is skipped (and listed). Per policy and t, over the
+  pairs whose curve reaches t: their count, mean, median and quartiles. c(t) < 1: the
+  policy contracts.
+
 Files under OUT: `analysis.json` (every number, the settings, which estimator),
-`sharpening.png` (DeltaV vs DeltaH), and with a sweep `sweep.png` (GoodCov / BadCov bars
-and BadEnt per checkpoint). Same agent, demos, env and seed: the same JSON.
+`sharpening.png` (DeltaV vs DeltaH), with a sweep `sweep.png` (GoodCov / BadCov bars and
+BadEnt per checkpoint), and with the contraction `contraction.png` (median c(t) per policy,
+log scale, interquartile band). Same agent, demos, env and seed: the same JSON.
 
 Example:
     .. code-block:: console
@@ -64,6 +96,7 @@ Example:
         $ dice-rl analyze --run runs/lift-40k-s0          # a finetuned run's last checkpoint
         $ dice-rl analyze --server 127.0.0.1:50051 --agent fresh --demos demos.pb \
               --checkpoints 1000,2000,3000 --task robosuite/lift --out analysis
+        $ dice-rl analyze --run runs/lift-40k-s0 --no-critic --contraction-pairs 16
 
     >>> import numpy as np
     >>> round(histogram_entropy(np.array([[-1.0], [1.0]])), 4)  # two bins, half each
@@ -100,6 +133,10 @@ else:  # pragma: no cover - Python 3.10
 __all__ = [
     "ALPHA",
     "BINS",
+    "BOUNDS",
+    "CONTRACTION_DELTA",
+    "CONTRACTION_POLICIES",
+    "POLICY_MODES",
     "RESET_SEED",
     "Anchors",
     "PolicySamples",
@@ -109,19 +146,27 @@ __all__ = [
     "analyze",
     "bad_entropy",
     "chunk_rewards",
+    "contraction",
+    "contraction_curve",
     "critic_metrics",
     "good_indicator",
     "histogram_entropy",
     "kept_steps",
     "mc_returns",
     "normalize_chunks",
+    "normalize_obs",
+    "observation_bounds",
+    "plot_contraction",
     "plot_sharpening",
     "plot_sweep",
     "policy_samples",
     "reduce_heads",
+    "reset_perturbed",
     "run",
     "select_anchors",
     "sharpening",
+    "squared_distances",
+    "summarize_curves",
     "sweep_checkpoints",
 ]
 
@@ -759,6 +804,473 @@ def sweep_checkpoints(
     }
 
 
+# -- contraction --------------------------------------------------------------------
+
+CONTRACTION_DELTA = 0.01
+"""Default std of the start perturbation: rad on the arm joints and the object yaws, m on the
+object x / y positions."""
+CONTRACTION_POLICIES = ("prior", "finetuned", "residual", "expert")
+"""The policies `contraction` rolls out by default (`POLICY_MODES` for the agent's)."""
+POLICY_MODES: dict[str, ActMode] = {
+    "prior": "prior_only", "finetuned": "best_of_n", "residual": "residual",
+}  # fmt: skip
+"""The act mode of each agent policy; `expert` is the task's scripted expert."""
+
+
+def _check_positive(value: float, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{name}: expected a number > 0, got {value!r}")
+    if not math.isfinite(float(value)) or value <= 0:
+        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
+    return float(value)
+
+
+BOUNDS = ("agent", "demos", "raw")
+"""Which bounds normalise the contraction distance (`observation_bounds`)."""
+
+
+def observation_bounds(
+    info: agent_pb2.AgentInfo | None,
+    demos: Sequence[Episode] | None = None,
+    which: str = "agent",
+) -> tuple[Array | None, Array | None, str]:
+    """Per-coordinate bounds [obs_dim] of the contraction distance, and their source.
+
+    `which="agent"`: `info.obs_spec.low/high` when the server reports them (source
+    `"obs_spec"`; it does not at present, and its policies see raw observations), else none
+    (`"raw"`); `"demos"`: the min / max over every observation of `demos` (`"demos"`);
+    `"raw"`: none.
+
+    Raises:
+        ValueError: `which` is unknown, or `"demos"` without demos.
+    """
+    if which not in BOUNDS:
+        raise ValueError(f"bounds: expected one of {list(BOUNDS)}, got {which!r}")
+    if which == "demos":
+        if not demos:
+            raise ValueError("bounds: 'demos' needs demonstrations, got none")
+        obs = np.concatenate([np.asarray(ep.obs, np.float64) for ep in demos])
+        return obs.min(0), obs.max(0), "demos"
+    if which == "agent" and info is not None:
+        spec = info.obs_spec
+        o = int(spec.shape[-1])
+        if len(spec.low) == o and len(spec.high) == o:
+            return np.asarray(spec.low, np.float64), np.asarray(spec.high, np.float64), "obs_spec"
+    return None, None, "raw"
+
+
+def normalize_obs(obs: npt.ArrayLike, low: Array | None, high: Array | None) -> Array:
+    """Observations [..., obs_dim] min-max mapped to [-1, 1]: `2 (x - lo) / (hi - lo) - 1`.
+
+    A coordinate whose range is below 1e-6 maps to 0; without bounds (`low` None) the
+    observations are returned as float64.
+    """
+    x = np.asarray(obs, dtype=np.float64)
+    return x if low is None or high is None else normalize_chunks(x, low, high)
+
+
+def squared_distances(
+    a: npt.ArrayLike, b: npt.ArrayLike, low: Array | None = None, high: Array | None = None
+) -> npt.NDArray[np.float64]:
+    """`|n(a_t) - n(b_t)|^2` for t < min(len(a), len(b)); n is `normalize_obs`.
+
+    Example:
+        >>> squared_distances([[0, 0], [1, 0]], [[1, 0], [1, 2], [5, 5]]).tolist()
+        [1.0, 4.0]
+    """
+    xa, xb = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    n = min(len(xa), len(xb))
+    diff = normalize_obs(xa[:n], low, high) - normalize_obs(xb[:n], low, high)
+    return np.square(diff).sum(axis=-1)
+
+
+def contraction_curve(
+    a: npt.ArrayLike, b: npt.ArrayLike, low: Array | None = None, high: Array | None = None
+) -> npt.NDArray[np.float64]:
+    """`c(t) = |n(a_t) - n(b_t)|^2 / |n(a_0) - n(b_0)|^2` for t < min(len(a), len(b)).
+
+    c(0) is 1 exactly (a finite non-zero number over itself).
+
+    Raises:
+        ValueError: The starts are identical (after normalisation): c is undefined.
+
+    Example:
+        >>> contraction_curve([[0, 0], [1, 0], [0, 0]], [[1, 0], [1, 2], [0, 0]]).tolist()
+        [1.0, 4.0, 0.0]
+    """
+    d = squared_distances(a, b, low, high)
+    if len(d) == 0 or not d[0] > 0:
+        got = "no rows" if len(d) == 0 else f"{d[0]!r}"
+        raise ValueError(
+            f"starts: expected |s_0 - s'_0|^2 > 0 (distinct starts), got {got}: c(t) is "
+            "undefined for identical starts"
+        )
+    return d / d[0]
+
+
+def summarize_curves(curves: Sequence[npt.ArrayLike], steps: int) -> dict[str, list[Any]]:
+    """Per t = 0 .. steps, the statistics of c(t) over the curves that reach t.
+
+    `count`, `mean`, `median`, `q25` and `q75` (numpy's linear-interpolation percentiles);
+    NaN where no curve reaches t.
+
+    Example:
+        >>> summarize_curves([[1.0, 0.5], [1.0]], 2)["count"]
+        [2, 1, 0]
+    """
+    out: dict[str, list[Any]] = {k: [] for k in ("count", "mean", "median", "q25", "q75")}
+    arrays = [np.asarray(c, np.float64) for c in curves]
+    for t in range(steps + 1):
+        col = np.array([c[t] for c in arrays if len(c) > t])
+        out["count"].append(len(col))
+        if len(col) == 0:
+            for key in ("mean", "median", "q25", "q75"):
+                out[key].append(math.nan)
+            continue
+        q25, q50, q75 = np.percentile(col, [25, 50, 75])
+        out["mean"].append(float(col.mean()))
+        out["median"].append(float(q50))
+        out["q25"].append(float(q25))
+        out["q75"].append(float(q75))
+    return out
+
+
+def _perturbable(env: Any, task: str) -> Any:
+    """The robosuite adapter under `env`, or a ValueError naming the task."""
+    from dice_rl.envs.robosuite import RobosuiteEnv
+
+    adapter = getattr(env, "unwrapped", env)
+    if not isinstance(adapter, RobosuiteEnv):
+        raise ValueError(
+            f"task: {task!r} cannot be perturbed: the contraction sets the simulator state "
+            "of dice_rl.envs.robosuite envs (robosuite/lift, robosuite/can, "
+            f"robosuite/square), got a {type(adapter).__name__}"
+        )
+    if adapter.obs_mode != "state":
+        raise ValueError(
+            f"task: {task!r}: expected a robosuite env with obs='state' (the distance is on "
+            f"the state vector), got obs={adapter.obs_mode!r}"
+        )
+    return adapter
+
+
+def _yaw_wxyz(q: Array, yaw: float) -> Array:
+    """The wxyz quaternion `q` turned by `yaw` about world z (`q_z(yaw) * q`)."""
+    c, s = math.cos(yaw / 2), math.sin(yaw / 2)
+    w, x, y, z = q
+    return np.array([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w])
+
+
+def reset_perturbed(
+    env: Any, *, seed: int, delta: float, rng: np.random.Generator, task: str = ""
+) -> npt.NDArray[np.float32]:
+    """`env.reset(seed=seed)` at a nearby start: N(0, delta^2) on the robot and the objects.
+
+    Draws from `rng`, in this order: for every robot, one value per arm joint of its
+    `init_qpos` (rad), added to `init_qpos` for this reset only, so that robosuite's own
+    reset puts the arm there (its joint noise from the same seed on top, its controllers
+    initialised at that pose); then for every free joint of the model, in joint order (the
+    objects), x, y (m) and a yaw (rad) about world z, added to the placement robosuite just
+    drew, inside its reset (`_reset_internal`, before it forwards the simulator and reads
+    the observations: the observables' sampling clock is the plain reset's). The objects'
+    z, their other rotations, the gripper fingers and every velocity are kept, so the
+    objects still rest on their supports. With `delta = 0` the start is exactly
+    `reset(seed=seed)`'s, and so is the episode.
+
+    Args:
+        env: A `dice_rl.envs.robosuite` env with `obs="state"` (or a wrapper of one).
+        seed: The reset seed.
+        delta: Noise std (>= 0).
+        rng: The generator of the noise.
+        task: Named in the error for an env that cannot be perturbed.
+
+    Returns:
+        The perturbed start's observation (`env.reset`'s).
+
+    Raises:
+        ValueError: `env` is not a robosuite state env (the message names `task`), or
+            `delta` is negative.
+    """
+    adapter = _perturbable(env, task or repr(env))
+    if not math.isfinite(float(delta)) or delta < 0:
+        raise ValueError(f"delta: expected a finite number >= 0, got {delta!r}")
+    import mujoco
+
+    sim_env = adapter._sim
+    robots = list(sim_env.robots)
+    saved = [r.init_qpos for r in robots]
+    shifted = [np.asarray(q, np.float64) + rng.normal(0.0, delta, len(q)) for q in saved]
+    model = sim_env.sim.model._model
+    free = [
+        int(model.jnt_qposadr[j])
+        for j in range(model.njnt)
+        if int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE)
+    ]
+    moves = rng.normal(0.0, delta, (len(free), 3))
+    placed = sim_env._reset_internal  # the env's own (bound) method
+
+    def reset_internal() -> None:
+        placed()
+        qpos = sim_env.sim.data._data.qpos
+        for adr, (dx, dy, yaw) in zip(free, moves, strict=True):
+            qpos[adr] += dx
+            qpos[adr + 1] += dy
+            qpos[adr + 3 : adr + 7] = _yaw_wxyz(qpos[adr + 3 : adr + 7], yaw)
+
+    sim_env._reset_internal = reset_internal
+    try:
+        for robot, q in zip(robots, shifted, strict=True):
+            robot.init_qpos = q
+        obs, _ = env.reset(seed=seed)
+    finally:
+        del sim_env._reset_internal  # the class's method again
+        for robot, q in zip(robots, saved, strict=True):
+            robot.init_qpos = q
+    return np.asarray(obs, np.float32)
+
+
+class _ChunkPolicy:
+    """An agent's act mode with given latents: act call j (at step j*h) uses `z[j]`."""
+
+    def __init__(self, agent: Agent, mode: ActMode, z: Array, low: Array, high: Array) -> None:
+        self.agent, self.mode, self.h = agent, mode, agent.horizon
+        self.z = z if mode == "best_of_n" else z[:, :1]
+        self.low, self.high = low, high
+        self.t, self.chunk = 0, np.zeros((self.h, agent.act_dim), np.float32)
+
+    def start(self, obs: Array) -> None:
+        self.t = 0
+
+    def act(self, obs: Array) -> Array:
+        if self.t % self.h == 0:
+            j = self.t // self.h
+            k = self.z.shape[1] if self.mode == "best_of_n" else None
+            row = np.asarray(obs, np.float32)[None]
+            r = self.agent.act(row, mode=self.mode, k=k, noise=self.z[j][None])
+            self.chunk = np.asarray(r.chunks, np.float32)[0]
+        action = self.chunk[self.t % self.h]
+        self.t += 1
+        return np.clip(action, self.low, self.high).astype(np.float32)
+
+
+class _ExpertPolicy:
+    """The task's scripted expert, its noise seeded with `seed` at every start."""
+
+    def __init__(self, expert: Any, seed: int) -> None:
+        self.expert, self.seed = expert, seed
+
+    def start(self, obs: Array) -> None:
+        self.expert.reset(obs, seed=self.seed)
+
+    def act(self, obs: Array) -> Array:
+        return np.asarray(self.expert.act(obs), np.float32)
+
+
+def _roll(env: Any, obs0: Array, policy: Any, steps: int) -> tuple[Array, bool]:
+    """Observations s_0 .. s_T (T <= steps: the episode may end first) and success."""
+    rows, obs, success = [np.asarray(obs0, np.float64)], obs0, False
+    policy.start(obs0)
+    for _ in range(steps):
+        obs, _, terminated, truncated, _ = env.step(policy.act(obs))
+        rows.append(np.asarray(obs, np.float64))
+        if terminated or truncated:
+            success = bool(terminated)
+            break
+    return np.stack(rows), success
+
+
+def _start_b(env: Any, seed: int, delta: float, rng_seed: list[int], task: str) -> Array:
+    """Start B of a pair: `reset_perturbed` with a fresh `default_rng(rng_seed)`."""
+    rng = np.random.default_rng(rng_seed)
+    return reset_perturbed(env, seed=seed, delta=delta, rng=rng, task=task)
+
+
+def _check_policies(policies: Sequence[str], name: str = "policies") -> list[str]:
+    names = [policies] if isinstance(policies, str) else list(policies)
+    unknown = [p for p in names if p not in CONTRACTION_POLICIES]
+    if not names or unknown or len(set(names)) != len(names):
+        raise ValueError(
+            f"{name}: expected distinct names of {list(CONTRACTION_POLICIES)}, got {names!r}"
+        )
+    return names
+
+
+def contraction(
+    agent: Agent | None,
+    task: str,
+    *,
+    pairs: int,
+    delta: float = CONTRACTION_DELTA,
+    steps: int | None = None,
+    policies: Sequence[str] = CONTRACTION_POLICIES,
+    expert_noise: float = 0.0,
+    bounds: str = "agent",
+    demos: Sequence[Episode] | None = None,
+    env: Any = None,
+    reset_seed: int = RESET_SEED,
+    seed: int = 0,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """The contraction of nearby starts under each policy (module docstring), per step.
+
+    For pair i: start A is `reset(seed=reset_seed + i)`, start B `reset_perturbed` from the
+    same seed with noise from `default_rng([seed, 4, i])`. Each policy runs from A and from
+    B for up to `steps` env steps with the same randomness: agent policies with the latents
+    `z_i ~ N(0, I)` [ceil(steps / h), K, h, A] from `default_rng([seed, 3, i])` (act call j
+    of both rollouts uses `z_i[j]`, all K candidates for best-of-N, the first for
+    prior-only and residual; K = the agent's `act.k`), the expert with noise seed
+    `reset_seed + i`. The pair's curve `c(t) = |n(s_t) - n(s'_t)|^2 / |n(s_0) - n(s'_0)|^2`
+    (`contraction_curve`) stops where either episode ends; per t the pairs that reach it
+    are summarised (`summarize_curves`).
+
+    Args:
+        agent: The agent (None when `policies` is only `expert`).
+        task: The task id; a robosuite task (its simulator state is perturbed).
+        pairs: Start pairs (>= 1).
+        delta: Perturbation std (> 0; see `reset_perturbed`).
+        steps: Env steps per rollout (None: the env's horizon).
+        policies: Among `CONTRACTION_POLICIES`.
+        expert_noise: The scripted expert's action noise std (0: the clean expert).
+        bounds: What normalises the distance (`observation_bounds`): `"agent"` (the
+            agent's observation bounds if it reports them, else raw observations),
+            `"demos"` (the demos' min / max) or `"raw"`.
+        demos: The demonstrations, for `bounds="demos"`.
+        env: An env of `task` to use (None: one is made and closed).
+        reset_seed: Pair i starts from reset seed `reset_seed + i`.
+        seed: Seeds the perturbations and the latents.
+        progress: A tqdm bar.
+
+    Returns:
+        The `contraction` part of `analysis.json`.
+
+    Raises:
+        ValueError: A bad argument, or a task that cannot be perturbed (named in the message).
+    """
+    pairs = _check_int(pairs, "pairs")
+    delta = _check_positive(delta, "delta")
+    names = _check_policies(policies)
+    _check_alpha(expert_noise, "expert_noise")
+    if bounds not in BOUNDS:
+        raise ValueError(f"bounds: expected one of {list(BOUNDS)}, got {bounds!r}")
+    _check_int(seed, "seed", 0)
+    _check_int(reset_seed, "reset_seed", 0)
+    if steps is not None:
+        steps = _check_int(steps, "steps")
+    if agent is None and any(p != "expert" for p in names):
+        raise ValueError(f"agent: required for the policies {[p for p in names if p != 'expert']}")
+    info = agent.describe() if agent is not None else None
+    if info is not None and info.prior_kind == "external" and any(p != "expert" for p in names):
+        raise ValueError(
+            "agent: its prior is external (the client makes the base chunks); the contraction "
+            "samples a server-side prior from given latents"
+        )
+    from dice_rl import tasks
+
+    own = env is None
+    if own:
+        tasks.check_task(task, "task")
+        from dice_rl.finetune import _quiet_env
+
+        env = _quiet_env(task)
+    try:
+        adapter = _perturbable(env, task)
+        steps = adapter.horizon if steps is None else steps
+        obs_dim = int(adapter.state_space.shape[0])
+        act_dim = int(env.action_space.shape[0])
+        if agent is not None and (agent.obs_dim, agent.act_dim) != (obs_dim, act_dim):
+            raise ValueError(
+                f"task: {task!r} has obs_dim {obs_dim} and act_dim {act_dim}, expected the "
+                f"agent's {agent.obs_dim} and {agent.act_dim}"
+            )
+        low, high, source = observation_bounds(info, demos, bounds)
+        expert = tasks.make_expert(task, expert_noise) if "expert" in names else None
+        a_low = np.asarray(env.action_space.low, np.float32)
+        a_high = np.asarray(env.action_space.high, np.float32)
+        k = max(int(info.default_k), 1) if info is not None else 1
+        seeds = [reset_seed + i for i in range(pairs)]
+        curves: dict[str, list[Array]] = {p: [] for p in names}
+        episodes: dict[str, list[dict[str, Any]]] = {p: [] for p in names}
+        d0: list[float] = []
+        skipped: list[dict[str, Any]] = []
+        bar = tqdm(total=pairs * len(names), desc="contraction", unit="pair", disable=not progress)
+        with bar:
+            for i, s in enumerate(seeds):
+                obs_a = np.asarray(env.reset(seed=s)[0], np.float32)
+                obs_b = _start_b(env, s, delta, [seed, 4, i], task)
+                start_sq = float(squared_distances([obs_a], [obs_b], low, high)[0])
+                d0.append(start_sq)
+                if not start_sq > 0:  # the perturbation does not show in the distance
+                    skipped.append({"reset_seed": s, "reason": "identical starts"})
+                    bar.update(len(names))
+                    continue
+                z = None
+                if agent is not None:
+                    calls = -(-steps // agent.horizon)
+                    z = np.random.default_rng([seed, 3, i]).standard_normal(
+                        (calls, k, agent.horizon, agent.act_dim)
+                    )
+                    z = z.astype(np.float32)
+                for name in names:
+                    policy: Any
+                    if name == "expert":
+                        policy = _ExpertPolicy(expert, s)
+                    else:
+                        assert agent is not None and z is not None
+                        policy = _ChunkPolicy(agent, POLICY_MODES[name], z, a_low, a_high)
+                    obs_a = np.asarray(env.reset(seed=s)[0], np.float32)
+                    traj_a, ok_a = _roll(env, obs_a, policy, steps)
+                    obs_b = _start_b(env, s, delta, [seed, 4, i], task)
+                    traj_b, ok_b = _roll(env, obs_b, policy, steps)
+                    curves[name].append(contraction_curve(traj_a, traj_b, low, high))
+                    episodes[name].append({
+                        "reset_seed": s, "steps": [len(traj_a) - 1, len(traj_b) - 1],
+                        "success": [ok_a, ok_b],
+                    })  # fmt: skip
+                    bar.update(1)
+    finally:
+        if own:
+            env.close()
+    return {
+        "definition": "c(t) = |n(s_t) - n(s'_t)|^2 / |n(s_0) - n(s'_0)|^2 per pair (s: from "
+        "reset(seed), s': from the perturbed start, same latents / act seeds), summarised "
+        "over the pairs whose episodes both last t steps",
+        "task": task,
+        "pairs": pairs,
+        "delta": delta,
+        "steps": steps,
+        "reset_seeds": seeds,
+        "seed": seed,
+        "perturbation": "N(0, delta^2) on every robot arm joint of init_qpos (rad, through "
+        "robosuite's reset) and on every free joint's x, y (m) and yaw about world z (rad); "
+        "z, other rotations, gripper and velocities unchanged",
+        "bounds": bounds,
+        "normalisation": source,
+        "normalisation_definition": {
+            "obs_spec": "2 (x - lo) / (hi - lo) - 1 with the agent's obs_spec bounds",
+            "demos": "2 (x - lo) / (hi - lo) - 1 with the demos' per-coordinate min / max "
+            "(range < 1e-6: 0)",
+            "raw": "raw observations (the agent reports no observation bounds; its "
+            "policies see raw observations)"
+            if bounds == "agent"
+            else "raw observations",
+        }[source],
+        "expert_noise": float(expert_noise),
+        "latents": f"default_rng([seed, 3, i]) N(0, I) [ceil(steps / h), K = {k}, h, A]; act "
+        "call j of both rollouts uses z[j] (best_of_n all K, prior_only / residual the first)",
+        "start_sq_distance": d0,
+        "skipped_pairs": skipped,
+        "t": list(range(steps + 1)),
+        "policies": {
+            name: {
+                "mode": POLICY_MODES.get(name, "scripted expert"),
+                **summarize_curves(curves[name], steps),
+                "episodes": episodes[name],
+            }
+            for name in names
+        },
+    }
+
+
 # -- plots --------------------------------------------------------------------------
 
 
@@ -821,6 +1333,38 @@ def plot_sweep(path: Path, sweep: Mapping[str, Any], title: str = "") -> None:
     _save(fig, path)
 
 
+def _floats(values: Sequence[float | None]) -> Array:
+    return np.array([math.nan if v is None else v for v in values], np.float64)
+
+
+def plot_contraction(path: Path, part: Mapping[str, Any], title: str = "") -> None:
+    """Median c(t) per policy on a log y axis, the interquartile range shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(part["t"])
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for name, rec in part["policies"].items():
+        (line,) = ax.plot(t, _floats(rec["median"]), label=f"{name} ({rec['mode']})")
+        ax.fill_between(
+            t, _floats(rec["q25"]), _floats(rec["q75"]), color=line.get_color(), alpha=0.2, lw=0
+        )
+    ax.axhline(1.0, color="gray", lw=0.8, ls="--")
+    ax.set_yscale("log", nonpositive="mask")
+    ax.set(xlabel="env step t", ylabel="c(t) = |s_t - s'_t|² / |s_0 - s'_0|²")
+    head = f"{title}\n" if title else ""
+    ax.set_title(
+        f"{head}contraction: median and IQR over {part['pairs']} pairs, delta "
+        f"{part['delta']:g}, {part['normalisation']} obs",
+        fontsize=10,
+    )
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    _save(fig, path)
+
+
 # -- everything ---------------------------------------------------------------------
 
 
@@ -842,8 +1386,9 @@ def analyze(
     batch_rows: int = 1024,
     progress: bool = True,
     title: str = "",
+    contraction_options: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The critic metrics and sharpening of `agent` on `demos`, and a checkpoint sweep.
+    """The critic metrics and sharpening of `agent` on `demos`, a sweep, the contraction.
 
     Args:
         agent: The agent (its critic scores the samples).
@@ -853,8 +1398,8 @@ def analyze(
         k: Latents per anchor (>= 1).
         max_anchors: At most this many anchors.
         anchor_every: Every this-many-th demo state is an anchor candidate.
-        seed: Seeds the anchor subset (`[seed, 0]`), the latents (`[seed, 1]`) and the
-            sweep's act calls.
+        seed: Seeds the anchor subset (`[seed, 0]`), the latents (`[seed, 1]`), the
+            sweep's act calls and the contraction's perturbations and latents.
         critic: Compute the critic metrics and sharpening.
         checkpoints: Pretraining checkpoint steps to sweep with rollouts, or "all" (every
             kept one); None: no sweep.
@@ -864,6 +1409,9 @@ def analyze(
         batch_rows: Rows per act request.
         progress: tqdm bars.
         title: Plot title prefix.
+        contraction_options: Keyword arguments of `contraction` (at least `task` and
+            `pairs`; the agent, `demos`, `seed` and `progress` are this call's); None: no
+            contraction analysis.
 
     Returns:
         The content of `analysis.json`.
@@ -878,8 +1426,10 @@ def analyze(
     _check_int(seed, "seed", 0)
     if isinstance(checkpoints, str) and checkpoints != "all":
         raise ValueError(f"checkpoints: expected steps or 'all', got {checkpoints!r}")
-    if not critic and checkpoints is None:
-        raise ValueError("critic / checkpoints: nothing to do (no critic metrics, no sweep)")
+    if not critic and checkpoints is None and contraction_options is None:
+        raise ValueError(
+            "critic / checkpoints: nothing to do (no critic metrics, no sweep, no contraction)"
+        )
     if critic and not demos:
         raise ValueError("demos: the critic metrics need the demonstrations (anchors)")
     if checkpoints is not None and envs is None:
@@ -913,6 +1463,15 @@ def analyze(
         result["critic"] = _critic_part(
             agent, info, cfg, demos, result["settings"], batch_rows, progress
         )
+    if contraction_options is not None:
+        options = dict(contraction_options)
+        if "task" not in options or "pairs" not in options:
+            raise ValueError(
+                f"contraction_options: expected at least 'task' and 'pairs', got {sorted(options)}"
+            )
+        result["contraction"] = contraction(
+            agent, demos=demos, seed=seed, progress=progress, **options
+        )
     if checkpoints is not None:
         steps = None if isinstance(checkpoints, str) else checkpoints
         result["sweep"] = sweep_checkpoints(
@@ -932,6 +1491,8 @@ def analyze(
             plot_sharpening(folder / "sharpening.png", result["critic"]["sharpening"], title)
         if "sweep" in result:
             plot_sweep(folder / "sweep.png", result["sweep"], title)
+        if "contraction" in result:
+            plot_contraction(folder / "contraction.png", result["contraction"], title)
     return result
 
 
@@ -1038,7 +1599,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="pretraining steps to sweep with rollouts, e.g. 1000,2000, or all (a freshly "
         "pretrained agent only)",
     )  # fmt: skip
-    p.add_argument("--task", default=None, help="the sweep's env: a task id")
+    p.add_argument(
+        "--task", default=None,
+        help="the sweep's and the contraction's env: a task id (default for the contraction "
+        "with --run: the run's task)",
+    )  # fmt: skip
     p.add_argument(
         "--env-endpoint", action="append", default=[], metavar="ADDR",
         help="the sweep's env: an Env service (repeatable, one env each) instead of --task",
@@ -1046,6 +1611,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-envs", type=int, default=1, help="--task envs for the sweep")
     p.add_argument("--reset-seeds", type=int, default=10, help="sweep initial states")
     p.add_argument("--rollouts", type=int, default=8, help="prior-only episodes per reset seed")
+    p.add_argument(
+        "--contraction-pairs", type=int, default=0, metavar="N",
+        help="contraction analysis: N pairs of rollouts from nearby starts per policy (0: off; "
+        "a robosuite task)",
+    )  # fmt: skip
+    p.add_argument(
+        "--contraction-delta", type=float, default=CONTRACTION_DELTA, metavar="STD",
+        help="std of the start perturbation (rad on the arm joints and object yaw, m on the "
+        "object x, y)",
+    )  # fmt: skip
+    p.add_argument(
+        "--contraction-steps", type=int, default=None, metavar="T",
+        help="env steps per contraction rollout (default: the task's horizon)",
+    )  # fmt: skip
+    p.add_argument(
+        "--contraction-policies", default=",".join(CONTRACTION_POLICIES), metavar="NAMES",
+        help="comma-separated contraction policies (default all: %(default)s)",
+    )  # fmt: skip
+    p.add_argument(
+        "--contraction-bounds", choices=BOUNDS, default="agent",
+        help="what normalises the contraction distance: the agent's observation bounds "
+        "(raw observations while it reports none; the default), the demos' min / max, or raw",
+    )  # fmt: skip
+    p.add_argument(
+        "--contraction-expert-noise", type=float, default=0.0, metavar="STD",
+        help="the scripted expert's action noise in the contraction (default 0: clean)",
+    )  # fmt: skip
     p.add_argument("--out", default=None, help="output folder (default RUN/analysis with --run)")
     p.add_argument("--server-threads", type=int, default=1, help="--run's local server threads")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -1068,19 +1660,48 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--server: required with --agent or --checkpoint")
     if args.checkpoints is not None and not (args.task or args.env_endpoint):
         raise ValueError("--checkpoints: the sweep needs --task or --env-endpoint")
+    pairs = _check_int(args.contraction_pairs, "--contraction-pairs", 0)
     run_dir = Path(args.run_dir) if args.run_dir else None
     checkpoint = args.checkpoint
     demo_path = args.demos
+    task = args.task
     if run_dir is not None:
         state_file = run_dir / "state.json"
         if not state_file.is_file():
             raise ValueError(f"--run: {state_file} not found")
-        checkpoint = checkpoint or json.loads(state_file.read_text())["checkpoint"]
+        state = json.loads(state_file.read_text())
+        checkpoint = checkpoint or state["checkpoint"]
         demo_path = demo_path or os.fspath(run_dir / "demos.pb")
+        task = task or state.get("task")
+    options: dict[str, Any] | None = None
+    if pairs:
+        if not task:
+            raise ValueError(
+                "--contraction-pairs: needs --task (or a --run whose state.json names its "
+                "task): the contraction perturbs a local simulator, not an --env-endpoint"
+            )
+        names = [s.strip() for s in args.contraction_policies.split(",") if s.strip()]
+        options = {
+            "task": task, "pairs": pairs,
+            "delta": _check_positive(args.contraction_delta, "--contraction-delta"),
+            "steps": None if args.contraction_steps is None
+            else _check_int(args.contraction_steps, "--contraction-steps"),
+            "policies": _check_policies(names, "--contraction-policies"),
+            "expert_noise": _check_alpha(
+                args.contraction_expert_noise, "--contraction-expert-noise"
+            ),
+            "bounds": args.contraction_bounds,
+        }  # fmt: skip
     out = Path(args.out) if args.out else (run_dir / "analysis" if run_dir else None)
     if out is None:
         raise ValueError("--out: required without --run")
-    demos = _read_demos(demo_path) if not args.no_critic else None
+    demos = None
+    if not args.no_critic:
+        demos = _read_demos(demo_path)
+    elif pairs and args.contraction_bounds == "demos":
+        if demo_path is None:
+            raise ValueError("--contraction-bounds: 'demos' needs --demos (or --run's demos.pb)")
+        demos = _read_demos(demo_path)  # the contraction's distance bounds
     cleanup: list[Callable[[], None]] = []
     try:
         address = args.server
@@ -1103,7 +1724,7 @@ def run(args: argparse.Namespace) -> int:
                 anchor_every=args.anchor_every, seed=args.seed, critic=not args.no_critic,
                 checkpoints=args.checkpoints, envs=envs, reset_seeds=args.reset_seeds,
                 rollouts=args.rollouts, progress=not args.quiet,
-                title=checkpoint or args.agent or "",
+                title=checkpoint or args.agent or "", contraction_options=options,
             )  # fmt: skip
         except ValueError as err:
             # The API names its arguments; the command names its flags.
@@ -1123,6 +1744,8 @@ def run(args: argparse.Namespace) -> int:
             {k: r[k] for k in ("step", "good_cov", "bad_cov", "bad_ent")}
             for r in result["sweep"]["checkpoints"]
         ]
+    if "contraction" in result:
+        summary["contraction"] = _contraction_summary(result["contraction"])
     print(json.dumps(summary), flush=True)
     return 0
 
@@ -1130,8 +1753,24 @@ def run(args: argparse.Namespace) -> int:
 _FLAGS = {
     "checkpoints": "--checkpoints", "reset_seeds": "--reset-seeds", "rollouts": "--rollouts",
     "alpha": "--alpha", "k": "--k", "anchors": "--anchors", "anchor_every": "--anchor-every",
-    "seed": "--seed", "demos": "--demos",
+    "seed": "--seed", "demos": "--demos", "task": "--task", "pairs": "--contraction-pairs",
+    "delta": "--contraction-delta", "steps": "--contraction-steps",
+    "policies": "--contraction-policies", "expert_noise": "--contraction-expert-noise",
+    "bounds": "--contraction-bounds",
 }  # fmt: skip
+
+
+def _contraction_summary(part: Mapping[str, Any]) -> dict[str, Any]:
+    """Per policy the median c(t) at the last t some pair reaches, with that t and count."""
+    out: dict[str, Any] = {}
+    for name, rec in part["policies"].items():
+        reached = [t for t, n in enumerate(rec["count"]) if n > 0]
+        t = reached[-1] if reached else None
+        out[name] = {
+            "t": t, "median": None if t is None else rec["median"][t],
+            "count": 0 if t is None else rec["count"][t],
+        }  # fmt: skip
+    return out
 
 
 def _read_demos(path: str | None) -> list[Episode]:
