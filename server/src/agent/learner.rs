@@ -522,6 +522,30 @@ mod tests {
     }
 
     #[test]
+    fn a_bad_demo_among_good_ones_stores_none_of_them() {
+        let mut agent = small_agent(&[]);
+        let before = agent.replay.demo.len();
+        let t = 6;
+        let good = Episode::new(
+            vec![0.2; (t + 1) * 6],
+            vec![0.1; t * 2],
+            vec![0.0; t],
+            false,
+        );
+        // One action row short: refused when its transitions are built.
+        let bad = Episode::new(
+            vec![0.2; (t + 1) * 6],
+            vec![0.1; t * 2 - 2],
+            vec![0.0; t],
+            false,
+        );
+        assert!(agent.add_demos(&[good.clone(), bad]).is_err());
+        assert_eq!(agent.replay.demo.len(), before);
+        assert_eq!(agent.add_demos(&[good]).unwrap(), t);
+        assert_eq!(agent.replay.demo.len(), before + t);
+    }
+
+    #[test]
     fn bf16_learner_keeps_f32_masters_and_tracks_f32_values() {
         let f32_agent = small_agent(&[]);
         let mut bf16_agent = small_agent(&["learner.precision=\"bf16\""]);

@@ -618,14 +618,32 @@ impl Agent {
 
     /// Adds raw demonstration episodes to the demo buffer; returns transitions added.
     pub fn add_demos(&mut self, demos: &[Episode]) -> Result<usize> {
+        let prepared = self.prepare_demos(demos)?;
+        self.insert_demos(prepared)
+    }
+
+    /// Builds (and checks) the demo buffer's chunk transitions of `demos`, with the
+    /// prior's proposals when the buffer caches them, storing nothing: the first half of
+    /// [`Agent::add_demos`], so a caller can log the demos only once they are known good.
+    pub fn prepare_demos(&mut self, demos: &[Episode]) -> Result<Vec<ChunkTransitions>> {
         let cfg = replay_config(&self.cfg);
-        let mut added = 0;
+        let mut prepared = Vec::with_capacity(demos.len());
         for ep in demos {
             let mut tr = build_chunk_transitions(&cfg, &self.demo_episode(ep))?;
             if tr.proposals.is_none() {
                 self.attach_proposals(&mut tr)?;
             }
-            self.replay.demo.insert(&tr)?;
+            tr.validate(&cfg)?;
+            prepared.push(tr);
+        }
+        Ok(prepared)
+    }
+
+    /// Stores transitions from [`Agent::prepare_demos`] in the demo buffer; returns how many.
+    pub fn insert_demos(&mut self, prepared: Vec<ChunkTransitions>) -> Result<usize> {
+        let mut added = 0;
+        for tr in &prepared {
+            self.replay.demo.insert(tr)?;
             added += tr.len;
         }
         Ok(added)

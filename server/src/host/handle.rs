@@ -410,18 +410,27 @@ impl AgentHandle {
     }
 
     /// Stores validated demos: pending until pretraining, else straight into the demo
-    /// buffer; with durability on, `record` (the encoded episodes) is logged first.
+    /// buffer (all of them or, on an error, none); with durability on, `record` (the
+    /// encoded episodes) is logged once they are known good and before they are stored.
     /// Returns (pending demos, chunk transitions added).
     pub fn add_demos(&self, demos: Vec<Episode>, record: Option<&[u8]>) -> Result<(u64, u64)> {
         self.with_agent(|agent, eng| {
+            // Checked (and made into transitions) before the record is logged, so a log
+            // never holds demos that replaying would refuse.
+            let prepared = if self.ready() {
+                Some(agent.prepare_demos(&demos)?)
+            } else {
+                None
+            };
             if let (Some(j), Some(rec)) = (self.journal.lock().as_mut(), record) {
                 j.append(KIND_DEMOS, rec)?;
             }
-            if self.ready() {
-                Ok((0, agent.add_demos(&demos)? as u64))
-            } else {
-                eng.pending_demos.extend(demos);
-                Ok((eng.pending_demos.len() as u64, 0))
+            match prepared {
+                Some(prepared) => Ok((0, agent.insert_demos(prepared)? as u64)),
+                None => {
+                    eng.pending_demos.extend(demos);
+                    Ok((eng.pending_demos.len() as u64, 0))
+                }
             }
         })
     }
