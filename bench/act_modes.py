@@ -42,6 +42,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--k", type=int, nargs="+", default=[1, 4, 16, 64], help="best-of-N sizes"
     )
+    p.add_argument(
+        "--modes",
+        nargs="+",
+        choices=("prior_only", "residual", "best_of_n"),
+        default=["prior_only", "residual", "best_of_n"],
+        help="act modes to evaluate (best_of_n at every --k)",
+    )
     p.add_argument("--num-envs", type=int, default=4, help="parallel evaluation envs")
     p.add_argument(
         "--checkpoint", default=None, help="checkpoint name (default: the run's last)"
@@ -56,9 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     task, checkpoint = state["task"], args.checkpoint or state["checkpoint"]
     out = args.out or args.run / "act_modes.json"
     modes: list[tuple[str, ActMode, int | None]] = [
-        ("prior_only", "prior_only", None),
-        ("residual", "residual", None),
-    ] + [(f"best_of_{k}", "best_of_n", k) for k in args.k]
+        (m, m, None) for m in ("prior_only", "residual") if m in args.modes
+    ]
+    if "best_of_n" in args.modes:
+        modes += [(f"best_of_{k}", "best_of_n", k) for k in args.k]
     rows: list[dict[str, Any]] = []
     with (args.run / "act_modes.log").open("a") as log_file:
         server = launch_server(args.run / "server", threads=2, stderr=log_file)
@@ -84,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         envs.close()
         server.close()
-    base = rows[0]["outcomes"]
-    for row in rows:  # paired with the prior: episodes won and lost on the same seeds
+    base = rows[0]["outcomes"] if rows[0]["mode"] == "prior_only" else None
+    for row in rows if base is not None else []:  # paired with the prior, same seeds
         row["won_vs_prior"] = int(sum(a > b for a, b in zip(row["outcomes"], base)))
         row["lost_vs_prior"] = int(sum(a < b for a, b in zip(row["outcomes"], base)))
     report = {
