@@ -318,6 +318,17 @@ pub enum LrSchedule {
     },
 }
 
+/// How the TD target combines its `k_target` next-state latents (after the head reduction).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetLatents {
+    /// The mean: the value of the one-latent policy `pi_pre + r` (reference code).
+    Mean,
+    /// The max: the value of best-of-`k_target`, the kind of policy best-of-N acting
+    /// executes (an expected-max-Q target, as in EMaQ). Not the reference.
+    Max,
+}
+
 /// What the RL term of the actor loss is averaged over.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
@@ -354,6 +365,8 @@ pub struct LearnerConfig {
     pub k_actor: usize,
     /// Latents per next state in the TD target. Reference: 4.
     pub k_target: usize,
+    /// How the TD target combines them: mean or max over the latents. Reference: mean.
+    pub target_latents: TargetLatents,
     /// Ensemble reduction for every use. Reference: min.
     pub reduction: HeadReductionKind,
     /// Scale the RL term by `1 / mean|Q|` (detached). Reference: true.
@@ -415,6 +428,7 @@ impl Default for LearnerConfig {
             n_step: 3,
             k_actor: 16,
             k_target: 4,
+            target_latents: TargetLatents::Mean,
             reduction: HeadReductionKind::Min,
             q_normalize: true,
             bc_weight: 50.0,

@@ -2,7 +2,7 @@
 //! each. Shapes: `E` heads, `B` states, `K` latents per state, `C = h*A` chunk width.
 //! No replay indexing, I/O or transport types belong here.
 
-use crate::config::{FilterVariant, HeadReductionKind, RlAverage};
+use crate::config::{FilterVariant, HeadReductionKind, RlAverage, TargetLatents};
 /// The target critics' Polyak update (one function with pretraining's EMA, in `nets`).
 pub use crate::nets::store::polyak_update;
 use tch::{Kind, Tensor};
@@ -43,16 +43,23 @@ pub fn residual_action(a_pre: &Tensor, residual: &Tensor) -> Tensor {
 }
 
 /// n-step chunk TD target
-/// `y = sum_{j<n} gamma^j R_{t+jh} + gamma^n (1 - done) * mean_k reduce_i Q'_i(s', a'_k)`.
-/// The first term is `nstep_return` `[B]` and `gamma^n (1 - done)` is `discount` `[B]`
-/// (both precomputed by the replay); `q_next` is `[E, B, K_target]`. Call under no_grad.
+/// `y = sum_{j<n} gamma^j R_{t+jh} + gamma^n (1 - done) * mean_k reduce_i Q'_i(s', a'_k)`
+/// (`TargetLatents::Mean`, the reference), or `max_k` in place of `mean_k`
+/// (`TargetLatents::Max`: the value of best-of-K at `s'`). The first term is
+/// `nstep_return` `[B]` and `gamma^n (1 - done)` is `discount` `[B]` (both precomputed by
+/// the replay); `q_next` is `[E, B, K_target]`. Call under no_grad.
 pub fn td_target(
     nstep_return: &Tensor,
     discount: &Tensor,
     q_next: &Tensor,
     red: HeadReduction,
+    latents: TargetLatents,
 ) -> Tensor {
-    let q_bar = red.reduce(q_next).mean_dim(-1, false, Kind::Float);
+    let q = red.reduce(q_next);
+    let q_bar = match latents {
+        TargetLatents::Mean => q.mean_dim(-1, false, Kind::Float),
+        TargetLatents::Max => q.amax(-1, false),
+    };
     nstep_return + discount * q_bar
 }
 
@@ -164,8 +171,23 @@ mod tests {
     fn td_target_takes_min_over_heads_then_mean_over_latents() {
         // Two heads, one state, two next latents: min -> [1, 2], mean -> 1.5.
         let q_next = t(&[1.0, 4.0, 3.0, 2.0]).view([2, 1, 2]);
-        let y = td_target(&t(&[0.5]), &t(&[0.9]), &q_next, HeadReduction::min());
+        let y = td_target(
+            &t(&[0.5]),
+            &t(&[0.9]),
+            &q_next,
+            HeadReduction::min(),
+            TargetLatents::Mean,
+        );
         assert!((vals(&y)[0] - (0.5 + 0.9 * 1.5)).abs() < 1e-6);
+        // Max over the latents: best-of-2 at s' is worth 2.
+        let y = td_target(
+            &t(&[0.5]),
+            &t(&[0.9]),
+            &q_next,
+            HeadReduction::min(),
+            TargetLatents::Max,
+        );
+        assert!((vals(&y)[0] - (0.5 + 0.9 * 2.0)).abs() < 1e-6);
     }
 
     #[test]
@@ -176,6 +198,7 @@ mod tests {
             &t(&[0.0, 0.5]),
             &q_next,
             HeadReduction::min(),
+            TargetLatents::Mean,
         );
         assert_eq!(vals(&y), vec![1.0, 4.5]);
     }

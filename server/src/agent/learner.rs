@@ -287,7 +287,8 @@ impl Agent {
             .nets
             .q_target(&s_next, &a_next)
             .view([self.nets.heads(), b, k_t]);
-        dice::td_target(&batch.nstep_return, &batch.discount, &q_next, red)
+        let latents = self.cfg.learner.target_latents;
+        dice::td_target(&batch.nstep_return, &batch.discount, &q_next, red, latents)
     }
 
     /// Actor loss `RL + beta * filtered BC` and one Adam step on the actor only (gradients
