@@ -236,7 +236,17 @@ def test_background_training_runs_gradient_steps(server, demos):
         while a.stats().counters.grad_steps == 0 and time.monotonic() < deadline:
             time.sleep(0.2)
         assert a.stats().counters.grad_steps > 0
+        # Pushes keep the learner busy while it is switched off.
+        for env_id in range(4, 8):
+            _push_episode(a, demos, env_id=env_id)
         assert not a.set_background_training(False).background_training
+        # Once off, no step follows and acting uses the newest weights (the ones a
+        # checkpoint saves), not a snapshot published some steps before.
+        counters = a.stats().counters
+        reply = a.act(demos[0].obs[:1], mode="best_of_n", seed=1)
+        assert reply.policy_version == counters.policy_version
+        time.sleep(0.5)
+        assert a.stats().counters.grad_steps == counters.grad_steps
     finally:
         a.delete()
 

@@ -638,6 +638,16 @@ impl AgentHandle {
     pub fn set_background(&self, on: bool) -> Result<()> {
         self.flags.background.store(on, Ordering::Release);
         self.wake();
+        if !on && self.ready() {
+            // Waits out a gradient step in progress (the background loop re-checks the flag
+            // under the engine lock, so none starts after this) and hands acting the
+            // current weights: acts after this call use what a checkpoint now saves, not a
+            // snapshot up to `PUBLISH_EVERY_STEPS` steps older.
+            self.with_agent(|agent, _| {
+                self.publish(agent);
+                Ok(())
+            })?;
+        }
         if let Some(j) = self.journal.lock().as_ref() {
             j.write_meta(&self.meta())?;
         }

@@ -47,6 +47,11 @@ impl AgentHandle {
         while !self.flags.stopped.load(Ordering::Acquire) {
             let lag = if self.flags.background.load(Ordering::Acquire) && self.ready() {
                 self.with_agent(|agent, _| {
+                    // Turned off while this thread waited for the lock: no step after
+                    // `set_background(false)` has published the weights.
+                    if !self.flags.background.load(Ordering::Acquire) {
+                        return Ok(0);
+                    }
                     let lag = agent
                         .grad_steps_due()
                         .saturating_sub(agent.counters.grad_steps);

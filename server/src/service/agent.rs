@@ -511,9 +511,9 @@ impl agent_server::Agent for AgentService {
     ) -> Res<pb::AgentInfo> {
         let _work = self.admit()?;
         let handle = self.agent(&req.get_ref().agent_id)?;
-        handle
-            .set_background(req.get_ref().enabled)
-            .map_err(status_of)?;
+        let (h, enabled) = (handle.clone(), req.get_ref().enabled);
+        // Turning it off waits for a gradient step in progress: a blocking thread.
+        blocking(move || h.set_background(enabled)).await?;
         info_of(handle).await
     }
 

@@ -218,7 +218,9 @@ class AgentServicer:
         raise NotImplementedError('Method not implemented!')
 
     def SetBackgroundTraining(self, request, context):
-        """Turns the background learner on or off.
+        """Turns the background learner on or off. Turning it off returns once a gradient step
+        in progress has finished; no step follows, and acts after the reply use the newest
+        weights (those SaveCheckpoint would save).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
