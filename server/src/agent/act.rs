@@ -140,9 +140,12 @@ pub fn resolve_k(cfg: &Config, mode: ActMode, requested: Option<usize>) -> Resul
     Ok(k)
 }
 
-/// Whether a request carries an external prior's base chunks.
-fn external_of(req: &ActRequest<'_>) -> bool {
-    req.latents.as_ref().is_some_and(|l| l.base.is_some())
+impl ActRequest<'_> {
+    /// Whether the request carries an external prior's base chunks (requests batch only
+    /// with requests alike in this).
+    pub fn has_base_chunks(&self) -> bool {
+        self.latents.as_ref().is_some_and(|l| l.base.is_some())
+    }
 }
 
 /// Checks one request against the agent's config: returns `(states S, candidates K)`.
@@ -210,7 +213,10 @@ impl Policy<'_> {
             if sizes.is_empty() {
                 k = k_req;
             }
-            if k_req != k || req.mode != first.mode || external_of(req) != external_of(first) {
+            if k_req != k
+                || req.mode != first.mode
+                || req.has_base_chunks() != first.has_base_chunks()
+            {
                 return Err(DiceError::invalid(
                     "requests",
                     format!("one mode, K = {k} and one proposal source per batch"),
@@ -231,7 +237,7 @@ impl Policy<'_> {
         self.norm.obs.normalize(&mut obs);
         let obs = to_tensor(&obs, o, self.cfg_device());
         let z = to_tensor(&z, c, self.cfg_device());
-        let a_pre = external_of(first).then(|| {
+        let a_pre = first.has_base_chunks().then(|| {
             self.norm.act.normalize(&mut base);
             to_tensor(&base, c, self.cfg_device())
         });

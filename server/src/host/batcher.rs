@@ -82,8 +82,7 @@ struct Entry {
 impl Entry {
     fn key(&self) -> (ActMode, Option<usize>, bool) {
         let r = &self.job.request;
-        let external = r.latents.as_ref().is_some_and(|l| l.base.is_some());
-        (r.mode, r.k, external)
+        (r.mode, r.k, r.has_base_chunks())
     }
 }
 

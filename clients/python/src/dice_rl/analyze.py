@@ -185,12 +185,14 @@ Array = npt.NDArray[Any]
 # -- validation ---------------------------------------------------------------------
 
 
-def _check_alpha(alpha: float, name: str = "alpha") -> float:
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name}: expected a number >= 0, got {alpha!r}")
-    if not math.isfinite(float(alpha)) or alpha < 0:
-        raise ValueError(f"{name}: expected a finite number >= 0, got {alpha!r}")
-    return float(alpha)
+def _check_number(value: float, name: str, *, positive: bool = False) -> float:
+    """`value` as a float: a finite number >= 0 (> 0 with `positive`), else ValueError."""
+    bound = "> 0" if positive else ">= 0"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{name}: expected a number {bound}, got {value!r}")
+    if not math.isfinite(float(value)) or value < 0 or (positive and value == 0):
+        raise ValueError(f"{name}: expected a finite number {bound}, got {value!r}")
+    return float(value)
 
 
 def _check_int(value: int, name: str, low: int = 1) -> int:
@@ -318,7 +320,7 @@ def good_indicator(q: npt.ArrayLike, g_hat: npt.ArrayLike, alpha: float) -> npt.
         >>> good_indicator([[0.5, 0.9]], [1.0], 0.9).tolist()
         [[False, True]]
     """
-    alpha = _check_alpha(alpha)
+    alpha = _check_number(alpha, "alpha")
     qa = np.asarray(q, dtype=np.float64)
     g = np.asarray(g_hat, dtype=np.float64).reshape(-1, *([1] * (qa.ndim - 1)))
     return qa >= alpha * g
@@ -817,14 +819,6 @@ POLICY_MODES: dict[str, ActMode] = {
 """The act mode of each agent policy; `expert` is the task's scripted expert."""
 
 
-def _check_positive(value: float, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name}: expected a number > 0, got {value!r}")
-    if not math.isfinite(float(value)) or value <= 0:
-        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
-    return float(value)
-
-
 BOUNDS = ("agent", "demos", "raw")
 """Which bounds normalise the contraction distance (`observation_bounds`)."""
 
@@ -1147,9 +1141,9 @@ def contraction(
         ValueError: A bad argument, or a task that cannot be perturbed (named in the message).
     """
     pairs = _check_int(pairs, "pairs")
-    delta = _check_positive(delta, "delta")
+    delta = _check_number(delta, "delta", positive=True)
     names = _check_policies(policies)
-    _check_alpha(expert_noise, "expert_noise")
+    _check_number(expert_noise, "expert_noise")
     if bounds not in BOUNDS:
         raise ValueError(f"bounds: expected one of {list(BOUNDS)}, got {bounds!r}")
     _check_int(seed, "seed", 0)
@@ -1419,7 +1413,7 @@ def analyze(
     Raises:
         ValueError: A bad argument (named in the message).
     """
-    alpha = _check_alpha(alpha)
+    alpha = _check_number(alpha, "alpha")
     k = _check_int(k, "k")
     max_anchors = _check_int(max_anchors, "anchors")
     anchor_every = _check_int(anchor_every, "anchor_every")
@@ -1647,7 +1641,7 @@ def run(args: argparse.Namespace) -> int:
     """Runs `dice-rl analyze`; prints one JSON summary line; returns the exit status."""
     import json
 
-    _check_alpha(args.alpha, "--alpha")
+    _check_number(args.alpha, "--alpha")
     for name in ("k", "anchors", "anchor_every", "reset_seeds", "rollouts", "num_envs"):
         _check_int(getattr(args, name), "--" + name.replace("_", "-"))
     if not (args.run_dir or args.agent or args.checkpoint):
@@ -1683,11 +1677,11 @@ def run(args: argparse.Namespace) -> int:
         names = [s.strip() for s in args.contraction_policies.split(",") if s.strip()]
         options = {
             "task": task, "pairs": pairs,
-            "delta": _check_positive(args.contraction_delta, "--contraction-delta"),
+            "delta": _check_number(args.contraction_delta, "--contraction-delta", positive=True),
             "steps": None if args.contraction_steps is None
             else _check_int(args.contraction_steps, "--contraction-steps"),
             "policies": _check_policies(names, "--contraction-policies"),
-            "expert_noise": _check_alpha(
+            "expert_noise": _check_number(
                 args.contraction_expert_noise, "--contraction-expert-noise"
             ),
             "bounds": args.contraction_bounds,
