@@ -9,6 +9,10 @@ bash scripts/setup.sh
 # tests/python/test_libero.py: about 45 s cold (2.1 GB), 4 s when present.
 bash scripts/setup_libero.sh
 export DICE_REQUIRE_LIBERO=1
+# pi-zero-pytorch and openpi-client (numpy 2) in `.venv-vla` for tests/python/test_vla_pi0.py:
+# about 2 min cold (6.4 GB, mostly torch's CUDA wheels), 10 s when present.
+bash scripts/setup_vla.sh
+export DICE_REQUIRE_VLA=1
 
 export PATH="$PWD/.venv/bin:$PATH"
 export LIBTORCH_USE_PYTORCH=1

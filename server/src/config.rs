@@ -268,6 +268,17 @@ pub struct CriticConfig {
     pub hidden: Vec<usize>,
     /// Number of heads N_Q. Paper: 10.
     pub ensemble_size: usize,
+    /// What a head outputs and how it is trained: one value regressed on the TD target
+    /// (reference) or a histogram over `bins` values trained by cross-entropy.
+    pub value: CriticValue,
+    /// Histogram bins (`value = "hl_gauss"`).
+    pub bins: usize,
+    /// Lowest value of the histogram's support; TD targets below it are clipped to it.
+    pub v_min: f64,
+    /// Highest value of the support; TD targets above it are clipped to it.
+    pub v_max: f64,
+    /// Standard deviation of the Gaussian a target is smeared with, in bin widths.
+    pub sigma: f64,
 }
 
 impl Default for CriticConfig {
@@ -275,8 +286,25 @@ impl Default for CriticConfig {
         Self {
             hidden: vec![1024; 3],
             ensemble_size: 10,
+            value: CriticValue::Scalar,
+            bins: 51,
+            v_min: 0.0,
+            v_max: 1.0,
+            sigma: 0.75,
         }
     }
+}
+
+/// The critic heads' output.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CriticValue {
+    /// One value per head, MSE to the TD target (reference code).
+    Scalar,
+    /// Logits over `bins` evenly spaced values in `[v_min, v_max]`; Q is the histogram's
+    /// mean, and the loss is the cross-entropy to the TD target smeared by a Gaussian of
+    /// width `sigma` bins ("HL-Gauss", Farebrother et al. 2024). Not the reference.
+    HlGauss,
 }
 
 /// How the ensemble is reduced to one value.
@@ -668,6 +696,30 @@ impl Config {
                 "empty with prior.net = \"torchscript\" (the module holds its weights)",
                 &pc.weights,
             ));
+        }
+        let c = &self.critic;
+        if c.value == CriticValue::HlGauss {
+            if c.bins < 2 {
+                return Err(DiceError::invalid(
+                    "critic.bins",
+                    ">= 2 with critic.value = \"hl_gauss\"",
+                    c.bins,
+                ));
+            }
+            if !(c.v_min.is_finite() && c.v_max.is_finite() && c.v_min < c.v_max) {
+                return Err(DiceError::invalid(
+                    "critic.v_min/v_max",
+                    "finite values with v_min < v_max",
+                    format!("{} / {}", c.v_min, c.v_max),
+                ));
+            }
+            if !(c.sigma.is_finite() && c.sigma > 0.0) {
+                return Err(DiceError::invalid(
+                    "critic.sigma",
+                    "> 0 (bin widths)",
+                    c.sigma,
+                ));
+            }
         }
         if self.learner.reduction == HeadReductionKind::RandomPair && self.critic.ensemble_size < 2
         {

@@ -30,15 +30,18 @@ HORIZON = 60
 
 class LiftController:
     """Stands in for an `Agent` in `evaluate_episodes`: chunks of a stateless Lift policy
-    (above the cube, down, close, up) plus N(0, noise) on the arm, seeded per act call."""
+    (above the cube, down, close, up) plus `noise` times the request's first latent on the
+    arm (the latents `evaluate_episodes` draws per episode and act call)."""
 
     obs_dim, act_dim, horizon = 19, 7, 4
+    info = SimpleNamespace(default_k=1)
 
     def __init__(self, noise: float) -> None:
         self.noise = noise
 
     def act(self, obs: np.ndarray, **kwargs: Any) -> SimpleNamespace:
-        rng = np.random.default_rng(kwargs.get("seed"))
+        latents = np.asarray(kwargs["noise"])
+        assert latents.shape == (len(obs), 1, self.horizon, self.act_dim)
         chunks = np.zeros((len(obs), self.horizon, self.act_dim), np.float32)
         for row, o in enumerate(obs):
             eef, width, cube = o[0:3], o[7] - o[8], o[9:12]
@@ -49,7 +52,7 @@ class LiftController:
                 a[2], a[6] = 10 * d[2], -1
             else:
                 a[2], a[6] = (1.0 if width < 0.05 else 0.0), 1
-            a[:3] += rng.normal(0, self.noise, 3)
+            a[:3] += self.noise * latents[row, 0, 0, :3]
             chunks[row] = np.clip(a, -1, 1)
         return SimpleNamespace(chunks=chunks, q=np.zeros(len(obs)))
 
@@ -66,7 +69,7 @@ def eval_envs() -> gym.vector.VectorEnv:
 def test_recording_changes_no_outcome_and_the_videos_replay_the_episodes(
     eval_envs: gym.vector.VectorEnv, tmp_path: Path
 ) -> None:
-    agent = LiftController(noise=0.5)
+    agent = LiftController(noise=0.2)
     plain = ft.evaluate_episodes(agent, eval_envs, "best_of_n", 4)  # type: ignore[arg-type]
     outcomes, actions = ft.evaluate_recorded(agent, eval_envs, "best_of_n", 4, 3)  # type: ignore[arg-type]
     assert outcomes.tolist() == plain.tolist()

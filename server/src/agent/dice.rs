@@ -5,7 +5,7 @@
 use crate::config::{FilterVariant, HeadReductionKind, RlAverage, TargetLatents};
 /// The target critics' Polyak update (one function with pretraining's EMA, in `nets`).
 pub use crate::nets::store::polyak_update;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// How the ensemble axis (dim 0) is collapsed; one helper for every use (target, actor,
 /// filter, best-of-N) so a switch changes all of them together.
@@ -67,6 +67,73 @@ pub fn td_target(
 pub fn critic_loss(q: &Tensor, y: &Tensor) -> Tensor {
     (q - y.unsqueeze(0))
         .square()
+        .mean_dim(-1, false, Kind::Float)
+        .sum(Kind::Float)
+}
+
+/// The support of a histogram critic (`critic.value = "hl_gauss"`): `bins` values spaced
+/// evenly over `[v_min, v_max]`, the centres of bins of width `w = (v_max - v_min) / bins`.
+#[derive(Debug)]
+pub struct HlGauss {
+    /// Bin centres `[bins]`.
+    centers: Tensor,
+    /// Bin edges `[bins + 1]`, from `v_min` to `v_max`.
+    edges: Tensor,
+    v_min: f64,
+    v_max: f64,
+    /// The Gaussian's standard deviation in value units (`sigma` bin widths).
+    sigma: f64,
+}
+
+impl HlGauss {
+    /// A support of `bins` bins over `[v_min, v_max]`, targets smeared by `sigma_bins` bin
+    /// widths, on `device`.
+    pub fn new(bins: usize, v_min: f64, v_max: f64, sigma_bins: f64, device: Device) -> Self {
+        let w = (v_max - v_min) / bins as f64;
+        let edges = Tensor::linspace(v_min, v_max, bins as i64 + 1, (Kind::Float, device));
+        let centers = edges.narrow(0, 0, bins as i64) + w / 2.0;
+        Self {
+            centers,
+            edges,
+            v_min,
+            v_max,
+            sigma: sigma_bins * w,
+        }
+    }
+
+    /// Number of bins.
+    pub fn bins(&self) -> i64 {
+        self.centers.size()[0]
+    }
+
+    /// The histogram's mean `Q = sum_i softmax(logits)_i c_i`: `[..., bins]` -> `[...]`.
+    pub fn value(&self, logits: &Tensor) -> Tensor {
+        (logits.softmax(-1, Kind::Float) * &self.centers).sum_dim_intlist(-1, false, Kind::Float)
+    }
+
+    /// HL-Gauss target distribution of each `y` `[B]` -> `[B, bins]`: the mass a Gaussian
+    /// `N(y, sigma^2)` puts in each bin, renormalised to the support,
+    /// `p_i = (Phi((e_{i+1} - y) / sigma) - Phi((e_i - y) / sigma)) / (Phi((e_K - y) / sigma)
+    /// - Phi((e_0 - y) / sigma))`, with `y` first clipped to `[v_min, v_max]`.
+    pub fn target_probs(&self, y: &Tensor) -> Tensor {
+        let y = y.clamp(self.v_min, self.v_max).unsqueeze(-1);
+        let z = (&self.edges - y) / (self.sigma * std::f64::consts::SQRT_2);
+        let cdf = z.erf();
+        let k = self.bins();
+        let mass = cdf.narrow(-1, 1, k) - cdf.narrow(-1, 0, k);
+        let total = cdf.narrow(-1, k, 1) - cdf.narrow(-1, 0, 1);
+        mass / total
+    }
+}
+
+/// Critic loss of a histogram critic: sum over heads of the mean over rows of the
+/// cross-entropy `-sum_i p_i(y) log softmax(logits)_i` (`HlGauss::target_probs`), on the
+/// buffer action. `logits` `[E, B, bins]`, `y` `[B]` (no gradient).
+pub fn critic_loss_hl_gauss(logits: &Tensor, y: &Tensor, support: &HlGauss) -> Tensor {
+    let p = support.target_probs(y).unsqueeze(0);
+    let log_q = logits.log_softmax(-1, Kind::Float);
+    -(p * log_q)
+        .sum_dim_intlist(-1, false, Kind::Float)
         .mean_dim(-1, false, Kind::Float)
         .sum(Kind::Float)
 }
@@ -157,7 +224,6 @@ pub fn best_of_n(q: &Tensor) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::Device;
 
     fn t(v: &[f32]) -> Tensor {
         Tensor::from_slice(v)
@@ -324,5 +390,50 @@ mod tests {
         let q = t(&[0.1, 0.9, 0.3, 2.0, 1.0, 3.0]).view([2, 3]);
         let idx: Vec<i64> = Vec::try_from(best_of_n(&q)).unwrap();
         assert_eq!(idx, vec![1, 2]);
+    }
+
+    #[test]
+    fn hl_gauss_target_is_a_distribution_whose_mean_is_the_target() {
+        let support = HlGauss::new(51, 0.0, 1.0, 0.75, Device::Cpu);
+        let y = t(&[0.0, 0.1, 0.5, 0.93, 1.0, -3.0, 7.0]);
+        let p = support.target_probs(&y);
+        assert_eq!(p.size(), vec![7, 51]);
+        assert!(f64::try_from(p.min()).unwrap() >= 0.0);
+        for (i, total) in vals(&p.sum_dim_intlist(-1, false, Kind::Float))
+            .iter()
+            .enumerate()
+        {
+            assert!((total - 1.0).abs() < 1e-5, "row {i} sums to {total}");
+        }
+        // Away from the edges the histogram's mean is the target itself; at an edge the
+        // truncated Gaussian's mean sits inside the support; outside, y is clipped first.
+        let mean = vals(&support.value(&p.log()));
+        for (m, want) in mean.iter().zip([0.0, 0.1, 0.5, 0.93]).skip(1) {
+            assert!((m - want).abs() < 1e-3, "mean {m}, target {want}");
+        }
+        assert!(mean[0] > 0.0 && mean[0] < 0.02, "at v_min: {}", mean[0]);
+        assert!((mean[5] - mean[0]).abs() < 1e-6 && (mean[6] - mean[4]).abs() < 1e-6);
+    }
+
+    #[test]
+    fn hl_gauss_loss_is_smallest_at_the_target_distribution() {
+        let support = HlGauss::new(21, -1.0, 2.0, 0.75, Device::Cpu);
+        let y = t(&[0.3, 1.7]);
+        // Far bins get exactly 0 mass: floor them so the logits stay finite.
+        let logits_of = |y: &Tensor| support.target_probs(y).clamp_min(1e-12).log().unsqueeze(0);
+        let at_target = logits_of(&y);
+        let best = f64::try_from(critic_loss_hl_gauss(&at_target, &y, &support)).unwrap();
+        let shifted = logits_of(&(&y + 0.2));
+        let worse = f64::try_from(critic_loss_hl_gauss(&shifted, &y, &support)).unwrap();
+        assert!(best < worse, "{best} vs {worse}");
+        // Two identical heads: the loss sums over heads.
+        let two = Tensor::cat(&[&at_target, &at_target], 0);
+        let sum = f64::try_from(critic_loss_hl_gauss(&two, &y, &support)).unwrap();
+        assert!((sum - 2.0 * best).abs() < 1e-6);
+        // The gradient of the loss in the logits is softmax - p: zero at the target.
+        let logits = at_target.detach().set_requires_grad(true);
+        critic_loss_hl_gauss(&logits, &y, &support).backward();
+        let g = f64::try_from(logits.grad().abs().max()).unwrap();
+        assert!(g < 1e-5, "gradient at the optimum {g}");
     }
 }

@@ -174,8 +174,11 @@ impl Agent {
 
         // Critic on buffer actions, with graph: its value also feeds the filter below. The
         // actor step does not touch critic weights, so this graph stays valid for step 3.
-        let q_buffer_heads = self.nets.q(&batch.obs, &batch.actions);
-        let critic_loss = dice::critic_loss(&q_buffer_heads, &y);
+        let (q_buffer_heads, logits) = self.nets.q_and_logits(&batch.obs, &batch.actions);
+        let critic_loss = match (logits, self.nets.critic_support()) {
+            (Some(logits), Some(support)) => dice::critic_loss_hl_gauss(&logits, &y, support),
+            _ => dice::critic_loss(&q_buffer_heads, &y),
+        };
         let q_buffer = red.reduce(&q_buffer_heads.detach());
 
         // 2. Actor step against the PRE-update critic: the filter and the RL term must score
@@ -667,5 +670,48 @@ mod tests {
         }
         assert!((actor[0] - cos(0.0)).abs() < 1e-9 && (actor[2] - cos(1.0)).abs() < 1e-9);
         assert_eq!((actor[1], actor[3]), (0.0, 0.0));
+    }
+
+    #[test]
+    fn a_histogram_critic_learns_its_targets_and_keeps_q_in_the_support() {
+        let mut agent = small_agent(&[
+            "critic.value=\"hl_gauss\"",
+            "critic.bins=21",
+            "learner.lr=0.003",
+        ]);
+        let (heads, b) = (agent.nets.heads(), 16);
+        agent
+            .replay
+            .sample(&mut agent.rng, b as usize, 1.0, &mut agent.batch)
+            .unwrap();
+        let batch = agent.device_batch();
+        let (q, logits) = agent.nets.q_and_logits(&batch.obs, &batch.actions);
+        assert_eq!(
+            logits.expect("a histogram critic has logits").size(),
+            vec![heads, b, 21]
+        );
+        assert_eq!(q.size(), vec![heads, b]);
+        let first = agent.train_step().unwrap().critic_loss;
+        let mut last = first;
+        for _ in 0..200 {
+            last = agent.train_step().unwrap().critic_loss;
+        }
+        // A cross-entropy to a fixed-width Gaussian never reaches 0; it must fall.
+        assert!(last < 0.7 * first, "critic loss {first} -> {last}");
+        let q = agent.nets.q(&batch.obs, &batch.actions);
+        let (lo, hi) = (
+            f64::try_from(q.min()).unwrap(),
+            f64::try_from(q.max()).unwrap(),
+        );
+        assert!(
+            (0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi),
+            "Q in [{lo}, {hi}]"
+        );
+        // The snapshot that acts reads the same histogram means.
+        let mut snap = Nets::for_acting(&agent.cfg, tch::Device::Cpu, Precision::F32).unwrap();
+        snap.load_acting_weights(&agent.acting_weights(false))
+            .unwrap();
+        let dq = (snap.q(&batch.obs, &batch.actions) - &q).abs().max();
+        assert!(f64::try_from(dq).unwrap() < 1e-5);
     }
 }

@@ -11,7 +11,7 @@ pub mod dice;
 pub mod learner;
 pub mod normalize;
 
-use crate::config::{Config, Precision, PriorKind, ResidualBound};
+use crate::config::{Config, CriticValue, Precision, PriorKind, ResidualBound};
 use crate::error::{DiceError, Result};
 use crate::nets::{EnsembleMlp, Mlp};
 use crate::noise;
@@ -24,6 +24,7 @@ use crate::replay::{
     ReplayBuffer, Step,
 };
 use clock::EnvClock;
+use dice::HlGauss;
 use normalize::Normalizer;
 use rand::SeedableRng;
 use rand_chacha::ChaCha12Rng;
@@ -72,6 +73,8 @@ pub struct Nets {
     target: EnsembleMlp,
     bound: ResidualBound,
     sees_base_chunk: bool,
+    /// The histogram support of a `critic.value = "hl_gauss"` critic (None: scalar heads).
+    support: Option<HlGauss>,
     /// bf16 compute copies of the actor, critic and target (a bf16 learner).
     bf16: Option<Bf16Copies>,
     /// dtype of the actor, critic and target stores: f32, or bf16 in an acting snapshot
@@ -131,14 +134,27 @@ fn build_actor(vs: &VarStore, cfg: &Config) -> Mlp {
     )
 }
 
-/// The critic ensemble of `cfg` under `vs` (the target critic has the same paths).
+/// The critic ensemble of `cfg` under `vs` (the target critic has the same paths): one
+/// output per head, or `critic.bins` logits for a histogram critic.
 fn build_critic(vs: &VarStore, cfg: &Config) -> EnsembleMlp {
+    let outputs = match cfg.critic.value {
+        CriticValue::Scalar => 1,
+        CriticValue::HlGauss => cfg.critic.bins,
+    };
     EnsembleMlp::new(
         &(vs.root() / "critic"),
         cfg.critic.ensemble_size,
         cfg.task.obs_dim + cfg.chunk_dim(),
         &cfg.critic.hidden,
+        outputs,
     )
+}
+
+/// The histogram support of `cfg`'s critic, when it has one.
+fn critic_support(cfg: &Config, device: Device) -> Option<HlGauss> {
+    let c = &cfg.critic;
+    (c.value == CriticValue::HlGauss)
+        .then(|| HlGauss::new(c.bins, c.v_min, c.v_max, c.sigma, device))
 }
 
 /// Gradients of `loss` with respect to the trainable variables of `vs`, in name order (the
@@ -152,10 +168,21 @@ fn grads_in_f32(loss: &Tensor, vs: &VarStore) -> Vec<Tensor> {
 }
 
 /// Q of every head of `net` (computing in `kind`): `obs` `[N, obs_dim]`, `chunk` `[N, C]`
-/// -> `[E, N]` in f32.
-fn ensemble_q(net: &EnsembleMlp, kind: Kind, obs: &Tensor, chunk: &Tensor) -> Tensor {
-    net.forward(&Tensor::cat(&[obs, chunk], -1).to_kind(kind))
-        .to_kind(Kind::Float)
+/// -> `[E, N]` in f32, and a histogram critic's logits `[E, N, bins]` (f32) with it.
+fn ensemble_q(
+    net: &EnsembleMlp,
+    support: Option<&HlGauss>,
+    kind: Kind,
+    obs: &Tensor,
+    chunk: &Tensor,
+) -> (Tensor, Option<Tensor>) {
+    let out = net
+        .forward(&Tensor::cat(&[obs, chunk], -1).to_kind(kind))
+        .to_kind(Kind::Float);
+    match support {
+        Some(s) => (s.value(&out), Some(out)),
+        None => (out.squeeze_dim(-1), None),
+    }
 }
 
 /// Copies `src`'s values into `dst` (same variable names; the dtype converts).
@@ -212,6 +239,7 @@ impl Nets {
             target,
             bound: cfg.actor.bound,
             sees_base_chunk: cfg.actor.sees_base_chunk,
+            support: critic_support(cfg, device),
             bf16,
             kind: Kind::Float,
         };
@@ -290,11 +318,17 @@ impl Nets {
 
     /// Q of every head: `obs` `[N, obs_dim]`, `chunk` `[N, C]` -> `[E, N]` (f32).
     pub fn q(&self, obs: &Tensor, chunk: &Tensor) -> Tensor {
+        self.q_and_logits(obs, chunk).0
+    }
+
+    /// [`Nets::q`], and a histogram critic's logits `[E, N, bins]` (f32), which its loss
+    /// reads (None for scalar heads).
+    pub fn q_and_logits(&self, obs: &Tensor, chunk: &Tensor) -> (Tensor, Option<Tensor>) {
         let (critic, kind) = match &self.bf16 {
             Some(b) => (&b.critic, Kind::BFloat16),
             None => (&self.critic, self.kind),
         };
-        ensemble_q(critic, kind, obs, chunk)
+        ensemble_q(critic, self.support.as_ref(), kind, obs, chunk)
     }
 
     /// Target-critic Q of every head, `[E, N]` (f32).
@@ -303,7 +337,12 @@ impl Nets {
             Some(b) => (&b.target, Kind::BFloat16),
             None => (&self.target, self.kind),
         };
-        ensemble_q(target, kind, obs, chunk)
+        ensemble_q(target, self.support.as_ref(), kind, obs, chunk).0
+    }
+
+    /// The histogram support of a `critic.value = "hl_gauss"` critic.
+    pub fn critic_support(&self) -> Option<&HlGauss> {
+        self.support.as_ref()
     }
 
     /// Number of critic heads.

@@ -40,18 +40,21 @@ struct EnsembleLayerNorm {
     shift: Tensor,
 }
 
-/// `E` MLPs of identical shape: hidden layers Linear -> LayerNorm -> GELU, scalar output.
+/// `E` MLPs of identical shape: hidden layers Linear -> LayerNorm -> GELU, then a linear
+/// output of `outputs` values per head (1 for a scalar Q, the bins of a histogram critic).
 #[derive(Debug)]
 pub struct EnsembleMlp {
     heads: i64,
     input: i64,
+    outputs: i64,
     hidden: Vec<(EnsembleLinear, EnsembleLayerNorm)>,
     out: EnsembleLinear,
 }
 
 impl EnsembleMlp {
-    /// Builds `heads` independent critics of widths `hidden` under `p`.
-    pub fn new(p: &nn::Path, heads: usize, input: usize, hidden: &[usize]) -> Self {
+    /// Builds `heads` independent critics of widths `hidden` and `outputs` output values
+    /// under `p`.
+    pub fn new(p: &nn::Path, heads: usize, input: usize, hidden: &[usize], outputs: usize) -> Self {
         let e = heads as i64;
         let mut width = input as i64;
         let mut layers = Vec::with_capacity(hidden.len());
@@ -65,10 +68,11 @@ impl EnsembleMlp {
             layers.push((lin, ln));
             width = h as i64;
         }
-        let out = EnsembleLinear::new(&(p / "out"), e, width, 1);
+        let out = EnsembleLinear::new(&(p / "out"), e, width, outputs as i64);
         Self {
             heads: e,
             input: input as i64,
+            outputs: outputs as i64,
             hidden: layers,
             out,
         }
@@ -79,7 +83,12 @@ impl EnsembleMlp {
         self.heads
     }
 
-    /// Q-values of every head: `x` `[N, in]` (shared by all heads) -> `[E, N]`.
+    /// Output values per head (1 for a scalar critic).
+    pub fn outputs(&self) -> i64 {
+        self.outputs
+    }
+
+    /// Outputs of every head: `x` `[N, in]` (shared by all heads) -> `[E, N, outputs]`.
     ///
     /// The first layer runs as one GEMM `[N, in] x [in, E*out]` since all heads see the same
     /// input; the rest are batched matmuls. Rows go through in tiles sized so one tile's
@@ -121,10 +130,7 @@ impl EnsembleMlp {
         for (lin, ln) in self.hidden.iter().skip(1) {
             h = layer_norm_gelu(&lin.b.baddbmm(&h, &lin.w, 1.0, 1.0), ln);
         }
-        self.out
-            .b
-            .baddbmm(&h, &self.out.w, 1.0, 1.0)
-            .squeeze_dim(-1)
+        self.out.b.baddbmm(&h, &self.out.w, 1.0, 1.0)
     }
 
     /// The same computation head by head (a plain loop), for tests of the batched path.
@@ -138,7 +144,7 @@ impl EnsembleMlp {
                         y.layer_norm([y.size()[1]], None::<Tensor>, None::<Tensor>, 1e-5, false);
                     h = (y * ln.gain.get(i) + ln.shift.get(i)).gelu("none");
                 }
-                (h.matmul(&self.out.w.get(i)) + self.out.b.get(i)).squeeze_dim(-1)
+                h.matmul(&self.out.w.get(i)) + self.out.b.get(i)
             })
             .collect();
         Tensor::stack(&per_head, 0)
@@ -170,12 +176,12 @@ mod tests {
     fn batched_ensemble_equals_per_head_loop() {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let net = EnsembleMlp::new(&vs.root(), 5, 7, &[512, 16, 8]);
+        let net = EnsembleMlp::new(&vs.root(), 5, 7, &[512, 16, 8], 3);
         assert!(tile_rows(5 * 512) < 3000);
         // 3000 rows at width 5*512: several tiles, so the tiled path is checked too.
         let x = Tensor::randn([3000, 7], (Kind::Float, tch::Device::Cpu));
         let fast = net.forward(&x);
-        assert_eq!(fast.size(), vec![5, 3000]);
+        assert_eq!(fast.size(), vec![5, 3000, 3]);
         let slow = net.forward_naive(&x);
         let diff = f64::try_from((fast - slow).abs().max()).unwrap();
         assert!(diff < 1e-5, "max diff {diff}");
@@ -185,7 +191,7 @@ mod tests {
     fn heads_are_initialised_differently() {
         tch::manual_seed(1);
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let net = EnsembleMlp::new(&vs.root(), 3, 4, &[8]);
+        let net = EnsembleMlp::new(&vs.root(), 3, 4, &[8], 1);
         let q = net.forward(&Tensor::ones([2, 4], (Kind::Float, tch::Device::Cpu)));
         let spread = f64::try_from(q.std_dim(0, true, false).mean(Kind::Float)).unwrap();
         assert!(spread > 1e-4, "heads collapsed: {spread}");

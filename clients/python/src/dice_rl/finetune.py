@@ -48,8 +48,10 @@ actions each recorded episode executed are kept and replayed afterwards in one r
 env (same seed, same actions: the same episode, checked against the evaluated outcome), in
 the driver process with training paused.
 
-Evaluation episode i starts from seed 1_000_000 + i; only each env's first episode after
-a seeded reset counts, so every evaluation sees the same initial states.
+Evaluation episode i starts from `reset(seed=1_000_000 + i)` and act call c of it
+integrates the latents `dice_rl.evaluation.episode_noise(1_000_000 + i, c, K)`, so each
+episode is a function of the weights alone, whatever the number of eval envs; envs take
+the next episode as soon as theirs ends (`dice_rl.evaluation`).
 
 `train_success` is the success rate of the training episodes that started in the window
 since the previous evaluation and ended before this one (`train_episodes` of them); the
@@ -84,6 +86,7 @@ from dice_rl._proto.dice.v1 import agent_pb2
 from dice_rl.client import ActMode, Agent, format_overrides
 from dice_rl.credentials import Credentials
 from dice_rl.demos import Episode, load_episodes, save_episodes
+from dice_rl.evaluation import EVAL_SEED, evaluate_episodes, evaluate_recorded
 from dice_rl.expert_rollout import rollout
 from dice_rl.gym import VectorRunner
 from dice_rl.server import Server, launch_server
@@ -114,8 +117,6 @@ DEMO_EPISODES = 25
 DEMO_NOISE = 0.3
 """Their default expert noise std (`--demo-noise`, `dice-rl demos generate --noise`): the
 measured results of `dice-rl finetune` used it."""
-EVAL_SEED = 1_000_000
-"""Evaluation episode i starts from seed EVAL_SEED + i."""
 SELECT_SEED = 2_000_000
 """Prior-selection episode i starts from seed SELECT_SEED + i (apart from the evaluation
 seeds, so the reported prior success is not the maximum of the selection's estimates)."""
@@ -416,111 +417,6 @@ def evaluate(
 ) -> float:
     """The success rate of `evaluate_episodes` (same arguments)."""
     return float(evaluate_episodes(agent, envs, mode, episodes, seed, k).mean())
-
-
-def evaluate_episodes(
-    agent: Agent,
-    envs: gym.vector.VectorEnv,
-    mode: ActMode,
-    episodes: int,
-    seed: int = EVAL_SEED,
-    k: int | None = None,
-) -> npt.NDArray[np.int64]:
-    """Success (0 / 1) of each episode from seed `seed + i`, i < `episodes`, no push.
-
-    Rounds of `envs.num_envs` episodes: a seeded reset, then chunks until every env has
-    finished its first episode (later episodes of an env are ignored). Act calls are seeded
-    in order, so the first `m` outcomes of a longer evaluation are those of an `m`-episode
-    one whenever `m` is a multiple of `envs.num_envs`.
-
-    Args:
-        agent: The agent to act with.
-        envs: Evaluation envs (a SAME_STEP autoreset vector env).
-        mode: Act mode, e.g. "prior_only" or "best_of_n".
-        episodes: Number of episodes.
-        seed: Seed of episode 0.
-        k: Candidates per best-of-N act (None: the agent's `act.k`).
-    """
-    return evaluate_recorded(agent, envs, mode, episodes, 0, seed, k)[0]
-
-
-def evaluate_recorded(
-    agent: Agent,
-    envs: gym.vector.VectorEnv,
-    mode: ActMode,
-    episodes: int,
-    record: int,
-    seed: int = EVAL_SEED,
-    k: int | None = None,
-) -> tuple[npt.NDArray[np.int64], list[npt.NDArray[np.float32]]]:
-    """`evaluate_episodes`, plus the actions the first `record` episodes executed.
-
-    The same act calls and env steps as `evaluate_episodes` (the actions are read on their
-    way to `envs.step`), so the outcomes are the same; episode i replays exactly from
-    `reset(seed=seed + i)` and its actions in an env of the same task.
-
-    Returns:
-        `(outcomes, actions)`: `actions[i]` is episode i's [steps, act_dim] float32 array,
-        for i < min(`record`, `episodes`).
-    """
-    log = _ActionLog(envs) if record > 0 else None
-    runner = VectorRunner(log or envs, agent, mode=mode, k=k, push=False, act_seed=0)
-    n, outcomes, actions = envs.num_envs, [], []
-    for start in range(0, episodes, n):
-        want = min(n, episodes - start)
-        if log is not None:
-            log.watch = [j for j in range(want) if start + j < record]
-        runner.reset(seed=[seed + start + j for j in range(n)])
-        result = np.full(want, -1)
-        while (result < 0).any():
-            _, _, _, _, infos = runner.step()
-            for i in np.flatnonzero(infos["_episode"][:want] & (result < 0)):
-                result[i] = int(infos["episode"]["success"][i])
-        outcomes.append(result)
-        if log is not None:
-            actions += [log.actions(j) for j in log.watch]
-    return (np.concatenate(outcomes) if outcomes else np.zeros(0, np.int64)), actions
-
-
-class _ActionLog(gym.vector.VectorWrapper):
-    """Keeps the actions the `watch` envs execute in their first episode after a reset.
-
-    A full `reset` starts the watched envs' logs; a step ending an env's episode (or a
-    masked reset of it) stops its log. Observations, rewards and infos pass unchanged.
-    """
-
-    def __init__(self, env: gym.vector.VectorEnv) -> None:
-        super().__init__(env)
-        self.watch: list[int] = []
-        self._logs: dict[int, list[npt.NDArray[np.float32]]] = {}
-        self._open: set[int] = set()
-
-    def reset(
-        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Any, dict[str, Any]]:
-        """`VectorEnv.reset`; a full reset (no `reset_mask`) starts the watched logs."""
-        out = self.env.reset(seed=seed, options=options)
-        mask = None if options is None else options.get("reset_mask")
-        if mask is None:
-            self._logs = {j: [] for j in self.watch}
-            self._open = set(self.watch)
-        else:
-            self._open -= {int(j) for j in np.flatnonzero(mask)}
-        return out
-
-    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
-        """`VectorEnv.step`, logging the open envs' actions."""
-        for j in self._open:
-            self._logs[j].append(np.array(actions[j], dtype=np.float32))
-        obs, rewards, terms, truncs, infos = self.env.step(actions)
-        self._open -= {int(j) for j in np.flatnonzero(np.asarray(terms) | np.asarray(truncs))}
-        return obs, rewards, terms, truncs, infos
-
-    def actions(self, j: int) -> npt.NDArray[np.float32]:
-        """Env `j`'s logged actions since the last full reset, [steps, act_dim]."""
-        logged = self._logs.get(j, [])
-        dim = int(np.prod(self.single_action_space.shape or (0,)))
-        return np.stack(logged) if logged else np.zeros((0, dim), np.float32)
 
 
 class _Videos:

@@ -24,7 +24,7 @@ import numpy.typing as npt
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from dice_rl.client import ActMode, ActResult, Agent, PushResult, Transition, _step_field
-from dice_rl.success import is_success, vector_success
+from dice_rl.success import is_success, step_success
 
 __all__ = ["EnvRunner", "StepPolicy", "VectorRunner"]
 
@@ -355,12 +355,8 @@ class VectorRunner:
         return self.agent.act(**kwargs, seed=seed)
 
     def _success(self, infos: dict[str, Any], env_done: Array) -> Array:
-        success = vector_success(infos, self.num_envs)
-        if self.autoreset_mode == AutoresetMode.SAME_STEP and "final_info" in infos:
-            # The top-level info of an env reset in this step is its reset info.
-            final = vector_success(infos["final_info"], self.num_envs)
-            success = np.where(env_done, final, success)
-        return success
+        same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
+        return step_success(infos, env_done, self.num_envs, same_step)
 
     def _reset_envs(self, mask: Array) -> None:
         obs, _ = self.envs.reset(options={"reset_mask": np.array(mask, dtype=bool)})

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["SUCCESS_KEYS", "is_success", "vector_success"]
+__all__ = ["SUCCESS_KEYS", "is_success", "step_success", "vector_success"]
 
 SUCCESS_KEYS = ("success", "is_success")
 """The info keys that flag a success step (either one, truthy)."""
@@ -50,3 +50,23 @@ def vector_success(infos: Mapping[str, Any], n: int) -> npt.NDArray[np.bool_]:
             values &= np.asarray(infos.get(f"_{key}", np.ones(n, dtype=bool)), dtype=bool)
             out |= values
     return out
+
+
+def step_success(
+    infos: Mapping[str, Any], env_done: npt.NDArray[np.bool_], n: int, same_step: bool
+) -> npt.NDArray[np.bool_]:
+    """Which envs of one vector step succeeded in that step.
+
+    Args:
+        infos: The vector step's info dict.
+        env_done: Which envs terminated or truncated in that step.
+        n: Number of envs.
+        same_step: The vector env autoresets in the same step (`AutoresetMode.SAME_STEP`):
+            the top-level info of an env that ended is its next episode's reset info, and
+            the ended episode's last info is in `infos["final_info"]`.
+    """
+    success = vector_success(infos, n)
+    if same_step and "final_info" in infos:
+        final = vector_success(infos["final_info"], n)
+        success = np.where(env_done, final, success)
+    return success

@@ -1,0 +1,92 @@
+"""`dice_rl.evaluation`: an episode's outcome is a function of its seed and the weights.
+
+A scripted stand-in for the agent (the Lift controller of test_video_tensorboard.py, its
+noise taken from the latents each act request carries) drives the real evaluation code on
+robosuite Lift. The same episodes come out the same with 1, 2 or 3 envs, though the envs
+hand episodes on in a different order and share act calls differently; a longer
+evaluation starts with the shorter one. A real agent acting from given latents is tested
+in test_priors.py.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from dice_rl import evaluation
+from dice_rl import finetune as ft
+from test_video_tensorboard import HORIZON, LiftController
+
+
+def _envs(n: int) -> gym.vector.VectorEnv:
+    make = functools.partial(ft._quiet_env, "robosuite/lift", horizon=HORIZON)
+    mode = gym.vector.AutoresetMode.SAME_STEP
+    return gym.vector.SyncVectorEnv([make] * n, autoreset_mode=mode)
+
+
+class Counting(LiftController):
+    """The Lift controller, counting the states of each act call."""
+
+    def __init__(self, noise: float) -> None:
+        super().__init__(noise)
+        self.rows: list[int] = []
+
+    def act(self, obs: np.ndarray, **kwargs: object) -> object:
+        self.rows.append(len(obs))
+        return super().act(obs, **kwargs)
+
+
+@pytest.mark.parametrize("n_envs", [2, 3])
+def test_episodes_do_not_depend_on_the_number_of_envs(n_envs: int) -> None:
+    episodes = 6
+    one = _envs(1)
+    many = _envs(n_envs)
+    try:
+        alone, alone_actions = evaluation.evaluate_recorded(
+            Counting(0.1),  # type: ignore[arg-type]
+            one, "best_of_n", episodes, episodes,
+        )  # fmt: skip
+        agent = Counting(0.1)
+        shared, shared_actions = evaluation.evaluate_recorded(
+            agent,  # type: ignore[arg-type]
+            many, "best_of_n", episodes, episodes,
+        )  # fmt: skip
+        # Some act calls carried several envs' states: the latents did not come per call.
+        assert max(agent.rows) > 1
+        assert 0 < alone.sum() < episodes, f"want both outcomes on these seeds: {alone}"
+        assert shared.tolist() == alone.tolist()
+        for i, (a, b) in enumerate(zip(alone_actions, shared_actions, strict=True)):
+            assert a.shape == b.shape and np.array_equal(a, b), f"episode {i} differs"
+        # Three episodes are the first three of six.
+        first, _ = evaluation.evaluate_recorded(
+            Counting(0.1),  # type: ignore[arg-type]
+            many, "best_of_n", 3, 0,
+        )  # fmt: skip
+        assert first.tolist() == alone[:3].tolist()
+    finally:
+        one.close()
+        many.close()
+
+
+def test_episode_noise_is_a_pure_function_of_seed_and_call() -> None:
+    a = evaluation.episode_noise(1_000_000, 3, 16, 4, 7)
+    assert a.shape == (16, 4, 7) and a.dtype == np.float32
+    assert np.array_equal(a, evaluation.episode_noise(1_000_000, 3, 16, 4, 7))
+    assert not np.array_equal(a, evaluation.episode_noise(1_000_000, 4, 16, 4, 7))
+    assert not np.array_equal(a, evaluation.episode_noise(1_000_001, 3, 16, 4, 7))
+    # K candidates are the first K of more: best-of-4 sees best-of-16's first four.
+    assert np.array_equal(a[:4], evaluation.episode_noise(1_000_000, 3, 4, 4, 7))
+
+
+def test_a_wrong_action_space_is_refused() -> None:
+    envs = _envs(1)
+    try:
+        agent = LiftController(0.0)
+        agent.act_dim = 6  # type: ignore[misc]
+        with pytest.raises(ValueError, match=r"envs.single_action_space: expected Box\(6,\)"):
+            evaluation.evaluate_episodes(agent, envs, "best_of_n", 1)  # type: ignore[arg-type]
+    finally:
+        envs.close()
