@@ -4,7 +4,9 @@
 //! handlers hold a cloneable [`Batcher`] and send it validated jobs with a `oneshot`
 //! reply. Requests that arrive within `max_wait_us` of the first queued one, up to
 //! `max_rows` observation rows, run as one forward pass (they must share mode and `K`;
-//! others wait for the next pass). Requests whose caller has gone or whose deadline has
+//! others wait for the next pass). The window opens only after a pass that held several
+//! requests (callers that overlap); after a pass of one request, the next pass takes what
+//! is already queued and starts at once, so a lone caller never waits for company. Requests whose caller has gone or whose deadline has
 //! passed are dropped before the forward pass. The learner publishes new weights through
 //! the same queue, so a forward pass never waits for training and every reply names
 //! exactly one policy version.
@@ -30,7 +32,8 @@ use tokio::sync::oneshot;
 pub struct BatchLimits {
     /// Most observation rows in one forward pass (a larger single request runs alone).
     pub max_rows: usize,
-    /// Longest wait for more requests after the first one, microseconds.
+    /// Longest wait for more requests after the first one, microseconds (only after a
+    /// pass that batched several requests).
     pub max_wait_us: u64,
 }
 
@@ -116,6 +119,8 @@ impl Batcher {
             snapshot: None,
             backlog: VecDeque::new(),
             rng: StdRng::seed_from_u64(seed),
+            // Until a pass shows otherwise, assume callers that overlap.
+            last_requests: 2,
         };
         std::thread::Builder::new()
             .name(format!("act-{name}"))
@@ -171,6 +176,9 @@ struct Worker {
     snapshot: Option<Snapshot>,
     backlog: VecDeque<Entry>,
     rng: StdRng,
+    /// Requests in the previous pass: the next pass waits `max_wait_us` for more only
+    /// when it held several.
+    last_requests: usize,
 }
 
 impl Worker {
@@ -192,7 +200,12 @@ impl Worker {
             },
         };
         let key = first.key();
-        let until = first.queued + Duration::from_micros(self.limits.max_wait_us);
+        let wait = if self.last_requests > 1 {
+            self.limits.max_wait_us
+        } else {
+            0 // a lone caller: take what is queued already, start now
+        };
+        let until = first.queued + Duration::from_micros(wait);
         let mut rows = first.job.states;
         let mut batch = vec![first];
         let mut i = 0;
@@ -221,6 +234,7 @@ impl Worker {
                 Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
             }
         }
+        self.last_requests = batch.len();
         Some(batch)
     }
 
@@ -448,5 +462,32 @@ mod tests {
         let after = b.submit(job(0, None)).blocking_recv().unwrap().unwrap().0;
         assert_eq!((before.policy_version, after.policy_version), (3, 9));
         assert_ne!(before.q, after.q);
+    }
+
+    #[test]
+    fn the_window_opens_only_after_a_pass_that_batched_several_requests() {
+        let agent = agent();
+        let window = Duration::from_millis(300);
+        let b = batcher(&agent, window.as_micros() as u64);
+        let queue = |rx: oneshot::Receiver<ActReply>| {
+            let (_, t) = rx.blocking_recv().unwrap().unwrap();
+            (Duration::from_micros(t.queue_us), t.batch_requests)
+        };
+        // The first pass assumes company and waits its window: two requests ride in it.
+        let pair = [b.submit(job(0, None)), b.submit(job(1, None))];
+        let got: Vec<_> = pair.into_iter().map(queue).collect();
+        assert!(
+            got[0].0 >= window.mul_f64(0.9) && got.iter().all(|g| g.1 == 2),
+            "{got:?}"
+        );
+        // After a pass of several, the window is open: a request alone waits it out...
+        let (waited, n) = queue(b.submit(job(2, None)));
+        assert!(waited >= window.mul_f64(0.9) && n == 1, "{waited:?}, {n}");
+        // ...and after a pass of one, a lone caller's next request starts at once.
+        let (waited, n) = queue(b.submit(job(3, None)));
+        assert!(
+            waited < window / 3 && n == 1,
+            "a lone request queued {waited:?}"
+        );
     }
 }
