@@ -674,7 +674,8 @@ struct ServeLimits {
     /// Most observation rows per batched forward pass (1 turns batching off).
     #[arg(long, default_value_t = 64)]
     max_batch_rows: usize,
-    /// Longest wait for more act requests after the first, microseconds.
+    /// Longest wait for more act requests after the first, microseconds (only after a
+    /// forward pass that batched several requests: a lone caller starts at once).
     #[arg(long, default_value_t = 2000)]
     max_wait_us: u64,
 }
