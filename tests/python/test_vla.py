@@ -241,6 +241,19 @@ def test_vla_runner_end_to_end_counts_match_the_server(server, demos, builtin_en
         after = agent.stats()
         assert after.pushed_steps == stats.pushed_steps
         assert after.counters.env_steps == stats.counters.env_steps
+
+        # Fixed-seed evaluation: episode i's outcome is the same with one env or two.
+        one = SyncVectorEnv([lambda: TimeLimit(dice_rl.RemoteEnv(builtin_envs[0]), 24)])
+        two = SyncVectorEnv([lambda a=a: TimeLimit(dice_rl.RemoteEnv(a), 24) for a in builtin_envs])
+        try:
+            alone = vla.evaluate_episodes(agent, policy, one, "best_of_n", 3)
+            shared = vla.evaluate_episodes(agent, policy, two, "best_of_n", 3)
+        finally:
+            one.close()
+            two.close()
+        assert alone.shape == (3,) and set(alone.tolist()) <= {0, 1}
+        assert shared.tolist() == alone.tolist()
+        assert agent.stats().pushed_steps == stats.pushed_steps
     finally:
         if envs is not None:
             envs.close()

@@ -40,7 +40,7 @@ import itertools
 import math
 import sys
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -49,8 +49,10 @@ import torch
 from gymnasium.vector import VectorEnv
 from torch import nn
 
-from dice_rl.client import ActMode, Agent, PushResult, UploadResult
+from dice_rl import evaluation
+from dice_rl.client import ActMode, ActResult, Agent, PushResult, UploadResult
 from dice_rl.demos import Episode
+from dice_rl.evaluation import EVAL_SEED
 from dice_rl.gym import VectorRunner, _check_space, _Rows
 
 if sys.version_info >= (3, 11):
@@ -67,6 +69,7 @@ __all__ = [
     "check_policy",
     "demo_chunks",
     "demo_episodes",
+    "evaluate_episodes",
     "external_overrides",
     "pretrain_flow",
     "proposal_cache",
@@ -511,6 +514,52 @@ def demo_chunks(episodes: Iterable[Episode], horizon: int) -> tuple[F32, F32]:
         obs.append(ep.obs[:t])
         chunks.append(ep.actions[idx])
     return np.concatenate(obs).astype(np.float32), np.concatenate(chunks).astype(np.float32)
+
+
+# -- evaluation --------------------------------------------------------------------------
+
+
+class _PolicyActs:
+    """An external-prior agent as `dice_rl.evaluation` drives an agent.
+
+    `act(obs, mode=, k=, noise=)` sends `policy.embed(obs)` as the observations and
+    `policy.sample(obs, noise)` as the base chunks of the latents `noise` [S, K, h, A]
+    the evaluation drew.
+    """
+
+    def __init__(self, agent: Agent, policy: LatentPolicy) -> None:
+        self.agent, self.policy = agent, policy
+        self.info = agent.info
+        self.horizon, self.act_dim = agent.horizon, agent.act_dim
+
+    def act(
+        self, obs: npt.ArrayLike, *, mode: ActMode, k: int | None, noise: npt.ArrayLike
+    ) -> ActResult:
+        """`Agent.act` with the policy's latents and base chunks for `noise`."""
+        rows, z = np.asarray(obs, np.float32), np.asarray(noise, np.float32)
+        latents = _embed(self.policy, rows, "obs")
+        base = _sample(self.policy, rows, z, "base_chunks")
+        return self.agent.act(latents, mode=mode, k=k, base_chunks=base, noise=z)
+
+
+def evaluate_episodes(
+    agent: Agent,
+    policy: LatentPolicy,
+    envs: VectorEnv[Any, Any, Any],
+    mode: ActMode,
+    episodes: int,
+    seed: int = EVAL_SEED,
+    k: int | None = None,
+) -> npt.NDArray[np.int64]:
+    """Success (0 / 1) of episode i from `reset(seed=seed + i)` with an external prior.
+
+    `dice_rl.evaluation.evaluate_episodes` with the client's latents and base chunks: act
+    call c of episode i sends the K base chunks (`k` or `act.k` in best-of-N, else 1) that
+    `policy` made from `episode_noise(seed + i, c, K)`, so an episode's outcome does not
+    depend on the number of envs or on the other episodes. Nothing is pushed.
+    """
+    acts = cast(Agent, _PolicyActs(agent, policy))  # duck-typed: act, info, dims
+    return evaluation.evaluate_episodes(acts, envs, mode, episodes, seed=seed, k=k)
 
 
 # -- a PyTorch flow-matching policy ----------------------------------------------------
