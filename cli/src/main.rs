@@ -765,6 +765,29 @@ fn limit_malloc_arenas() {
     }
 }
 
+/// libtorch's OpenMP runtime (libgomp) lets a worker thread that finished its share of an
+/// op keep its core busy waiting for the next op. On a machine with as few cores as
+/// processes that want them (2 cores shared by a learner, an act batcher and env
+/// processes) those waits take the cores the others need: measured here, 3x the server
+/// CPU per evaluation, and a gradient step beside another libtorch process 1-30x slower
+/// (`dice bench step` 66 ms with passive waits against 88-2019 ms). libgomp reads
+/// `OMP_WAIT_POLICY` once, when it is loaded, before `main`; so when the variable is unset,
+/// `main` first re-executes this binary with `OMP_WAIT_POLICY=PASSIVE` (same PID and
+/// arguments). Setting it (`ACTIVE` to spin) keeps the caller's choice.
+fn passive_openmp() {
+    #[cfg(unix)]
+    if std::env::var_os("OMP_WAIT_POLICY").is_none() {
+        use std::os::unix::process::CommandExt;
+        if let Ok(exe) = std::env::current_exe() {
+            let err = std::process::Command::new(exe)
+                .args(std::env::args_os().skip(1))
+                .env("OMP_WAIT_POLICY", "PASSIVE")
+                .exec();
+            eprintln!("dice: could not re-execute with OMP_WAIT_POLICY=PASSIVE ({err}); going on");
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum BenchCmd {
     /// The DICE-RL gradient step and best-of-16 acting at the paper's shapes.
@@ -781,6 +804,7 @@ enum BenchCmd {
 }
 
 fn main() -> Result<()> {
+    passive_openmp();
     limit_malloc_arenas();
     tracing_subscriber::fmt()
         .with_env_filter(
