@@ -16,18 +16,7 @@ from gymnasium.wrappers import TimeLimit
 import dice_rl
 
 from conftest import RecordingAgent, builtin_expert, new_agent, run_dice, serve_builtin_env
-
-
-class StepCounter(gym.Wrapper):
-    """Counts `step` calls (real env steps; resets are not steps)."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.steps = 0
-
-    def step(self, action):
-        self.steps += 1
-        return super().step(action)
+from recorders import StepCounter
 
 
 class EpisodeRecorder(gym.Wrapper):

@@ -18,6 +18,7 @@ import pytest
 
 from dice_rl import evaluation
 from dice_rl import finetune as ft
+
 from test_video_tensorboard import HORIZON, LiftController
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import doctest
 import subprocess
 import sys
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +24,7 @@ import dice_rl
 from dice_rl import vla
 
 from conftest import CHILD_ENV, SMALL, new_agent, serve_builtin_env
+from recorders import Recorder, StepCounter
 
 H, A, OBS, LATENT, M = 4, 2, 6, 8, 4
 
@@ -36,38 +36,6 @@ def small_policy(seed: int = 0, steps: int = 4) -> vla.TorchFlowPolicy:
         encoder = nn.Sequential(nn.Linear(OBS, LATENT), nn.Tanh())
     net = vla.FlowMLP(LATENT, H, A, hidden=(64, 64), seed=seed)
     return vla.TorchFlowPolicy(net, encoder=encoder, steps=steps)
-
-
-class StepCounter(gym.Wrapper):
-    """Counts real env steps."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.steps = 0
-
-    def step(self, action):
-        self.steps += 1
-        return super().step(action)
-
-
-class Recorder:
-    """Forwards to a real `Agent`, recording the keyword arguments of each act and push."""
-
-    def __init__(self, agent: dice_rl.Agent) -> None:
-        self.agent = agent
-        self.acts: list[dict[str, Any]] = []
-        self.pushes: list[dict[str, Any]] = []
-
-    def act(self, **kwargs):
-        self.acts.append(kwargs)
-        return self.agent.act(**kwargs)
-
-    def push(self, **kwargs):
-        self.pushes.append(kwargs)
-        return self.agent.push(**kwargs)
-
-    def __getattr__(self, name: str):
-        return getattr(self.agent, name)
 
 
 class Minus(nn.Module):

@@ -25,6 +25,8 @@ from gymnasium.wrappers import TimeLimit
 import dice_rl
 from dice_rl import vla, vla_openpi, vla_pi0
 
+from recorders import Recorder, StepCounter
+
 torch.set_num_threads(1)
 H, A, STATE, IMAGE = 4, 2, 4, 16
 
@@ -185,38 +187,6 @@ def check_policy() -> dict[str, Any]:
     return out
 
 
-class Counter(gym.Wrapper):
-    """Counts real env steps."""
-
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.steps = 0
-
-    def step(self, action):
-        self.steps += 1
-        return super().step(action)
-
-
-class Recorder:
-    """Forwards to a real `Agent`, recording the keyword arguments of each act and push."""
-
-    def __init__(self, agent: dice_rl.Agent) -> None:
-        self.agent = agent
-        self.acts: list[dict[str, Any]] = []
-        self.pushes: list[dict[str, Any]] = []
-
-    def act(self, **kwargs):
-        self.acts.append(kwargs)
-        return self.agent.act(**kwargs)
-
-    def push(self, **kwargs):
-        self.pushes.append(kwargs)
-        return self.agent.push(**kwargs)
-
-    def __getattr__(self, name: str):
-        return getattr(self.agent, name)
-
-
 def demos(policy: vla_pi0.PiZeroPolicy, n: int) -> list[dice_rl.Episode]:
     """`n` expert episodes of PointReach (seeds 100...), raw observation rows."""
     env = vla_pi0.PackedObservation(TimeLimit(PointReach(), 30), policy)
@@ -246,7 +216,7 @@ def check_runner(address: str) -> dict[str, Any]:
     eps = demos(policy, 6)
     up = vla.upload_demos(agent, policy, eps, seed=1)
     agent.pretrain(progress=False)
-    counters = [Counter(PointReach()) for _ in range(2)]
+    counters = [StepCounter(PointReach()) for _ in range(2)]
     wrapped = [
         vla_pi0.PackedObservation(TimeLimit(counters[0], 6), policy),  # cut inside a chunk
         vla_pi0.PackedObservation(counters[1], policy),
