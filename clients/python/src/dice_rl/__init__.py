@@ -9,8 +9,11 @@
 - `serve_env` / `RemoteEnv`: any Gymnasium env as the Env service, and back.
 - `save_episodes` / `load_episodes`: the demo file format.
 - `GYM_IDS`: the Gymnasium ids registered on import (`gym.make("dice_rl/robosuite-lift-v0")`).
+- `dice_rl.evaluation` (`evaluate_episodes`): fixed-seed evaluation, each episode's
+  latents drawn from its seed, so outcomes do not depend on the number of envs.
 - `dice_rl.vla` (imported on its own; needs torch): your own VLA or latent policy as an
-  external prior (`LatentPolicy`, `TorchFlowPolicy`, `VlaRunner`).
+  external prior (`LatentPolicy`, `TorchFlowPolicy`, `VlaRunner`); `dice_rl.vla_pi0` and
+  `dice_rl.vla_openpi` (in `.venv-vla`): pi0-style models and openpi servers as that prior.
 
 Example:
     >>> import dice_rl
