@@ -22,10 +22,9 @@ from dice_rl import finetune as ft
 from test_video_tensorboard import HORIZON, LiftController
 
 
-def _envs(n: int) -> gym.vector.VectorEnv:
+def _envs(n: int, mode: str = "SameStep") -> gym.vector.VectorEnv:
     make = functools.partial(ft._quiet_env, "robosuite/lift", horizon=HORIZON)
-    mode = gym.vector.AutoresetMode.SAME_STEP
-    return gym.vector.SyncVectorEnv([make] * n, autoreset_mode=mode)
+    return gym.vector.SyncVectorEnv([make] * n, autoreset_mode=gym.vector.AutoresetMode(mode))
 
 
 class Counting(LiftController):
@@ -40,11 +39,13 @@ class Counting(LiftController):
         return super().act(obs, **kwargs)
 
 
-@pytest.mark.parametrize("n_envs", [2, 3])
-def test_episodes_do_not_depend_on_the_number_of_envs(n_envs: int) -> None:
+@pytest.mark.parametrize(
+    ("n_envs", "mode"), [(2, "SameStep"), (3, "SameStep"), (2, "NextStep"), (2, "Disabled")]
+)
+def test_episodes_do_not_depend_on_the_number_of_envs(n_envs: int, mode: str) -> None:
     episodes = 6
     one = _envs(1)
-    many = _envs(n_envs)
+    many = _envs(n_envs, mode)
     try:
         alone, alone_actions = evaluation.evaluate_recorded(
             Counting(0.1),  # type: ignore[arg-type]

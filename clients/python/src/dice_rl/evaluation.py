@@ -9,8 +9,9 @@ the same latents.
 
 Episodes are handed to envs as they free up: an env whose episode ended (termination,
 truncation or the success step) gets the next unstarted episode at once, by a seeded reset
-of that env alone (`reset_mask`). A vector env steps every env, so an env left without an
-episode near the end steps with a zero action, and its steps count for nothing.
+of that env alone (`reset_mask`), in any autoreset mode. A vector env steps every env, so
+an env left without an episode near the end is reset unseeded and steps with a zero
+action, and its steps count for nothing.
 
 Acting needs a server-side prior (flow or diffusion): an external prior's latents come
 from its client with their base chunks (`dice_rl.vla`).
@@ -137,10 +138,11 @@ def evaluate_recorded(
         next_seeds: list[int | None] = [None] * n
         for j in np.flatnonzero(ended):
             outcomes[episode[j]] = int(success[j])
-            episode[j], left[j], calls[j] = -1, 0, 0
+            episode[j], left[j], calls[j], reset[j] = -1, 0, 0, True
             if started < episodes:  # the next unstarted episode, on this env
-                episode[j], next_seeds[j], reset[j] = started, seed + started, True
+                episode[j], next_seeds[j] = started, seed + started
                 started += 1
+            # else idle: reset unseeded all the same, so that it never steps past an end
         if reset.any():
             new_raw, _ = envs.reset(seed=next_seeds, options={"reset_mask": reset})
             obs[reset] = np.asarray(new_raw, dtype=np.float32).reshape(n, -1)[reset]
