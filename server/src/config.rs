@@ -355,6 +355,9 @@ pub enum TargetLatents {
     /// The max: the value of best-of-`k_target`, the kind of policy best-of-N acting
     /// executes (an expected-max-Q target, as in EMaQ). Not the reference.
     Max,
+    /// Best-of-`k_target` chosen by the online critic and valued by the target critic
+    /// (double Q-learning's answer to the max's overestimation). Not the reference.
+    DoubleMax,
 }
 
 /// What the RL term of the actor loss is averaged over.

@@ -45,13 +45,21 @@ pub fn residual_action(a_pre: &Tensor, residual: &Tensor) -> Tensor {
 /// n-step chunk TD target
 /// `y = sum_{j<n} gamma^j R_{t+jh} + gamma^n (1 - done) * mean_k reduce_i Q'_i(s', a'_k)`
 /// (`TargetLatents::Mean`, the reference), or `max_k` in place of `mean_k`
-/// (`TargetLatents::Max`: the value of best-of-K at `s'`). The first term is
-/// `nstep_return` `[B]` and `gamma^n (1 - done)` is `discount` `[B]` (both precomputed by
-/// the replay); `q_next` is `[E, B, K_target]`. Call under no_grad.
+/// (`TargetLatents::Max`: the value of best-of-K at `s'`), or the target's value of the
+/// latent the online critic ranks first, `reduce_i Q'_i(s', a'_{k*})` with
+/// `k* = argmax_k reduce_i Q_i(s', a'_k)` (`TargetLatents::DoubleMax`: best-of-K chosen
+/// by one critic and valued by the other, as double Q-learning does against the max's
+/// overestimation; `chooser` is the online critic's reduced Q `[B, K_target]`). The first
+/// term is `nstep_return` `[B]` and `gamma^n (1 - done)` is `discount` `[B]` (both
+/// precomputed by the replay); `q_next` is `[E, B, K_target]`. Call under no_grad.
+///
+/// # Panics
+/// With `TargetLatents::DoubleMax` and no `chooser` (a bug in the caller).
 pub fn td_target(
     nstep_return: &Tensor,
     discount: &Tensor,
     q_next: &Tensor,
+    chooser: Option<&Tensor>,
     red: HeadReduction,
     latents: TargetLatents,
 ) -> Tensor {
@@ -59,6 +67,11 @@ pub fn td_target(
     let q_bar = match latents {
         TargetLatents::Mean => q.mean_dim(-1, false, Kind::Float),
         TargetLatents::Max => q.amax(-1, false),
+        TargetLatents::DoubleMax => {
+            let chooser = chooser.expect("double_max needs the online critic's values");
+            q.gather(-1, &chooser.argmax(-1, true), false)
+                .squeeze_dim(-1)
+        }
     };
     nstep_return + discount * q_bar
 }
@@ -241,6 +254,7 @@ mod tests {
             &t(&[0.5]),
             &t(&[0.9]),
             &q_next,
+            None,
             HeadReduction::min(),
             TargetLatents::Mean,
         );
@@ -250,10 +264,23 @@ mod tests {
             &t(&[0.5]),
             &t(&[0.9]),
             &q_next,
+            None,
             HeadReduction::min(),
             TargetLatents::Max,
         );
         assert!((vals(&y)[0] - (0.5 + 0.9 * 2.0)).abs() < 1e-6);
+        // Double max: the online critic prefers latent 0, so the target's value of latent
+        // 0 (1), not the target's own best (2).
+        let chooser = t(&[5.0, 3.0]).view([1, 2]);
+        let y = td_target(
+            &t(&[0.5]),
+            &t(&[0.9]),
+            &q_next,
+            Some(&chooser),
+            HeadReduction::min(),
+            TargetLatents::DoubleMax,
+        );
+        assert!((vals(&y)[0] - (0.5 + 0.9 * 1.0)).abs() < 1e-6);
     }
 
     #[test]
@@ -263,6 +290,7 @@ mod tests {
             &t(&[1.0, 1.0]),
             &t(&[0.0, 0.5]),
             &q_next,
+            None,
             HeadReduction::min(),
             TargetLatents::Mean,
         );

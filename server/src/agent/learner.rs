@@ -3,7 +3,7 @@
 
 use super::dice::{self, FilterInputs, HeadReduction};
 use super::{repeat_rows, to_tensor, to_tensor1, warmed_up, Agent};
-use crate::config::{LearnerConfig, UpdateCadence};
+use crate::config::{LearnerConfig, TargetLatents, UpdateCadence};
 use crate::error::Result;
 use crate::noise;
 use crate::optim::clip_grad_norm;
@@ -286,12 +286,19 @@ impl Agent {
             &p.a_pre_next,
             &self.nets.residual(&s_next, &p.z_next, &p.a_pre_next),
         );
-        let q_next = self
-            .nets
-            .q_target(&s_next, &a_next)
-            .view([self.nets.heads(), b, k_t]);
+        let heads = self.nets.heads();
+        let q_next = self.nets.q_target(&s_next, &a_next).view([heads, b, k_t]);
         let latents = self.cfg.learner.target_latents;
-        dice::td_target(&batch.nstep_return, &batch.discount, &q_next, red, latents)
+        let chooser = (latents == TargetLatents::DoubleMax)
+            .then(|| red.reduce(&self.nets.q(&s_next, &a_next).view([heads, b, k_t])));
+        dice::td_target(
+            &batch.nstep_return,
+            &batch.discount,
+            &q_next,
+            chooser.as_ref(),
+            red,
+            latents,
+        )
     }
 
     /// Actor loss `RL + beta * filtered BC` and one Adam step on the actor only (gradients
@@ -477,6 +484,20 @@ mod tests {
             max_change(&actor, &agent.nets.actor_vs) > 0.0,
             "the actor did not move"
         );
+    }
+
+    #[test]
+    fn every_target_latents_choice_trains() {
+        for latents in ["mean", "max", "double_max"] {
+            let mut agent = small_agent(&[&format!("learner.target_latents=\"{latents}\"")]);
+            let info = agent.train_step().unwrap();
+            assert!(
+                info.critic_loss.is_finite(),
+                "{latents}: {}",
+                info.critic_loss
+            );
+            assert!(info.target_mean.is_finite(), "{latents}");
+        }
     }
 
     #[test]
