@@ -16,6 +16,7 @@ import subprocess
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -284,3 +285,36 @@ def decode_mp4(path: Path, width: int, height: int) -> tuple[np.ndarray, float]:
     assert fps, p.stderr[-2000:]
     frames = np.frombuffer(p.stdout, np.uint8).reshape(-1, height, width, 3)
     return frames, float(fps[1])
+
+
+LIFT_HORIZON = 60
+"""Time limit of the Lift envs `LiftController` is tested with."""
+
+
+class LiftController:
+    """Stands in for an `Agent` in `evaluate_episodes`: chunks of a stateless Lift policy
+    (above the cube, down, close, up) plus `noise` times the request's first latent on the
+    arm (the latents `evaluate_episodes` draws per episode and act call)."""
+
+    obs_dim, act_dim, horizon = 19, 7, 4
+    info = SimpleNamespace(default_k=1)
+
+    def __init__(self, noise: float) -> None:
+        self.noise = noise
+
+    def act(self, obs: np.ndarray, **kwargs: Any) -> SimpleNamespace:
+        latents = np.asarray(kwargs["noise"])
+        assert latents.shape == (len(obs), 1, self.horizon, self.act_dim)
+        chunks = np.zeros((len(obs), self.horizon, self.act_dim), np.float32)
+        for row, o in enumerate(obs):
+            eef, width, cube = o[0:3], o[7] - o[8], o[9:12]
+            d, a = cube - eef, np.zeros(7)
+            if np.linalg.norm(d[:2]) > 0.01:
+                a[:2], a[2], a[6] = 10 * d[:2], 10 * (d[2] + 0.03), -1
+            elif d[2] < -0.01 and width > 0.06:
+                a[2], a[6] = 10 * d[2], -1
+            else:
+                a[2], a[6] = (1.0 if width < 0.05 else 0.0), 1
+            a[:3] += self.noise * latents[row, 0, 0, :3]
+            chunks[row] = np.clip(a, -1, 1)
+        return SimpleNamespace(chunks=chunks, q=np.zeros(len(obs)))

@@ -19,7 +19,8 @@ import pytest
 from dice_rl import evaluation
 from dice_rl import finetune as ft
 
-from test_video_tensorboard import HORIZON, LiftController
+from conftest import LIFT_HORIZON as HORIZON
+from conftest import LiftController
 
 
 def _envs(n: int, mode: str = "SameStep") -> gym.vector.VectorEnv:

@@ -12,8 +12,6 @@ import doctest
 import functools
 import json
 from pathlib import Path
-from types import SimpleNamespace
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -23,38 +21,8 @@ from dice_rl import finetune as ft
 from dice_rl import tasks
 from dice_rl.tb import ScalarWriter, read_scalars
 
-from conftest import decode_mp4
-
-HORIZON = 60
-
-
-class LiftController:
-    """Stands in for an `Agent` in `evaluate_episodes`: chunks of a stateless Lift policy
-    (above the cube, down, close, up) plus `noise` times the request's first latent on the
-    arm (the latents `evaluate_episodes` draws per episode and act call)."""
-
-    obs_dim, act_dim, horizon = 19, 7, 4
-    info = SimpleNamespace(default_k=1)
-
-    def __init__(self, noise: float) -> None:
-        self.noise = noise
-
-    def act(self, obs: np.ndarray, **kwargs: Any) -> SimpleNamespace:
-        latents = np.asarray(kwargs["noise"])
-        assert latents.shape == (len(obs), 1, self.horizon, self.act_dim)
-        chunks = np.zeros((len(obs), self.horizon, self.act_dim), np.float32)
-        for row, o in enumerate(obs):
-            eef, width, cube = o[0:3], o[7] - o[8], o[9:12]
-            d, a = cube - eef, np.zeros(7)
-            if np.linalg.norm(d[:2]) > 0.01:
-                a[:2], a[2], a[6] = 10 * d[:2], 10 * (d[2] + 0.03), -1
-            elif d[2] < -0.01 and width > 0.06:
-                a[2], a[6] = 10 * d[2], -1
-            else:
-                a[2], a[6] = (1.0 if width < 0.05 else 0.0), 1
-            a[:3] += self.noise * latents[row, 0, 0, :3]
-            chunks[row] = np.clip(a, -1, 1)
-        return SimpleNamespace(chunks=chunks, q=np.zeros(len(obs)))
+from conftest import LIFT_HORIZON as HORIZON
+from conftest import LiftController, decode_mp4
 
 
 @pytest.fixture(scope="module")

@@ -175,9 +175,9 @@ impl Agent {
         // Critic on buffer actions, with graph: its value also feeds the filter below. The
         // actor step does not touch critic weights, so this graph stays valid for step 3.
         let (q_buffer_heads, logits) = self.nets.q_and_logits(&batch.obs, &batch.actions);
-        let critic_loss = match (logits, self.nets.critic_support()) {
-            (Some(logits), Some(support)) => dice::critic_loss_hl_gauss(&logits, &y, support),
-            _ => dice::critic_loss(&q_buffer_heads, &y),
+        let critic_loss = match self.nets.critic_support().zip(logits) {
+            Some((support, logits)) => dice::critic_loss_hl_gauss(&logits, &y, support),
+            None => dice::critic_loss(&q_buffer_heads, &y),
         };
         let q_buffer = red.reduce(&q_buffer_heads.detach());
 
