@@ -31,6 +31,8 @@ pub struct Config {
     pub act: ActConfig,
     /// The online finetuning loop of `dice demo` / `dice finetune`.
     pub finetune: FinetuneConfig,
+    /// Camera observations and the prior's image encoder (none by default).
+    pub vision: VisionConfig,
 }
 
 /// Shapes of the task.
@@ -578,6 +580,61 @@ impl Default for FinetuneConfig {
     }
 }
 
+/// Camera observations (the paper's pixel agents). With `cameras` set, every observation is
+/// `task.obs_dim` proprio values plus one uint8 `[image_size, image_size, channels]` image
+/// per camera; the prior's [`crate::nets::vision::ImageEncoder`] (a ResNet-18 per camera,
+/// trained with the prior by BC, frozen afterwards) turns the images into keypoint
+/// features, and the actor, critics, prior network and replay see the state `[normalised
+/// proprio, features]` ([`Config::state_dim`]).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct VisionConfig {
+    /// Camera names, in the order their features are concatenated. Empty (the default):
+    /// state observations only.
+    pub cameras: Vec<String>,
+    /// Height and width of every camera's images. Paper: 96 (Can, Square, Transport).
+    pub image_size: usize,
+    /// Channels per image (3 for RGB).
+    pub channels: usize,
+    /// Side of the square crop the encoder sees: random while pretraining, the centre
+    /// otherwise; `image_size` for none. Paper: 84 from 96 (Can, Square).
+    pub crop: usize,
+    /// ResNet-18 base width (channels of its first stage; torchvision's is 64).
+    pub width: usize,
+    /// Spatial-softmax keypoints per camera (two features each). robomimic: 32.
+    pub keypoints: usize,
+}
+
+impl Default for VisionConfig {
+    fn default() -> Self {
+        Self {
+            cameras: vec![],
+            image_size: 96,
+            channels: 3,
+            crop: 84,
+            width: 64,
+            keypoints: 32,
+        }
+    }
+}
+
+impl VisionConfig {
+    /// True when observations carry images.
+    pub fn enabled(&self) -> bool {
+        !self.cameras.is_empty()
+    }
+
+    /// Encoder features per state: `cameras * 2 * keypoints` (0 without cameras).
+    pub fn feature_dim(&self) -> usize {
+        self.cameras.len() * 2 * self.keypoints
+    }
+
+    /// Bytes of one camera's image.
+    pub fn image_bytes(&self) -> usize {
+        self.image_size * self.image_size * self.channels
+    }
+}
+
 /// Preset names and their TOML diffs over the defaults.
 pub const PRESETS: &[(&str, &str)] = &[
     ("default", ""),
@@ -767,6 +824,40 @@ impl Config {
                 p.select_step,
             ));
         }
+        let v = &self.vision;
+        if v.enabled() {
+            pos("vision.image_size", v.image_size)?;
+            pos("vision.channels", v.channels)?;
+            pos("vision.width", v.width)?;
+            pos("vision.keypoints", v.keypoints)?;
+            if v.crop == 0 || v.crop > v.image_size {
+                return Err(DiceError::invalid(
+                    "vision.crop",
+                    format!("1 ..= image_size = {}", v.image_size),
+                    v.crop,
+                ));
+            }
+            if let Some(dup) = v
+                .cameras
+                .iter()
+                .enumerate()
+                .find(|(i, c)| c.is_empty() || v.cameras[..*i].contains(c))
+            {
+                return Err(DiceError::invalid(
+                    "vision.cameras",
+                    "distinct, non-empty camera names",
+                    format!("{:?} (at {})", dup.1, dup.0),
+                ));
+            }
+            if self.prior.kind == PriorKind::External || self.prior.is_imported() {
+                return Err(DiceError::invalid(
+                    "vision.cameras",
+                    "empty with an external or imported prior (its client or file encodes \
+                     images; send the latent as obs)",
+                    format!("{:?}", v.cameras),
+                ));
+            }
+        }
         if self.act.k > self.act.max_k {
             return Err(DiceError::invalid(
                 "act.k",
@@ -775,6 +866,12 @@ impl Config {
             ));
         }
         Ok(())
+    }
+
+    /// Width of the state the actor, critics, prior network and replay see: `task.obs_dim`
+    /// plus the image encoder's features ([`VisionConfig::feature_dim`]).
+    pub fn state_dim(&self) -> usize {
+        self.task.obs_dim + self.vision.feature_dim()
     }
 
     /// Flat chunk width `h * A`.

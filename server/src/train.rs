@@ -62,6 +62,7 @@ pub fn evaluate(
             seed: Some(seed_for(seed_base, chunk_idx)),
             return_candidates: false,
             latents: None,
+            images: vec![],
         };
         let out = agent.act(&req)?;
         chunk_idx += 1;
@@ -204,6 +205,7 @@ pub fn finetune(agent: &mut Agent, progress: bool) -> Result<f64> {
             seed: Some(seed),
             return_candidates: false,
             latents: None,
+            images: vec![],
         })?;
         for i in 0..ft.num_envs {
             for j in 0..h {

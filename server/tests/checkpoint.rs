@@ -115,6 +115,7 @@ fn training_after_a_checkpoint_continues_bit_identically() {
             seed: None,
             return_candidates: false,
             latents: None,
+            images: vec![],
         };
         agent.act(&req).unwrap().chunks
     };

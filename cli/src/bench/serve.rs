@@ -179,6 +179,7 @@ fn inprocess_ms(dir: &Path, device: tch::Device, k: u32) -> Result<f64> {
             seed: Some(i),
             return_candidates: false,
             latents: None,
+            images: vec![],
         })?;
         if i >= 10 {
             w.push(t0.elapsed().as_secs_f64() * 1e3);

@@ -51,6 +51,9 @@ pub struct ActRequest<'a> {
     pub return_candidates: bool,
     /// Caller-chosen latents (with base chunks: required when the prior is external).
     pub latents: Option<Latents<'a>>,
+    /// With `vision.cameras`, one uint8 `[S * image bytes]` per camera, in that order;
+    /// empty otherwise.
+    pub images: Vec<Cow<'a, [u8]>>,
 }
 
 /// The chosen chunks and their scores.
@@ -162,6 +165,7 @@ pub fn check_request(cfg: &Config, req: &ActRequest<'_>) -> Result<(usize, usize
         ));
     }
     let s = req.obs.len() / o;
+    super::check_views(&cfg.vision, "images", &req.images, s)?;
     let k = resolve_k(cfg, req.mode, req.k)?;
     let external = cfg.prior.kind == PriorKind::External;
     let base = req.latents.as_ref().and_then(|l| l.base.as_deref());
@@ -208,6 +212,7 @@ impl Policy<'_> {
         let mut k = 0;
         let mut sizes = Vec::with_capacity(reqs.len());
         let (mut obs, mut z, mut base) = (Vec::new(), Vec::new(), Vec::new());
+        let mut views = vec![Vec::new(); self.cfg.vision.cameras.len()];
         for (req, seed) in reqs.iter().zip(seeds) {
             let (s, k_req) = check_request(self.cfg, req)?;
             if sizes.is_empty() {
@@ -225,6 +230,9 @@ impl Policy<'_> {
             }
             sizes.push(s);
             obs.extend_from_slice(&req.obs);
+            for (dst, src) in views.iter_mut().zip(&req.images) {
+                dst.extend_from_slice(src);
+            }
             match &req.latents {
                 Some(l) => {
                     z.extend_from_slice(&l.z);
@@ -236,6 +244,13 @@ impl Policy<'_> {
         let s_total: usize = sizes.iter().sum();
         self.norm.obs.normalize(&mut obs);
         let obs = to_tensor(&obs, o, self.cfg_device());
+        let obs = if self.cfg.vision.enabled() {
+            let views: Vec<&[u8]> = views.iter().map(Vec::as_slice).collect();
+            let feats = self.nets.encode_views(&self.cfg.vision, &views, s_total);
+            Tensor::cat(&[obs, feats], 1)
+        } else {
+            obs
+        };
         let z = to_tensor(&z, c, self.cfg_device());
         let a_pre = first.has_base_chunks().then(|| {
             self.norm.act.normalize(&mut base);
@@ -379,6 +394,7 @@ mod tests {
             seed: None,
             return_candidates: false,
             latents,
+            images: vec![],
         };
         let with = |z: &[f32], base: Option<&[f32]>| {
             Some(Latents {

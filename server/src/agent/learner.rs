@@ -103,7 +103,7 @@ impl Agent {
 
     fn device_batch(&self) -> DeviceBatch {
         let (bt, d) = (&self.batch, self.device);
-        let (o, c) = (self.cfg.task.obs_dim, self.cfg.chunk_dim());
+        let (o, c) = (self.cfg.state_dim(), self.cfg.chunk_dim());
         let m = self.cfg.replay.proposal_cache as i64;
         let proposals = (m > 0).then(|| {
             let rows = bt.rows as i64;

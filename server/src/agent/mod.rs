@@ -11,14 +11,15 @@ pub mod dice;
 pub mod learner;
 pub mod normalize;
 
-use crate::config::{Config, CriticValue, Precision, PriorKind, ResidualBound};
+use crate::config::{Config, CriticValue, Precision, PriorKind, ResidualBound, VisionConfig};
 use crate::error::{DiceError, Result};
+use crate::nets::vision::{Crop, ImageEncoder};
 use crate::nets::{EnsembleMlp, Mlp};
 use crate::noise;
 use crate::optim::{trainable_by_name, Adam};
 use crate::prior::pretrain::{pretrain, BcData, PretrainModels, PretrainReport, PretrainTick};
 pub use crate::prior::pretrain::{pretrain_checkpoint_steps, prior_checkpoint_file};
-use crate::prior::{build_prior, Prior};
+use crate::prior::{build_encoder, build_prior, Prior};
 use crate::replay::{
     self, build_chunk_transitions, Batch, ChunkTransitions, Episode, EpisodeStager, MixedReplay,
     ReplayBuffer, Step,
@@ -62,6 +63,9 @@ pub struct Nets {
     pub prior_vs: VarStore,
     /// The prior over `prior_vs`.
     pub prior: Box<dyn Prior>,
+    /// The image encoder of a `vision.cameras` agent, under `prior_vs` (`encoder.*`):
+    /// trained with the prior, frozen with it.
+    pub encoder: Option<ImageEncoder>,
     /// Residual actor weights.
     pub actor_vs: VarStore,
     actor: Mlp,
@@ -124,7 +128,7 @@ impl Bf16Copies {
 /// The actor network of `cfg` under `vs`.
 fn build_actor(vs: &VarStore, cfg: &Config) -> Mlp {
     let c = cfg.chunk_dim();
-    let input = cfg.task.obs_dim + c + if cfg.actor.sees_base_chunk { c } else { 0 };
+    let input = cfg.state_dim() + c + if cfg.actor.sees_base_chunk { c } else { 0 };
     Mlp::new(
         &(vs.root() / "actor"),
         input,
@@ -144,7 +148,7 @@ fn build_critic(vs: &VarStore, cfg: &Config) -> EnsembleMlp {
     EnsembleMlp::new(
         &(vs.root() / "critic"),
         cfg.critic.ensemble_size,
-        cfg.task.obs_dim + cfg.chunk_dim(),
+        cfg.state_dim() + cfg.chunk_dim(),
         &cfg.critic.hidden,
         outputs,
     )
@@ -218,6 +222,7 @@ impl Nets {
         tch::manual_seed(cfg.seed as i64);
         let prior_vs = VarStore::new(device);
         let prior = build_prior(&(prior_vs.root() / "prior"), cfg, 0.0)?;
+        let encoder = build_encoder(&(prior_vs.root() / "encoder"), cfg);
         let actor_vs = VarStore::new(device);
         let actor = build_actor(&actor_vs, cfg);
         let critic_vs = VarStore::new(device);
@@ -231,6 +236,7 @@ impl Nets {
         let mut nets = Self {
             prior_vs,
             prior,
+            encoder,
             actor_vs,
             actor,
             critic_vs,
@@ -343,6 +349,33 @@ impl Nets {
     /// The histogram support of a `critic.value = "hl_gauss"` critic.
     pub fn critic_support(&self) -> Option<&HlGauss> {
         self.support.as_ref()
+    }
+
+    /// The encoder's features of `views` (one uint8 `[rows * image bytes]` per camera,
+    /// checked by [`check_views`]), centre-cropped, in tiles of 256 rows: `[rows, F]` f32.
+    /// Without an encoder `[rows, 0]`.
+    pub fn encode_views(&self, vision: &VisionConfig, views: &[&[u8]], rows: usize) -> Tensor {
+        let device = self.prior_vs.device();
+        let Some(enc) = &self.encoder else {
+            return Tensor::zeros([rows as i64, 0], (Kind::Float, device));
+        };
+        let bytes = vision.image_bytes();
+        let mut unused = rand::rngs::StdRng::seed_from_u64(0);
+        let tiles: Vec<Tensor> = (0..rows)
+            .step_by(ENCODE_TILE)
+            .map(|start| {
+                let n = ENCODE_TILE.min(rows - start);
+                let tile: Vec<Tensor> = views
+                    .iter()
+                    .map(|v| view_tensor(vision, &v[start * bytes..(start + n) * bytes], device))
+                    .collect();
+                tch::no_grad(|| enc.encode(&tile, Crop::Center, &mut unused))
+            })
+            .collect();
+        if tiles.is_empty() {
+            return Tensor::zeros([0, enc.feature_dim() as i64], (Kind::Float, device));
+        }
+        Tensor::cat(&tiles, 0)
     }
 
     /// Number of critic heads.
@@ -541,21 +574,27 @@ impl Agent {
         let train = self.bc_data(train)?;
         let val = self.bc_data(val)?;
         let train_vs = VarStore::new(self.device);
-        let train_prior = {
+        let (train_prior, train_encoder) = {
             let _guard = noise::INIT_LOCK.lock().unwrap_or_else(|e| e.into_inner());
             tch::manual_seed(self.cfg.seed as i64 + 1);
-            build_prior(
+            let prior = build_prior(
                 &(train_vs.root() / "prior"),
                 &self.cfg,
                 self.cfg.pretrain.dropout,
-            )?
+            )?;
+            (
+                prior,
+                build_encoder(&(train_vs.root() / "encoder"), &self.cfg),
+            )
         };
         self.nets.prior_vs.unfreeze();
         let models = PretrainModels {
             train_vs: &train_vs,
             train: train_prior.as_ref(),
+            train_encoder: train_encoder.as_ref(),
             ema_vs: &mut self.nets.prior_vs,
             ema: self.nets.prior.as_ref(),
+            ema_encoder: self.nets.encoder.as_ref(),
         };
         let report = pretrain(
             &self.cfg.pretrain,
@@ -611,14 +650,26 @@ impl Agent {
         finalize_prior(&mut self.nets, &self.cfg);
     }
 
-    /// Normalised BC pairs (every start step, padded chunks) from raw episodes.
+    /// Normalised BC pairs (every start step, padded chunks) from raw episodes, with the
+    /// images of every start state when the agent has cameras (the pretraining encoder
+    /// sees them, cropped at random).
     fn bc_data(&self, episodes: &[Episode]) -> Result<BcData> {
-        let cfg = replay_config(&self.cfg);
+        // The proprio alone: the encoder that makes the features is the one in training.
+        let cfg = replay::ReplayConfig {
+            obs_dim: self.cfg.task.obs_dim,
+            ..replay_config(&self.cfg)
+        };
+        let bytes = self.cfg.vision.image_bytes();
+        let mut views = vec![Vec::new(); self.cfg.vision.cameras.len()];
         let (mut obs, mut chunks) = (Vec::new(), Vec::new());
         for ep in episodes {
-            let tr = build_chunk_transitions(&cfg, &self.demo_episode(ep))?;
+            let ep = self.cut_demo(ep);
+            let tr = build_chunk_transitions(&cfg, &ep)?;
             obs.extend_from_slice(&tr.obs);
             chunks.extend_from_slice(&tr.actions);
+            for (dst, src) in views.iter_mut().zip(&ep.images) {
+                dst.extend_from_slice(&src[..tr.len * bytes]);
+            }
         }
         let (o, c) = (self.cfg.task.obs_dim as i64, self.cfg.chunk_dim() as i64);
         let n = obs.len() as i64 / o;
@@ -627,13 +678,17 @@ impl Agent {
             chunks: Tensor::from_slice(&chunks)
                 .view([n, c])
                 .to_device(self.device),
+            images: views
+                .iter()
+                .map(|v| view_tensor(&self.cfg.vision, v, self.device))
+                .collect(),
         })
     }
 
-    /// A demonstration as BC and the demo buffer see it: cut at its first reward when
-    /// `replay.demos_end_at_success`, with normalised observations, actions and proposal
-    /// base chunks.
-    fn demo_episode(&self, ep: &Episode) -> Episode {
+    /// A demonstration cut at its first reward when `replay.demos_end_at_success`, with
+    /// normalised observations (the proprio of an agent with cameras), actions and
+    /// proposal base chunks; images as they came.
+    fn cut_demo(&self, ep: &Episode) -> Episode {
         let mut ep = if self.cfg.replay.demos_end_at_success {
             ep.ended_at_first_reward()
         } else {
@@ -645,6 +700,66 @@ impl Agent {
             self.normalize_proposals(p);
         }
         ep
+    }
+
+    /// A demonstration as the demo buffer sees it: [`Agent::cut_demo`], its images (if any)
+    /// encoded into the state rows by the current encoder.
+    fn demo_episode(&self, ep: &Episode) -> Result<Episode> {
+        let mut ep = self.cut_demo(ep);
+        if self.cfg.vision.enabled() {
+            let rows = ep.len() + 1;
+            let views: Vec<&[u8]> = ep.images.iter().map(Vec::as_slice).collect();
+            check_views(&self.cfg.vision, "episode.images", &views, rows)?;
+            ep.obs = self.states_of(&ep.obs, &views, rows)?;
+            ep.images.clear();
+        }
+        Ok(ep)
+    }
+
+    /// State rows `[rows * state_dim]`: each row's `obs_dim` values of `obs` (left as they
+    /// are) followed by the encoder's features of the row's images; `obs` itself without
+    /// cameras. `views` must have passed [`check_views`].
+    fn states_of(&self, obs: &[f32], views: &[&[u8]], rows: usize) -> Result<Vec<f32>> {
+        if !self.cfg.vision.enabled() {
+            return Ok(obs.to_vec());
+        }
+        let o = self.cfg.task.obs_dim;
+        let feats = self.nets.encode_views(&self.cfg.vision, views, rows);
+        let f = feats.size()[1] as usize;
+        let feats = to_vec(&feats)?;
+        let mut out = Vec::with_capacity(rows * (o + f));
+        for (row, feat) in obs.chunks_exact(o).zip(feats.chunks_exact(f)) {
+            out.extend_from_slice(row);
+            out.extend_from_slice(feat);
+        }
+        Ok(out)
+    }
+
+    /// The states an agent with cameras stores and acts on, for raw observations: `obs`
+    /// `[rows * obs_dim]` raw proprio and `views`, one uint8 `[rows * image bytes]` per
+    /// camera of `vision.cameras`. Each row is the raw proprio followed by the frozen
+    /// encoder's features (centre crop); [`Agent::observe_step`] takes such rows. Without
+    /// cameras (and no views) the observations themselves.
+    pub fn encode_states(&self, obs: &[f32], views: &[&[u8]]) -> Result<Vec<f32>> {
+        let o = self.cfg.task.obs_dim;
+        if !obs.len().is_multiple_of(o) {
+            return Err(DiceError::invalid(
+                "obs",
+                format!("a multiple of obs_dim = {o} values"),
+                obs.len(),
+            ));
+        }
+        let rows = obs.len() / o;
+        check_views(&self.cfg.vision, "images", views, rows)?;
+        self.states_of(obs, views, rows)
+    }
+
+    /// Normalises the observation part (the first `obs_dim` values) of state rows.
+    fn normalize_states(&self, rows: &mut [f32]) {
+        let (o, d) = (self.cfg.task.obs_dim, self.cfg.state_dim());
+        for row in rows.chunks_exact_mut(d) {
+            self.norm.obs.normalize(&mut row[..o]);
+        }
     }
 
     /// Normalises the base-chunk half of proposals stored as rows of `z ‖ a_pre` (`2C`).
@@ -668,7 +783,7 @@ impl Agent {
         let cfg = replay_config(&self.cfg);
         let mut prepared = Vec::with_capacity(demos.len());
         for ep in demos {
-            let mut tr = build_chunk_transitions(&cfg, &self.demo_episode(ep))?;
+            let mut tr = build_chunk_transitions(&cfg, &self.demo_episode(ep)?)?;
             if tr.proposals.is_none() {
                 self.attach_proposals(&mut tr)?;
             }
@@ -718,16 +833,17 @@ impl Agent {
 
     /// [`Agent::observe`] for a raw step that may carry the client's proposals (external
     /// prior): rows of `z ‖ a_pre` with raw base chunks, `[M * 2C]` for `obs` and, on the
-    /// step that ends the episode, for `next_obs`.
+    /// step that ends the episode, for `next_obs`. With cameras, `obs` and `next_obs` are
+    /// states from [`Agent::encode_states`].
     pub fn observe_step(&mut self, env_id: u64, step: &Step<'_>) -> Result<usize> {
         let (mut o, mut a, mut no) = (
             step.obs.to_vec(),
             step.action.to_vec(),
             step.next_obs.to_vec(),
         );
-        self.norm.obs.normalize(&mut o);
+        self.normalize_states(&mut o);
         self.norm.act.normalize(&mut a);
-        self.norm.obs.normalize(&mut no);
+        self.normalize_states(&mut no);
         let norm_props = |p: Option<&[f32]>| {
             p.map(|p| {
                 let mut p = p.to_vec();
@@ -768,7 +884,7 @@ impl Agent {
         if m == 0 {
             return Ok(());
         }
-        let (o, c) = (self.cfg.task.obs_dim as i64, self.cfg.chunk_dim() as i64);
+        let (o, c) = (self.cfg.state_dim() as i64, self.cfg.chunk_dim() as i64);
         let n = tr.len as i64;
         let states = Tensor::cat(
             &[
@@ -909,11 +1025,59 @@ pub fn finalize_prior(nets: &mut Nets, cfg: &Config) {
     }
 }
 
+/// Rows encoded in one pass of the image encoder (bounds its activations' memory).
+const ENCODE_TILE: usize = 256;
+
+/// One camera's `[N * image bytes]` images as a uint8 `[N, H, W, C]` tensor on `device`.
+pub fn view_tensor(vision: &VisionConfig, view: &[u8], device: Device) -> Tensor {
+    let (side, ch) = (vision.image_size as i64, vision.channels as i64);
+    Tensor::from_slice(view)
+        .view([-1, side, side, ch])
+        .to_device(device)
+}
+
+/// Checks that `views` holds, for `rows` states, one uint8 `[rows * image bytes]` entry
+/// per camera of `vision.cameras`, in that order (none without cameras); errors name
+/// `field` and the camera.
+pub fn check_views<V: AsRef<[u8]>>(
+    vision: &VisionConfig,
+    field: &str,
+    views: &[V],
+    rows: usize,
+) -> Result<()> {
+    if views.len() != vision.cameras.len() {
+        return Err(DiceError::invalid(
+            field,
+            if vision.enabled() {
+                format!(
+                    "one image tensor per camera of vision.cameras = {:?}",
+                    vision.cameras
+                )
+            } else {
+                "none (this agent has no vision.cameras)".into()
+            },
+            format!("{} tensors", views.len()),
+        ));
+    }
+    let (side, ch) = (vision.image_size, vision.channels);
+    for (cam, v) in vision.cameras.iter().zip(views) {
+        let len = v.as_ref().len();
+        if len != rows * vision.image_bytes() {
+            return Err(DiceError::invalid(
+                format!("{field}[{cam}]"),
+                format!("{rows} x {side} x {side} x {ch} bytes"),
+                format!("{len} bytes"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// The replay shapes implied by an agent config. Each stored proposal is `z` and the base
 /// chunk it made, `2 * h * A` floats.
 pub fn replay_config(cfg: &Config) -> replay::ReplayConfig {
     replay::ReplayConfig {
-        obs_dim: cfg.task.obs_dim,
+        obs_dim: cfg.state_dim(),
         act_dim: cfg.task.act_dim,
         horizon: cfg.task.horizon,
         gamma: cfg.learner.gamma as f32,

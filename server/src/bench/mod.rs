@@ -249,6 +249,7 @@ pub fn bench_learner_case(case: LearnerCase, steps: usize) -> Result<LearnerBenc
             seed: None,
             return_candidates: false,
             latents: None,
+            images: vec![],
         };
         agent.act(&req).map(|_| ())
     };

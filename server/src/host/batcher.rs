@@ -381,6 +381,7 @@ mod tests {
                 seed: Some(100 + i as u64),
                 return_candidates: true,
                 latents: None,
+                images: vec![],
             },
             states: 1,
             deadline,

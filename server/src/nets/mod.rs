@@ -1,4 +1,5 @@
-//! Networks: the MLP of the actor, the critic ensemble, and the two prior networks.
+//! Networks: the MLP of the actor, the critic ensemble, the two prior networks and the
+//! image encoder of a pixel prior.
 //!
 //! Layer paths (`vs / "l0"`) are checkpoint keys: renaming one breaks old checkpoints.
 
@@ -8,6 +9,7 @@ mod mlp;
 pub mod store;
 mod torchscript;
 mod unet1d;
+pub mod vision;
 
 pub use ensemble::{tile_rows, EnsembleMlp};
 pub use flow_net::{sinusoidal_embedding, ResMlpNet};

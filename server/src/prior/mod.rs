@@ -15,6 +15,7 @@ pub use flow::FlowPrior;
 
 use crate::config::{Config, PriorKind, PriorNet};
 use crate::error::{DiceError, Result};
+use crate::nets::vision::ImageEncoder;
 use crate::nets::{ChunkNet, ErrorCell, ResMlpNet, TorchScriptNet, Unet1d};
 use rand::rngs::StdRng;
 use std::path::Path;
@@ -32,6 +33,22 @@ pub trait Prior: Send {
     fn bc_loss(&self, obs: &Tensor, chunk: &Tensor, rng: &mut StdRng) -> Result<Tensor>;
 }
 
+/// The image encoder of a `vision.cameras` config under `p` (None without cameras): it
+/// is trained with the prior's network and frozen with it.
+pub fn build_encoder(p: &nn::Path, cfg: &Config) -> Option<ImageEncoder> {
+    let v = &cfg.vision;
+    v.enabled().then(|| {
+        ImageEncoder::new(
+            p,
+            v.cameras.len(),
+            v.channels as i64,
+            v.width as i64,
+            v.keypoints as i64,
+            v.crop as i64,
+        )
+    })
+}
+
 /// Builds the chunk network the config names under `p`, with training-time `dropout`
 /// (the `res_mlp` network's feed-forward activations; the U-Net has none). A TorchScript
 /// network reports failed calls into `error`.
@@ -47,7 +64,7 @@ pub fn build_net(
             ResMlpNet::new(
                 p,
                 cfg.chunk_dim(),
-                t.obs_dim,
+                cfg.state_dim(),
                 pc.width,
                 pc.blocks,
                 pc.ffn_mult,
@@ -59,7 +76,7 @@ pub fn build_net(
             p,
             t.horizon,
             t.act_dim,
-            t.obs_dim,
+            cfg.state_dim(),
             pc.unet_base,
             &pc.unet_mults,
             pc.time_embed_dim,

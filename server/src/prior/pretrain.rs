@@ -6,6 +6,7 @@ use super::Prior;
 use crate::config::{PretrainConfig, PretrainSelect};
 use crate::error::{DiceError, Result};
 use crate::nets::store::{polyak_update, save_var_store};
+use crate::nets::vision::{Crop, ImageEncoder};
 use crate::noise;
 use crate::optim::Adam;
 use crate::schedule::ema_decay;
@@ -14,7 +15,7 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 use std::path::Path;
 use tch::nn::VarStore;
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 /// Normalised `(obs, chunk)` pairs for BC.
 pub struct BcData {
@@ -22,9 +23,32 @@ pub struct BcData {
     pub obs: Tensor,
     /// `[N, h*A]`.
     pub chunks: Tensor,
+    /// Per camera of a pixel prior, the images of each pair's state: uint8 `[N, H, W, C]`
+    /// (none for a state prior).
+    pub images: Vec<Tensor>,
 }
 
 impl BcData {
+    /// The prior's conditioning for rows `idx`: their observations and, with `encoder`,
+    /// its features of their images (cropped as `crop` says) after them.
+    pub fn condition(
+        &self,
+        encoder: Option<&ImageEncoder>,
+        idx: &Tensor,
+        crop: Crop,
+        rng: &mut StdRng,
+    ) -> Tensor {
+        let obs = self.obs.index_select(0, idx);
+        match encoder {
+            None => obs,
+            Some(enc) => {
+                let views: Vec<Tensor> =
+                    self.images.iter().map(|v| v.index_select(0, idx)).collect();
+                Tensor::cat(&[obs, enc.encode(&views, crop, rng)], 1)
+            }
+        }
+    }
+
     /// Number of pairs.
     pub fn len(&self) -> i64 {
         self.obs.size()[0]
@@ -68,28 +92,37 @@ pub struct PretrainModels<'a> {
     pub train_vs: &'a VarStore,
     /// The prior over `train_vs`.
     pub train: &'a dyn Prior,
+    /// A pixel prior's image encoder over `train_vs`, trained with it.
+    pub train_encoder: Option<&'a ImageEncoder>,
     /// EMA weights: these become the frozen prior.
     pub ema_vs: &'a mut VarStore,
     /// The prior over `ema_vs`.
     pub ema: &'a dyn Prior,
+    /// Its image encoder over `ema_vs`.
+    pub ema_encoder: Option<&'a ImageEncoder>,
 }
 
-/// Mean BC loss of `prior` on `data` with fixed noise (seeded), in batches.
-pub fn validation_loss(prior: &dyn Prior, data: &BcData, seed: u64) -> Result<f64> {
+/// Mean BC loss of `prior` (with its image `encoder`, centre crops) on `data` with fixed
+/// noise (seeded), in batches.
+pub fn validation_loss(
+    prior: &dyn Prior,
+    encoder: Option<&ImageEncoder>,
+    data: &BcData,
+    seed: u64,
+) -> Result<f64> {
     if data.is_empty() {
         return Ok(f64::NAN);
     }
     let mut rng = StdRng::seed_from_u64(seed);
+    let batch = if encoder.is_some() { 256 } else { 4096 };
     tch::no_grad(|| {
         let mut total = 0.0;
         let mut start = 0;
         while start < data.len() {
-            let n = (data.len() - start).min(4096);
-            let loss = prior.bc_loss(
-                &data.obs.narrow(0, start, n),
-                &data.chunks.narrow(0, start, n),
-                &mut rng,
-            )?;
+            let n = (data.len() - start).min(batch);
+            let idx = Tensor::arange_start(start, start + n, (Kind::Int64, data.obs.device()));
+            let cond = data.condition(encoder, &idx, Crop::Center, &mut rng);
+            let loss = prior.bc_loss(&cond, &data.chunks.narrow(0, start, n), &mut rng)?;
             total += f64::try_from(loss)? * n as f64;
             start += n;
         }
@@ -145,11 +178,10 @@ pub fn pretrain(
     let device = train.obs.device();
     for step in 1..=cfg.steps {
         let idx = noise::indices(&mut rng, cfg.batch_size, n).to_device(device);
-        let loss = models.train.bc_loss(
-            &train.obs.index_select(0, &idx),
-            &train.chunks.index_select(0, &idx),
-            &mut rng,
-        )?;
+        let cond = train.condition(models.train_encoder, &idx, Crop::Random, &mut rng);
+        let loss = models
+            .train
+            .bc_loss(&cond, &train.chunks.index_select(0, &idx), &mut rng)?;
         let grads = opt.grads(&loss);
         opt.step(&grads);
         let decay = ema_decay(step, cfg.ema_decay, cfg.ema_warmup_power);
@@ -164,7 +196,7 @@ pub fn pretrain(
             let every = (step - 1) % cfg.checkpoint_every.max(1) + 1;
             let train_loss = running / every as f64;
             running = 0.0;
-            let v = validation_loss(models.ema, val, seed + 1)?;
+            let v = validation_loss(models.ema, models.ema_encoder, val, seed + 1)?;
             report.train_loss.push((step, train_loss));
             report.val_loss.push((step, v));
             val_loss = Some(v);

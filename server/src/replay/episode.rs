@@ -18,6 +18,10 @@ pub struct Episode {
     /// observation). Optional: when `None` the transitions get no proposals and the caller
     /// attaches them before inserting; when `Some`, `ReplayConfig::proposals` must be `> 0`.
     pub proposals: Option<Vec<f32>>,
+    /// Camera images of an agent with `vision.cameras`, one entry per camera: uint8
+    /// `[(T+1) * image bytes]`, row `t` for `s_t`. Empty for state observations. Replay
+    /// never stores them: the agent encodes them into the observation rows first.
+    pub images: Vec<Vec<u8>>,
 }
 
 impl Episode {
@@ -29,6 +33,7 @@ impl Episode {
             rewards,
             terminated,
             proposals: None,
+            images: vec![],
         }
     }
 
@@ -63,6 +68,11 @@ impl Episode {
             rewards: self.rewards[..=stop].to_vec(),
             terminated: true,
             proposals: self.proposals.as_ref().map(|p| rows(p, t + 1, stop + 2)),
+            images: self
+                .images
+                .iter()
+                .map(|v| v[..v.len() / (t + 1) * (stop + 2)].to_vec())
+                .collect(),
         }
     }
 }

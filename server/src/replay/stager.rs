@@ -112,6 +112,7 @@ impl EpisodeStager {
             rewards: staged.rewards,
             terminated: step.terminated,
             proposals,
+            images: vec![],
         }))
     }
 

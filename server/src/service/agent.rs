@@ -180,6 +180,7 @@ fn act_job(
         seed: req.seed,
         return_candidates: req.return_candidates,
         latents,
+        images: vec![],
     };
     // Every rule on the request (external prior <=> base chunks included) lives there.
     act::check_request(cfg, &request)?;

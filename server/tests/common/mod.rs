@@ -43,6 +43,7 @@ pub fn act_seeded(agent: &mut Agent, obs: &[f32], mode: ActMode, seed: u64) -> A
         seed: Some(seed),
         return_candidates: true,
         latents: None,
+        images: vec![],
     };
     agent.act(&req).expect("act")
 }

@@ -298,7 +298,13 @@ fn demos_end_at_their_first_reward() {
     let mut ep = counting_episode(&[0.0, 0.0, 1.0, 0.0, 1.0], false);
     let m = 2;
     ep.proposals = Some((0..6 * m).map(|i| i as f32).collect());
+    // Two cameras of 3-byte images, one per observation row.
+    ep.images = vec![(0..18).collect(), (100..118).collect()];
     let cut = ep.ended_at_first_reward();
+    assert_eq!(
+        cut.images,
+        vec![(0..12).collect::<Vec<u8>>(), (100..112).collect()]
+    );
     assert_eq!(cut.rewards, vec![0.0, 0.0, 1.0]);
     assert!(cut.terminated);
     assert_eq!(cut.obs, vec![0.0, 1.0, 2.0, 3.0]);
