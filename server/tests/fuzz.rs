@@ -90,16 +90,16 @@ proptest! {
     #[test]
     fn request_bytes_decode_and_validate_without_panics(bytes in prop::collection::vec(any::<u8>(), 0..512)) {
         if let Ok(req) = pb::PushTransitionsRequest::decode(bytes.as_slice()) {
-            let _ = convert::pushed_steps(&req, DIMS);
+            let _ = convert::pushed_steps(&req, DIMS, &Default::default());
         }
         if let Ok(ep) = pb::Episode::decode(bytes.as_slice()) {
-            let _ = convert::episode("episodes[0]", Some(&ep), DIMS);
+            let _ = convert::episode("episodes[0]", Some(&ep), DIMS, &Default::default());
         }
     }
 
     #[test]
     fn validated_pushes_are_well_formed(req in push_request()) {
-        if let Ok(steps) = convert::pushed_steps(&req, DIMS) {
+        if let Ok(steps) = convert::pushed_steps(&req, DIMS, &Default::default()) {
             for s in &steps {
                 prop_assert_eq!(s.obs.len(), 6);
                 prop_assert_eq!(s.action.len(), 2);

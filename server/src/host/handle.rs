@@ -92,6 +92,10 @@ pub struct PushedStep {
     pub proposals: Option<Vec<f32>>,
     /// External prior, on a step that ends its episode: proposals for `next_obs`.
     pub next_proposals: Option<Vec<f32>>,
+    /// With `vision.cameras`: per camera, the uint8 image of `obs` (empty otherwise).
+    pub images: Vec<Vec<u8>>,
+    /// With `vision.cameras`: per camera, the image of `next_obs`.
+    pub next_images: Vec<Vec<u8>>,
 }
 
 /// Result of a push.
@@ -569,6 +573,13 @@ impl AgentHandle {
                     self.id, max_staged
                 )));
             }
+            let encoded;
+            let steps = if agent.cfg.vision.enabled() {
+                encoded = encode_pushed(agent, steps)?;
+                encoded.as_slice()
+            } else {
+                steps
+            };
             for (i, s) in steps.iter().enumerate() {
                 agent.check_step(&as_step(s)).map_err(|e| match e {
                     DiceError::Replay(e) => {
@@ -752,6 +763,42 @@ fn staged_after(agent: &Agent, steps: &[PushedStep]) -> usize {
 }
 
 /// The engine's view of a pushed step.
+/// `steps` with the agent's states as observations: the raw proprio and the frozen
+/// encoder's features of the step's images ([`Agent::encode_states`]), all of a push's
+/// observations in one encoder call; the images are dropped.
+fn encode_pushed(agent: &Agent, steps: &[PushedStep]) -> Result<Vec<PushedStep>> {
+    let cams = agent.cfg.vision.cameras.len();
+    // Rows alternate: the obs of step i, then its next_obs.
+    let obs: Vec<f32> = steps
+        .iter()
+        .flat_map(|s| s.obs.iter().chain(&s.next_obs))
+        .copied()
+        .collect();
+    let views: Vec<Vec<u8>> = (0..cams)
+        .map(|c| {
+            steps
+                .iter()
+                .flat_map(|s| s.images[c].iter().chain(&s.next_images[c]))
+                .copied()
+                .collect()
+        })
+        .collect();
+    let views: Vec<&[u8]> = views.iter().map(Vec::as_slice).collect();
+    let states = agent.encode_states(&obs, &views)?;
+    let d = agent.cfg.state_dim();
+    Ok(steps
+        .iter()
+        .zip(states.chunks_exact(2 * d))
+        .map(|(s, st)| PushedStep {
+            obs: st[..d].to_vec(),
+            next_obs: st[d..].to_vec(),
+            images: vec![],
+            next_images: vec![],
+            ..s.clone()
+        })
+        .collect())
+}
+
 fn as_step(s: &PushedStep) -> Step<'_> {
     Step {
         obs: &s.obs,

@@ -173,6 +173,7 @@ fn act_job(
             Some(Latents { z, base })
         }
     };
+    let images = convert::images("images", req.images.as_ref(), &cfg.vision, states, true)?;
     let request = ActRequest {
         obs: Cow::Owned(obs),
         mode,
@@ -180,7 +181,7 @@ fn act_job(
         seed: req.seed,
         return_candidates: req.return_candidates,
         latents,
-        images: vec![],
+        images: images.into_iter().map(Cow::Owned).collect(),
     };
     // Every rule on the request (external prior <=> base chunks included) lives there.
     act::check_request(cfg, &request)?;
@@ -233,6 +234,12 @@ fn info(handle: &AgentHandle) -> pb::AgentInfo {
             .load(std::sync::atomic::Ordering::Acquire),
         pending_demos: eng.pending_demos.len() as u64,
         critic_heads: cfg.critic.ensemble_size as u32,
+        image_specs: cfg
+            .vision
+            .cameras
+            .iter()
+            .map(|c| convert::image_spec(c, &cfg.vision))
+            .collect(),
         prior_checkpoints: eng.prior_checkpoints.clone(),
     }
 }
@@ -337,7 +344,7 @@ impl agent_server::Agent for AgentService {
             };
             let cfg = h.config();
             episodes.push(
-                convert::episode(&field, msg.episode.as_ref(), Dims::of(&cfg))
+                convert::episode(&field, msg.episode.as_ref(), Dims::of(&cfg), &cfg.vision)
                     .map_err(status_of)?,
             );
             if h.durable() {
@@ -470,7 +477,7 @@ impl agent_server::Agent for AgentService {
             )));
         }
         let cfg = handle.config();
-        let steps = convert::pushed_steps(&req, Dims::of(&cfg)).map_err(status_of)?;
+        let steps = convert::pushed_steps(&req, Dims::of(&cfg), &cfg.vision).map_err(status_of)?;
         self.check_rows("obs", steps.len())?;
         let record = handle.durable().then(|| req.encode_to_vec());
         handle.wait_for_learner().await;

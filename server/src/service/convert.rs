@@ -1,7 +1,7 @@
 //! Tensors on the wire <-> host vectors, with validation against the expected shape.
 //! Every error names the field, what was expected and what arrived.
 
-use crate::config::Config;
+use crate::config::{Config, VisionConfig};
 use crate::error::{DiceError, Result};
 use crate::host::durable::{KIND_DEMOS, KIND_PUSH};
 use crate::host::handle::{AgentHandle, PushedStep};
@@ -175,6 +175,69 @@ pub fn spec(name: &str, dims: &[usize], bounds: Option<(&[f32], &[f32])>) -> pb:
     }
 }
 
+/// A spec `[-1, H, W, C]` of uint8 for the images of camera `name`.
+pub fn image_spec(name: &str, vision: &VisionConfig) -> pb::TensorSpec {
+    let (side, ch) = (vision.image_size as i64, vision.channels as i64);
+    pb::TensorSpec {
+        name: name.into(),
+        dtype: DType::DtypeUint8 as i32,
+        shape: vec![-1, side, side, ch],
+        low: vec![],
+        high: vec![],
+    }
+}
+
+/// The camera images of `rows` states in `map` (field `field`): per camera of
+/// `vision.cameras`, in that order, its uint8 `[rows, H, W, C]` bytes (`[H, W, C]` allowed
+/// when `single`), and no other key; none at all for an agent without cameras.
+pub fn images(
+    field: &str,
+    map: Option<&pb::TensorMap>,
+    vision: &VisionConfig,
+    rows: usize,
+    single: bool,
+) -> Result<Vec<Vec<u8>>> {
+    let tensors = map.map(|m| &m.tensors);
+    let sent = tensors.map_or(0, |t| t.len());
+    if !vision.enabled() {
+        if sent > 0 {
+            return Err(DiceError::invalid(
+                field,
+                "none (this agent has no vision.cameras)",
+                format!("{sent} tensors"),
+            ));
+        }
+        return Ok(vec![]);
+    }
+    if let Some(extra) = tensors.and_then(|t| t.keys().find(|k| !vision.cameras.contains(k))) {
+        return Err(DiceError::invalid(
+            format!("{field}[{extra}]"),
+            format!("one of the cameras {:?}", vision.cameras),
+            "another name",
+        ));
+    }
+    let side = vision.image_size;
+    vision
+        .cameras
+        .iter()
+        .map(|cam| {
+            let f = format!("{field}[{cam}]");
+            let (t, _) = header(&f, tensors.and_then(|t| t.get(cam)), DType::DtypeUint8)?;
+            let n = rows_of(&f, &t.shape, &[side, side, vision.channels], single)?;
+            expect_rows(&f, n, rows)?;
+            Ok(t.data.to_vec())
+        })
+        .collect()
+}
+
+/// Row `i` of each camera's images (`bytes` per image).
+fn image_row(views: &[Vec<u8>], i: usize, bytes: usize) -> Vec<Vec<u8>> {
+    views
+        .iter()
+        .map(|v| v[i * bytes..(i + 1) * bytes].to_vec())
+        .collect()
+}
+
 /// The shapes incoming data must have for one agent.
 #[derive(Debug, Clone, Copy)]
 pub struct Dims {
@@ -238,8 +301,14 @@ fn proposals(
 }
 
 /// A demonstration episode `[T+1, obs_dim]` / `[T, act_dim]` / `[T]` (plus proposals
-/// `[T+1, M, h, A]` for an external prior), validated.
-pub fn episode(field: &str, ep: Option<&pb::Episode>, d: Dims) -> Result<Episode> {
+/// `[T+1, M, h, A]` for an external prior, images `[T+1, H, W, C]` per camera of
+/// `vision`), validated.
+pub fn episode(
+    field: &str,
+    ep: Option<&pb::Episode>,
+    d: Dims,
+    vision: &VisionConfig,
+) -> Result<Episode> {
     let ep = ep.ok_or_else(|| DiceError::invalid(field, "an episode", "none"))?;
     let f = |name: &str| format!("{field}.{name}");
     let (t, actions) = f32_rows(&f("actions"), ep.actions.as_ref(), &[d.act], false)?;
@@ -266,14 +335,21 @@ pub fn episode(field: &str, ep: Option<&pb::Episode>, d: Dims) -> Result<Episode
         t + 1,
         d,
     )?;
+    let images = images(&f("images"), ep.images.as_ref(), vision, t + 1, false)?;
     Ok(Episode {
         proposals: props,
+        images,
         ..Episode::new(obs, actions, rewards, ep.terminated)
     })
 }
 
-/// The steps of a push, validated: every field has the same number of rows `N >= 1`.
-pub fn pushed_steps(req: &pb::PushTransitionsRequest, d: Dims) -> Result<Vec<PushedStep>> {
+/// The steps of a push, validated: every field has the same number of rows `N >= 1`
+/// (images too, per camera of `vision`).
+pub fn pushed_steps(
+    req: &pb::PushTransitionsRequest,
+    d: Dims,
+    vision: &VisionConfig,
+) -> Result<Vec<PushedStep>> {
     let (n, obs) = f32_rows("obs", req.obs.as_ref(), &[d.obs], false)?;
     if n == 0 {
         return Err(DiceError::invalid("obs.shape[0]", "at least one step", 0));
@@ -310,6 +386,9 @@ pub fn pushed_steps(req: &pb::PushTransitionsRequest, d: Dims) -> Result<Vec<Pus
             ..d
         },
     )?;
+    let views = images("images", req.images.as_ref(), vision, n, false)?;
+    let next_views = images("next_images", req.next_images.as_ref(), vision, n, false)?;
+    let bytes = vision.image_bytes();
     let per = d.proposals * 2 * d.horizon * d.act;
     let mut final_rows = finals.as_deref().map(|f| f.chunks_exact(per.max(1)));
     Ok((0..n)
@@ -330,6 +409,8 @@ pub fn pushed_steps(req: &pb::PushTransitionsRequest, d: Dims) -> Result<Vec<Pus
                         .map(<[f32]>::to_vec)
                 })
                 .flatten(),
+            images: image_row(&views, i, bytes),
+            next_images: image_row(&next_views, i, bytes),
         })
         .collect())
 }
@@ -341,7 +422,7 @@ pub fn apply_record(handle: &AgentHandle, kind: u8, payload: &[u8]) -> Result<()
         KIND_PUSH => {
             let req = pb::PushTransitionsRequest::decode(payload)
                 .map_err(|e| DiceError::invalid("log record", "a PushTransitionsRequest", e))?;
-            let steps = pushed_steps(&req, Dims::of(&cfg))?;
+            let steps = pushed_steps(&req, Dims::of(&cfg), &cfg.vision)?;
             handle.push(&req.session, req.seq_no, &steps, None)?;
         }
         KIND_DEMOS => {
@@ -351,7 +432,7 @@ pub fn apply_record(handle: &AgentHandle, kind: u8, payload: &[u8]) -> Result<()
                 let ep = pb::Episode::decode_length_delimited(&mut buf)
                     .map_err(|e| DiceError::invalid("log record", "Episode messages", e))?;
                 let field = format!("episodes[{}]", episodes.len());
-                episodes.push(episode(&field, Some(&ep), Dims::of(&cfg))?);
+                episodes.push(episode(&field, Some(&ep), Dims::of(&cfg), &cfg.vision)?);
             }
             handle.add_demos(episodes, None)?;
         }
@@ -372,6 +453,88 @@ mod tests {
 
     fn message(r: Result<impl std::fmt::Debug>) -> String {
         r.expect_err("should be refused").to_string()
+    }
+
+    fn image_map(tensors: &[(&str, &[i64], DType)]) -> pb::TensorMap {
+        pb::TensorMap {
+            tensors: tensors
+                .iter()
+                .map(|&(name, shape, dtype)| {
+                    let n: i64 = shape.iter().product();
+                    let item = itemsize(dtype) as i64;
+                    let t = pb::Tensor {
+                        dtype: dtype as i32,
+                        shape: shape.to_vec(),
+                        data: (0..n * item).map(|i| i as u8).collect(),
+                    };
+                    (name.to_string(), t)
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn images_decode_per_camera_and_name_what_is_wrong() {
+        let vision = VisionConfig {
+            cameras: vec!["front".into(), "wrist".into()],
+            image_size: 4,
+            ..Default::default()
+        };
+        let u8_ = DType::DtypeUint8;
+        let ok = image_map(&[("wrist", &[2, 4, 4, 3], u8_), ("front", &[2, 4, 4, 3], u8_)]);
+        let views = images("images", Some(&ok), &vision, 2, false).unwrap();
+        assert_eq!(views.len(), 2);
+        assert!(views.iter().all(|v| v.len() == 2 * 48));
+        // Rows split per step, camera order kept.
+        let rows = image_row(&views, 1, 48);
+        assert_eq!(rows[0], views[0][48..]);
+        // One state without its batch dimension, when the field allows it.
+        let one = image_map(&[("front", &[4, 4, 3], u8_), ("wrist", &[1, 4, 4, 3], u8_)]);
+        assert_eq!(
+            images("images", Some(&one), &vision, 1, true)
+                .unwrap()
+                .len(),
+            2
+        );
+        assert!(images("images", Some(&one), &vision, 1, false).is_err());
+        for (map, want) in [
+            (
+                image_map(&[("front", &[2, 4, 4, 3], u8_)]),
+                vec!["images[wrist]", "none"],
+            ),
+            (
+                image_map(&[
+                    ("front", &[2, 4, 4, 3], u8_),
+                    ("wrist", &[2, 4, 4, 3], u8_),
+                    ("side", &[2, 4, 4, 3], u8_),
+                ]),
+                vec!["images[side]", "front"],
+            ),
+            (
+                image_map(&[
+                    ("front", &[2, 4, 4, 3], DType::DtypeFloat32),
+                    ("wrist", &[2, 4, 4, 3], u8_),
+                ]),
+                vec!["images[front].dtype", "DTYPE_UINT8"],
+            ),
+            (
+                image_map(&[("front", &[2, 4, 4, 3], u8_), ("wrist", &[2, 3, 4, 4], u8_)]),
+                vec!["images[wrist].shape", "[N, 4, 4, 3]"],
+            ),
+            (
+                image_map(&[("front", &[3, 4, 4, 3], u8_), ("wrist", &[2, 4, 4, 3], u8_)]),
+                vec!["images[front].shape[0]", "2 rows"],
+            ),
+        ] {
+            let m = message(images("images", Some(&map), &vision, 2, false));
+            assert!(want.iter().all(|w| m.contains(w)), "{m} lacks {want:?}");
+        }
+        assert!(message(images("images", None, &vision, 2, false)).contains("images[front]"));
+        // An agent without cameras takes none.
+        let none = VisionConfig::default();
+        assert!(images("images", None, &none, 2, false).unwrap().is_empty());
+        let m = message(images("images", Some(&ok), &none, 2, false));
+        assert!(m.contains("no vision.cameras"), "{m}");
     }
 
     #[test]

@@ -35,7 +35,7 @@ fn push(
         tr.push_step(0, &obs, &act, f32::from(u8::from(end)), end, false, &nxt);
     }
     let req = tr.to_request(&h.id, "s", seq_no);
-    let steps = super::convert::pushed_steps(&req, super::convert::Dims::of(&cfg))?;
+    let steps = super::convert::pushed_steps(&req, super::convert::Dims::of(&cfg), &cfg.vision)?;
     h.push(
         "s",
         seq_no,

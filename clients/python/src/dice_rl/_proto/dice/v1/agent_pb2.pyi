@@ -78,7 +78,7 @@ class Counters(_message.Message):
     def __init__(self, grad_steps: _Optional[int] = ..., actor_updates: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., policy_version: _Optional[int] = ..., vector_steps: _Optional[float] = ..., terminated_episodes: _Optional[int] = ...) -> None: ...
 
 class AgentInfo(_message.Message):
-    __slots__ = ("agent_id", "config_toml", "obs_spec", "chunk_spec", "prior_kind", "counters", "policy_version", "ready", "max_k", "default_k", "background_training", "pending_demos", "critic_heads", "prior_checkpoints")
+    __slots__ = ("agent_id", "config_toml", "obs_spec", "chunk_spec", "prior_kind", "counters", "policy_version", "ready", "max_k", "default_k", "background_training", "pending_demos", "critic_heads", "prior_checkpoints", "image_specs")
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     CONFIG_TOML_FIELD_NUMBER: _ClassVar[int]
     OBS_SPEC_FIELD_NUMBER: _ClassVar[int]
@@ -93,6 +93,7 @@ class AgentInfo(_message.Message):
     PENDING_DEMOS_FIELD_NUMBER: _ClassVar[int]
     CRITIC_HEADS_FIELD_NUMBER: _ClassVar[int]
     PRIOR_CHECKPOINTS_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_SPECS_FIELD_NUMBER: _ClassVar[int]
     agent_id: str
     config_toml: str
     obs_spec: _tensor_pb2.TensorSpec
@@ -107,7 +108,8 @@ class AgentInfo(_message.Message):
     pending_demos: int
     critic_heads: int
     prior_checkpoints: _containers.RepeatedScalarFieldContainer[int]
-    def __init__(self, agent_id: _Optional[str] = ..., config_toml: _Optional[str] = ..., obs_spec: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., chunk_spec: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., prior_kind: _Optional[str] = ..., counters: _Optional[_Union[Counters, _Mapping]] = ..., policy_version: _Optional[int] = ..., ready: _Optional[bool] = ..., max_k: _Optional[int] = ..., default_k: _Optional[int] = ..., background_training: _Optional[bool] = ..., pending_demos: _Optional[int] = ..., critic_heads: _Optional[int] = ..., prior_checkpoints: _Optional[_Iterable[int]] = ...) -> None: ...
+    image_specs: _containers.RepeatedCompositeFieldContainer[_tensor_pb2.TensorSpec]
+    def __init__(self, agent_id: _Optional[str] = ..., config_toml: _Optional[str] = ..., obs_spec: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., chunk_spec: _Optional[_Union[_tensor_pb2.TensorSpec, _Mapping]] = ..., prior_kind: _Optional[str] = ..., counters: _Optional[_Union[Counters, _Mapping]] = ..., policy_version: _Optional[int] = ..., ready: _Optional[bool] = ..., max_k: _Optional[int] = ..., default_k: _Optional[int] = ..., background_training: _Optional[bool] = ..., pending_demos: _Optional[int] = ..., critic_heads: _Optional[int] = ..., prior_checkpoints: _Optional[_Iterable[int]] = ..., image_specs: _Optional[_Iterable[_Union[_tensor_pb2.TensorSpec, _Mapping]]] = ...) -> None: ...
 
 class ListAgentsRequest(_message.Message):
     __slots__ = ()
@@ -124,20 +126,22 @@ class DeleteAgentResponse(_message.Message):
     def __init__(self) -> None: ...
 
 class Episode(_message.Message):
-    __slots__ = ("obs", "actions", "rewards", "terminated", "proposal_noise", "proposal_chunks")
+    __slots__ = ("obs", "actions", "rewards", "terminated", "proposal_noise", "proposal_chunks", "images")
     OBS_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     REWARDS_FIELD_NUMBER: _ClassVar[int]
     TERMINATED_FIELD_NUMBER: _ClassVar[int]
     PROPOSAL_NOISE_FIELD_NUMBER: _ClassVar[int]
     PROPOSAL_CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    IMAGES_FIELD_NUMBER: _ClassVar[int]
     obs: _tensor_pb2.Tensor
     actions: _tensor_pb2.Tensor
     rewards: _tensor_pb2.Tensor
     terminated: bool
     proposal_noise: _tensor_pb2.Tensor
     proposal_chunks: _tensor_pb2.Tensor
-    def __init__(self, obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[bool] = ..., proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    images: _tensor_pb2.TensorMap
+    def __init__(self, obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[bool] = ..., proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., images: _Optional[_Union[_tensor_pb2.TensorMap, _Mapping]] = ...) -> None: ...
 
 class UploadDemosRequest(_message.Message):
     __slots__ = ("agent_id", "episode")
@@ -196,7 +200,7 @@ class PretrainProgress(_message.Message):
     def __init__(self, step: _Optional[int] = ..., total: _Optional[int] = ..., train_loss: _Optional[float] = ..., val_loss: _Optional[float] = ..., done: _Optional[bool] = ..., chosen_step: _Optional[int] = ..., demo_transitions: _Optional[int] = ..., checkpoint_steps: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("agent_id", "request_id", "obs", "mode", "k", "seed", "return_candidates", "base_chunks", "noise")
+    __slots__ = ("agent_id", "request_id", "obs", "mode", "k", "seed", "return_candidates", "base_chunks", "noise", "images")
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     OBS_FIELD_NUMBER: _ClassVar[int]
@@ -206,6 +210,7 @@ class ActRequest(_message.Message):
     RETURN_CANDIDATES_FIELD_NUMBER: _ClassVar[int]
     BASE_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     NOISE_FIELD_NUMBER: _ClassVar[int]
+    IMAGES_FIELD_NUMBER: _ClassVar[int]
     agent_id: str
     request_id: str
     obs: _tensor_pb2.Tensor
@@ -215,7 +220,8 @@ class ActRequest(_message.Message):
     return_candidates: bool
     base_chunks: _tensor_pb2.Tensor
     noise: _tensor_pb2.Tensor
-    def __init__(self, agent_id: _Optional[str] = ..., request_id: _Optional[str] = ..., obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., mode: _Optional[_Union[ActMode, str]] = ..., k: _Optional[int] = ..., seed: _Optional[int] = ..., return_candidates: _Optional[bool] = ..., base_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    images: _tensor_pb2.TensorMap
+    def __init__(self, agent_id: _Optional[str] = ..., request_id: _Optional[str] = ..., obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., mode: _Optional[_Union[ActMode, str]] = ..., k: _Optional[int] = ..., seed: _Optional[int] = ..., return_candidates: _Optional[bool] = ..., base_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., images: _Optional[_Union[_tensor_pb2.TensorMap, _Mapping]] = ...) -> None: ...
 
 class ActTimings(_message.Message):
     __slots__ = ("queue_us", "compute_us", "total_us", "batch_rows", "batch_requests")
@@ -270,7 +276,7 @@ class ActStreamResponse(_message.Message):
     def __init__(self, request_id: _Optional[str] = ..., response: _Optional[_Union[ActResponse, _Mapping]] = ..., error: _Optional[_Union[ActError, _Mapping]] = ...) -> None: ...
 
 class PushTransitionsRequest(_message.Message):
-    __slots__ = ("agent_id", "session", "seq_no", "env_ids", "obs", "actions", "rewards", "terminated", "truncated", "next_obs", "proposal_noise", "proposal_chunks", "final_proposal_noise", "final_proposal_chunks")
+    __slots__ = ("agent_id", "session", "seq_no", "env_ids", "obs", "actions", "rewards", "terminated", "truncated", "next_obs", "proposal_noise", "proposal_chunks", "final_proposal_noise", "final_proposal_chunks", "images", "next_images")
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     SESSION_FIELD_NUMBER: _ClassVar[int]
     SEQ_NO_FIELD_NUMBER: _ClassVar[int]
@@ -285,6 +291,8 @@ class PushTransitionsRequest(_message.Message):
     PROPOSAL_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     FINAL_PROPOSAL_NOISE_FIELD_NUMBER: _ClassVar[int]
     FINAL_PROPOSAL_CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    IMAGES_FIELD_NUMBER: _ClassVar[int]
+    NEXT_IMAGES_FIELD_NUMBER: _ClassVar[int]
     agent_id: str
     session: str
     seq_no: int
@@ -299,7 +307,9 @@ class PushTransitionsRequest(_message.Message):
     proposal_chunks: _tensor_pb2.Tensor
     final_proposal_noise: _tensor_pb2.Tensor
     final_proposal_chunks: _tensor_pb2.Tensor
-    def __init__(self, agent_id: _Optional[str] = ..., session: _Optional[str] = ..., seq_no: _Optional[int] = ..., env_ids: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., truncated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    images: _tensor_pb2.TensorMap
+    next_images: _tensor_pb2.TensorMap
+    def __init__(self, agent_id: _Optional[str] = ..., session: _Optional[str] = ..., seq_no: _Optional[int] = ..., env_ids: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., truncated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., images: _Optional[_Union[_tensor_pb2.TensorMap, _Mapping]] = ..., next_images: _Optional[_Union[_tensor_pb2.TensorMap, _Mapping]] = ...) -> None: ...
 
 class PushTransitionsResponse(_message.Message):
     __slots__ = ("accepted", "duplicate", "committed", "env_steps")
