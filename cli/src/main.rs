@@ -665,6 +665,51 @@ impl BenchEnv {
     }
 }
 
+/// Arguments of `dice bench vision`.
+#[derive(clap::Args)]
+struct BenchVision {
+    /// Comma-separated ResNet-18 base widths (torchvision's is 64).
+    #[arg(long, default_value = "16,32,64")]
+    widths: String,
+    /// Cameras, one encoder each.
+    #[arg(long, default_value_t = 2)]
+    cameras: usize,
+    /// Image side.
+    #[arg(long, default_value_t = 96)]
+    image_size: usize,
+    /// Crop side.
+    #[arg(long, default_value_t = 84)]
+    crop: usize,
+    /// States in a pretraining batch (the paper's pixel batch is 64).
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Timed runs per number (after one warm-up); medians are reported.
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+}
+
+impl BenchVision {
+    fn run(self) -> Result<()> {
+        let widths: Vec<usize> = self
+            .widths
+            .split(',')
+            .map(|w| w.trim().parse().with_context(|| format!("--widths: {w:?}")))
+            .collect::<Result<_>>()?;
+        let rows = dice_server::bench::bench_vision(
+            &widths,
+            self.cameras,
+            self.image_size,
+            self.crop,
+            self.batch,
+            self.reps,
+        )?;
+        for r in rows {
+            println!("{}", serde_json::to_string(&r)?);
+        }
+        Ok(())
+    }
+}
+
 /// Message and batching limits of `dice serve`.
 #[derive(clap::Args, Clone, Copy)]
 struct ServeLimits {
@@ -801,6 +846,8 @@ enum BenchCmd {
     Load(BenchLoad),
     /// Built-in env steps per second.
     Env(BenchEnv),
+    /// The image encoder of a pixel prior: encode 1 / 64 states, a pretraining batch.
+    Vision(BenchVision),
 }
 
 fn main() -> Result<()> {
@@ -832,6 +879,7 @@ fn main() -> Result<()> {
             BenchCmd::Serve(c) => c.run(device),
             BenchCmd::Load(c) => c.run(),
             BenchCmd::Env(c) => c.run(),
+            BenchCmd::Vision(c) => c.run(),
         },
     }
 }

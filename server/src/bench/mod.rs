@@ -364,3 +364,88 @@ pub fn step_gflop(cfg: &Config, prior_params: i64) -> f64 {
     let critic_pass = b * 3.0 * critic;
     2.0 * (prior + target + actor_pass + critic_pass) / 1e9
 }
+
+/// Cost of a pixel prior's image encoder at one ResNet-18 width (`dice bench vision`).
+#[derive(Debug, Clone, Serialize)]
+pub struct VisionBench {
+    /// ResNet-18 base width.
+    pub width: usize,
+    /// Cameras (one encoder each).
+    pub cameras: usize,
+    /// Image side and crop side.
+    pub image_size: usize,
+    /// Crop side.
+    pub crop: usize,
+    /// Encoder parameters, all cameras.
+    pub params: i64,
+    /// Median ms to encode the cameras of 1 state (what an act of one state adds).
+    pub encode_1_ms: f64,
+    /// Median ms to encode 64 states (an act batch of 64, or a push of 32 steps).
+    pub encode_64_ms: f64,
+    /// Median ms of forward + backward through the encoders for a pretraining batch
+    /// (random crops, `batch` states).
+    pub train_batch_ms: f64,
+    /// States in that batch.
+    pub batch: usize,
+}
+
+/// Times the image encoder of `cameras` views at each of `widths` (uint8 `image_size`
+/// images, `crop` crops, 32 keypoints), `reps` timed runs after one warm-up each.
+pub fn bench_vision(
+    widths: &[usize],
+    cameras: usize,
+    image_size: usize,
+    crop: usize,
+    batch: usize,
+    reps: usize,
+) -> Result<Vec<VisionBench>> {
+    use crate::nets::vision::{Crop, ImageEncoder};
+    let mut rng = StdRng::seed_from_u64(0);
+    let images = |n: i64| -> Vec<Tensor> {
+        (0..cameras)
+            .map(|_| {
+                Tensor::randint(
+                    256,
+                    [n, image_size as i64, image_size as i64, 3],
+                    (Kind::Uint8, Device::Cpu),
+                )
+            })
+            .collect()
+    };
+    let (one, many, train) = (images(1), images(64), images(batch as i64));
+    widths
+        .iter()
+        .map(|&width| {
+            let vs = tch::nn::VarStore::new(Device::Cpu);
+            let enc = ImageEncoder::new(&vs.root(), cameras, 3, width as i64, 32, crop as i64);
+            let mut encode = |views: &[Tensor]| -> Result<()> {
+                let _features = tch::no_grad(|| enc.encode(views, Crop::Center, &mut rng));
+                Ok(())
+            };
+            let encode_1_ms = time_ms(reps, || encode(&one))?;
+            let encode_64_ms = time_ms(reps, || encode(&many))?;
+            let train_batch_ms = time_ms(reps, || {
+                let loss = enc
+                    .encode(&train, Crop::Random, &mut rng)
+                    .square()
+                    .sum(Kind::Float);
+                loss.backward();
+                vs.variables().values().for_each(|t| {
+                    let _ = t.grad().zero_();
+                });
+                Ok(())
+            })?;
+            Ok(VisionBench {
+                width,
+                cameras,
+                image_size,
+                crop,
+                params: crate::nets::num_params(&vs),
+                encode_1_ms,
+                encode_64_ms,
+                train_batch_ms,
+                batch,
+            })
+        })
+        .collect()
+}
