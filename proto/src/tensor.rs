@@ -121,6 +121,19 @@ pub fn i64_tensor(data: &[i64], shape: &[i64]) -> pb::Tensor {
     }
 }
 
+/// Uint8 tensor (images) of `shape` from `data` in C order.
+///
+/// # Panics
+/// If `data.len()` is not the element count of `shape` (a bug of the caller).
+pub fn u8_tensor(data: &[u8], shape: &[i64]) -> pb::Tensor {
+    check_build(data.len(), shape);
+    pb::Tensor {
+        dtype: DType::DtypeUint8 as i32,
+        shape: shape.to_vec(),
+        data: data.to_vec(),
+    }
+}
+
 /// Bool tensor (one byte per element, 0 or 1) of `shape` from `data` in C order.
 ///
 /// # Panics

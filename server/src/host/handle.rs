@@ -94,7 +94,8 @@ pub struct PushedStep {
     pub next_proposals: Option<Vec<f32>>,
     /// With `vision.cameras`: per camera, the uint8 image of `obs` (empty otherwise).
     pub images: Vec<Vec<u8>>,
-    /// With `vision.cameras`: per camera, the image of `next_obs`.
+    /// With `vision.cameras`, on a step that ends its episode: per camera, the image of
+    /// `next_obs` (empty on other steps, whose next observation is their env's next `obs`).
     pub next_images: Vec<Vec<u8>>,
 }
 
@@ -764,21 +765,26 @@ fn staged_after(agent: &Agent, steps: &[PushedStep]) -> usize {
 
 /// The engine's view of a pushed step.
 /// `steps` with the agent's states as observations: the raw proprio and the frozen
-/// encoder's features of the step's images ([`Agent::encode_states`]), all of a push's
-/// observations in one encoder call; the images are dropped.
+/// encoder's features of the step's images ([`Agent::encode_states`]), every `obs` and
+/// every final `next_obs` of a push in one encoder call; the images are dropped. The
+/// `next_obs` of a step that does not end its episode is never stored (the stager keeps
+/// only an episode's final one), so it gets zero features.
 fn encode_pushed(agent: &Agent, steps: &[PushedStep]) -> Result<Vec<PushedStep>> {
     let cams = agent.cfg.vision.cameras.len();
-    // Rows alternate: the obs of step i, then its next_obs.
+    let ends = |s: &&PushedStep| !s.next_images.is_empty();
+    // Rows: every obs in order, then the final next_obs in order.
     let obs: Vec<f32> = steps
         .iter()
-        .flat_map(|s| s.obs.iter().chain(&s.next_obs))
+        .flat_map(|s| &s.obs)
+        .chain(steps.iter().filter(ends).flat_map(|s| &s.next_obs))
         .copied()
         .collect();
     let views: Vec<Vec<u8>> = (0..cams)
         .map(|c| {
             steps
                 .iter()
-                .flat_map(|s| s.images[c].iter().chain(&s.next_images[c]))
+                .flat_map(|s| &s.images[c])
+                .chain(steps.iter().filter(ends).flat_map(|s| &s.next_images[c]))
                 .copied()
                 .collect()
         })
@@ -786,15 +792,26 @@ fn encode_pushed(agent: &Agent, steps: &[PushedStep]) -> Result<Vec<PushedStep>>
     let views: Vec<&[u8]> = views.iter().map(Vec::as_slice).collect();
     let states = agent.encode_states(&obs, &views)?;
     let d = agent.cfg.state_dim();
+    let (now, finals) = states.split_at(steps.len() * d);
+    let mut finals = finals.chunks_exact(d);
     Ok(steps
         .iter()
-        .zip(states.chunks_exact(2 * d))
-        .map(|(s, st)| PushedStep {
-            obs: st[..d].to_vec(),
-            next_obs: st[d..].to_vec(),
-            images: vec![],
-            next_images: vec![],
-            ..s.clone()
+        .zip(now.chunks_exact(d))
+        .map(|(s, st)| {
+            let next_obs = if s.next_images.is_empty() {
+                let mut unused = s.next_obs.clone();
+                unused.resize(d, 0.0);
+                unused
+            } else {
+                finals.next().map_or_else(Vec::new, <[f32]>::to_vec)
+            };
+            PushedStep {
+                obs: st.to_vec(),
+                next_obs,
+                images: vec![],
+                next_images: vec![],
+                ..s.clone()
+            }
         })
         .collect())
 }

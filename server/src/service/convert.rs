@@ -387,7 +387,18 @@ pub fn pushed_steps(
         },
     )?;
     let views = images("images", req.images.as_ref(), vision, n, false)?;
-    let next_views = images("next_images", req.next_images.as_ref(), vision, n, false)?;
+    let final_views = if ends == 0 && req.final_images.is_none() {
+        vec![]
+    } else {
+        images(
+            "final_images",
+            req.final_images.as_ref(),
+            vision,
+            ends,
+            false,
+        )?
+    };
+    let mut final_row = 0;
     let bytes = vision.image_bytes();
     let per = d.proposals * 2 * d.horizon * d.act;
     let mut final_rows = finals.as_deref().map(|f| f.chunks_exact(per.max(1)));
@@ -410,7 +421,12 @@ pub fn pushed_steps(
                 })
                 .flatten(),
             images: image_row(&views, i, bytes),
-            next_images: image_row(&next_views, i, bytes),
+            next_images: if terminated[i] || truncated[i] {
+                final_row += 1;
+                image_row(&final_views, final_row - 1, bytes)
+            } else {
+                vec![]
+            },
         })
         .collect())
 }

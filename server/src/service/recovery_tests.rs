@@ -165,3 +165,173 @@ fn a_durable_agent_resumes_with_every_stored_push_once_and_its_window() {
     h.stop();
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Random images of `rows` states, one camera of side 64.
+fn images(rows: usize, rng: &mut u64) -> Vec<u8> {
+    (0..rows * 64 * 64 * 3)
+        .map(|_| {
+            *rng ^= *rng << 13;
+            *rng ^= *rng >> 7;
+            *rng ^= *rng << 17;
+            (*rng >> 56) as u8
+        })
+        .collect()
+}
+
+fn image_map(data: &[u8], rows: usize) -> dice_proto::pb::TensorMap {
+    let t = dice_proto::tensor::u8_tensor(data, &[rows as i64, 64, 64, 3]);
+    dice_proto::pb::TensorMap {
+        tensors: [("cam".to_string(), t)].into(),
+    }
+}
+
+#[test]
+fn a_durable_pixel_agent_stores_the_features_of_each_image_and_replays_them() {
+    let dir = std::env::temp_dir().join(format!("dice-registry-pixels-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let settings = DurabilitySettings {
+        enabled: true,
+        snapshot_every_s: 0,
+        ..Default::default()
+    };
+    let ov: Vec<String> = [
+        "prior.width=32",
+        "prior.blocks=1",
+        "pretrain.steps=10",
+        "pretrain.batch_size=8",
+        "actor.hidden=[32]",
+        "critic.hidden=[32]",
+        "learner.batch_size=8",
+        "act.k=2",
+        r#"vision.cameras=["cam"]"#,
+        "vision.image_size=64",
+        "vision.crop=64",
+        "vision.width=8",
+        "vision.keypoints=4",
+    ]
+    .map(String::from)
+    .to_vec();
+    let cfg = Config::resolve("builtin", &ov).unwrap();
+    let (o, a, d) = (cfg.task.obs_dim, cfg.task.act_dim, cfg.state_dim());
+    let reg = test_registry(&dir, Some(settings.clone()));
+    let h = reg
+        .create("p", AgentSource::Config(Box::new(cfg.clone())), false)
+        .unwrap();
+    let mut rng = 0x2545_F491_4F6C_DD1D_u64;
+    let demos = crate::train::demos_to_episodes(
+        &crate::envs::collect_demos("builtin", 2, 0.3, 0, true).unwrap(),
+    );
+    let msgs: Vec<_> = demos
+        .iter()
+        .map(|e| dice_proto::pb::Episode {
+            images: Some(image_map(&images(e.len() + 1, &mut rng), e.len() + 1)),
+            ..dice_proto::demos::episode(&e.obs, &e.actions, &e.rewards, e.terminated, o, a)
+        })
+        .collect();
+    let episodes = msgs
+        .iter()
+        .map(|m| {
+            super::convert::episode(
+                "episodes[0]",
+                Some(m),
+                super::convert::Dims::of(&cfg),
+                &cfg.vision,
+            )
+        })
+        .collect::<Result<Vec<_>>>()
+        .unwrap();
+    h.add_demos(episodes, Some(&durable::demos_record(&msgs)))
+        .unwrap();
+    h.pretrain(10, None, &mut |_| {}).unwrap();
+    // The pretrained agent in a snapshot; the push below only in the log.
+    h.snapshot(false).unwrap().expect("a durable, ready agent snapshots");
+
+    // Two envs in one push: env 0 ends at its 3rd step, env 1 at its 2nd, so the final
+    // images come in the order env 1, env 0.
+    let order = [(0i64, false), (1, false), (0, false), (1, true), (0, true)];
+    let obs: Vec<Vec<f32>> = (0..5).map(|i| vec![0.1 * i as f32; o]).collect();
+    let finals: Vec<Vec<f32>> = vec![vec![0.7; o], vec![0.9; o]];
+    let (step_images, final_images) = (images(5, &mut rng), images(2, &mut rng));
+    let mut tr = dice_client::Transitions::new(o, a);
+    let mut f = 0;
+    for (i, &(env, end)) in order.iter().enumerate() {
+        let next = if end {
+            f += 1;
+            finals[f - 1].clone()
+        } else {
+            vec![0.0; o]
+        };
+        tr.push_step(
+            env,
+            &obs[i],
+            &vec![0.0; a],
+            f32::from(u8::from(end)),
+            end,
+            false,
+            &next,
+        );
+    }
+    let mut req = tr.to_request(&h.id, "s", 1);
+    req.images = Some(image_map(&step_images, 5));
+    req.final_images = Some(image_map(&final_images, 2));
+    let apply = |h: &AgentHandle, req: &dice_proto::pb::PushTransitionsRequest| {
+        let steps = super::convert::pushed_steps(req, super::convert::Dims::of(&cfg), &cfg.vision)?;
+        h.push(
+            "s",
+            req.seq_no,
+            &steps,
+            Some(&prost::Message::encode_to_vec(req)),
+        )
+    };
+    assert_eq!(apply(&h, &req).unwrap().committed, 5);
+
+    // What replay holds: env 1's 2 rows, then env 0's 3, each row the features of its own
+    // image and, as next_obs (h = 4 reaches past the end), those of its env's final image.
+    let rows = |h: &AgentHandle| {
+        h.with_agent(|agent, _| {
+            let mut batch = crate::replay::Batch::default();
+            agent.replay.online.gather(&[0, 1, 2, 3, 4], &mut batch)?;
+            let bytes = 64 * 64 * 3;
+            let feats = |img: &[u8]| -> Result<Vec<f32>> {
+                Ok(agent.encode_states(&vec![0.0; o], &[img])?[o..].to_vec())
+            };
+            let (step_of, final_of) = ([1usize, 3, 0, 2, 4], [0usize, 0, 1, 1, 1]);
+            // Within float noise: an image's features do not depend on what else was
+            // encoded with it (GroupNorm), only the kernels' summation order does.
+            let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+            for r in 0..5 {
+                let (s, fi) = (step_of[r], final_of[r]);
+                let own = feats(&step_images[s * bytes..(s + 1) * bytes])?;
+                let fin = feats(&final_images[fi * bytes..(fi + 1) * bytes])?;
+                assert!(close(&batch.obs[r * d + o..(r + 1) * d], &own), "row {r}");
+                assert!(
+                    close(&batch.next_obs[r * d + o..(r + 1) * d], &fin),
+                    "row {r}"
+                );
+            }
+            Ok((batch.obs, batch.next_obs))
+        })
+        .unwrap()
+    };
+    let before = rows(&h);
+    assert!(before.0.iter().any(|v| *v != 0.0));
+    // A push whose final images are missing is refused by name and stores nothing.
+    let mut bad = req.clone();
+    bad.seq_no = 2;
+    bad.final_images = None;
+    let e = apply(&h, &bad).unwrap_err().to_string();
+    assert!(e.contains("final_images[cam]"), "{e}");
+    assert_eq!(stored(&h)[0], 5);
+    h.stop();
+    drop(reg);
+
+    // Recovery re-encodes the logged images with the snapshot's frozen encoder.
+    let reg = test_registry(&dir, Some(settings));
+    let rec = reg.recover(&super::convert::apply_record).unwrap();
+    assert_eq!(rec[0].replayed, 1, "{}", rec[0]);
+    let h = reg.get("p").unwrap();
+    assert_eq!(rows(&h), before);
+    h.stop();
+    drop(reg);
+    std::fs::remove_dir_all(&dir).ok();
+}

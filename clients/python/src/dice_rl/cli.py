@@ -9,7 +9,9 @@ Subcommands (run `dice-rl demos SUBCOMMAND --help` for every option):
   default to `dice-rl finetune`'s `--demo-episodes` and `--demo-noise` (25, 0.3).
 - `dice-rl demos upload FILE --server HOST:PORT (--agent ID | --create PRESET [-s k=v])`:
   upload a `.hdf5` or `.pb` demo file to an agent (`--create` makes one whose obs/act dims
-  come from the file).
+  come from the file). For an agent with cameras (`-s vision.cameras=[...]`) the images of
+  an `.hdf5` file are read from the image keys of those names (e.g. `agentview_image`;
+  `--obs-keys robot0_eef_pos,robot0_eef_quat,robot0_gripper_qpos` picks the proprio).
 - `dice-rl demos convert IN OUT`: between `.hdf5` (robomimic) and `.pb` (`dice demos`).
 - `dice-rl demos extract IN OUT --task robosuite/lift`: observations for a raw robosuite
   file (`data/demo_N/states` and `actions`, no `obs`) by replaying its states in the task's
@@ -63,6 +65,7 @@ from dice_rl.robomimic import (
     ENV_TYPE_ROBOSUITE,
     ROBOMIMIC_LOW_DIM_KEYS,
     is_hdf5,
+    read_hdf5_images,
     read_hdf5_layout,
     write_hdf5,
 )
@@ -302,6 +305,12 @@ def _upload(args: argparse.Namespace) -> int:
                 f"{args.file}: obs/act dims ({obs_dim}, {act_dim}) but agent "
                 f"{agent.agent_id!r} expects ({agent.obs_dim}, {agent.act_dim})"
             )
+        cameras = list(agent.cameras)
+        if cameras and is_hdf5(args.file) and not any(ep.images for ep in episodes):
+            # An agent with cameras: its camera names are the file's image keys.
+            frames = read_hdf5_images(args.file, keys=cameras)
+            for ep, images in zip(episodes, frames, strict=True):
+                ep.images = images
         bar = tqdm(episodes, desc=f"upload {agent.agent_id}", unit="ep")
         try:
             result = agent.upload_demos(bar)

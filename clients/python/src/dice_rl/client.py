@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 from tqdm.auto import tqdm
 
-from dice_rl._proto.dice.v1 import agent_pb2, agent_pb2_grpc
+from dice_rl._proto.dice.v1 import agent_pb2, agent_pb2_grpc, tensor_pb2
 from dice_rl.credentials import Credentials, make_channel
 from dice_rl.demos import Episode, as_proto
 from dice_rl.errors import DiceError, from_code, from_rpc_error
@@ -263,6 +263,11 @@ class Transition:
         next_obs: Observation after the step (the final one when the episode ends),
             [obs_dim].
         env_id: Environment the step belongs to (each env's steps in time order).
+        images: Agents with cameras (`Agent.cameras`; required then, refused otherwise):
+            camera name -> uint8 image [H, W, C] of `obs`.
+        next_images: Agents with cameras: the same for `next_obs`; required on a step
+            that ends its episode (`terminated` or `truncated`), else optional and not
+            sent (the next observation is then its env's next `obs`).
 
     Example:
         >>> t = Transition(obs=[0.0] * 6, action=[0.1, -0.2], reward=0.0,
@@ -282,6 +287,80 @@ class Transition:
     truncated: bool
     next_obs: npt.ArrayLike
     env_id: int = 0
+    images: Mapping[str, npt.ArrayLike] | None = None
+    next_images: Mapping[str, npt.ArrayLike] | None = None
+
+
+Images = Mapping[str, npt.ArrayLike]
+"""Camera images: camera name -> uint8 array [N, H, W, C] (HWC, as simulators give them)."""
+
+
+def _image_map(
+    field: str, images: Images | None, *, single: bool = False
+) -> tensor_pb2.TensorMap | None:
+    """`images` as a `TensorMap` of uint8 tensors (None for None or an empty mapping).
+
+    Only the dtype is checked here (the server checks cameras and shapes against the
+    agent's `image_specs`): a cast of float images to uint8 would silently ruin them.
+
+    Args:
+        field: The argument's name, for errors (`images`, `final_images`).
+        images: Camera name -> uint8 array [N, H, W, C].
+        single: One state: a 3-D [H, W, C] image is sent as [1, H, W, C], as a 1-D obs is
+            sent as one row.
+
+    Raises:
+        TypeError: `images` is not a mapping, or a name is not a string.
+        ValueError: An array is not uint8 (the message names `field[camera]`).
+    """
+    if images is None:
+        return None
+    if not isinstance(images, Mapping):
+        raise TypeError(
+            f"{field}: expected a mapping camera name -> uint8 [N, H, W, C] array, got "
+            f"{type(images).__name__}"
+        )
+    out = tensor_pb2.TensorMap()
+    for name, value in images.items():
+        if not isinstance(name, str):
+            raise TypeError(f"{field}: camera names must be strings, got {name!r}")
+        a = np.asarray(value)
+        if a.dtype != np.uint8:
+            raise ValueError(
+                f"{field}[{name}]: expected uint8 images [N, H, W, C], got dtype {a.dtype} "
+                "(convert images in [0, 1] with (x * 255).round().astype(np.uint8))"
+            )
+        if single and a.ndim == 3:
+            a = a[None]
+        out.tensors[name].CopyFrom(to_tensor(a, np.uint8))
+    return out if out.tensors else None
+
+
+def _step_images(
+    where: str, images: Images | None, cameras: Mapping[str, tuple[int, ...]]
+) -> dict[str, npt.NDArray[np.uint8]]:
+    """One step's images checked against the agent's cameras: uint8 [H, W, C] each."""
+    if not cameras:
+        if images:
+            raise ValueError(
+                f"{where}: expected none (the agent has no vision.cameras), got images of "
+                f"{sorted(images)}"
+            )
+        return {}
+    if images is None:
+        raise ValueError(f"{where}: expected images of the agent's cameras {list(cameras)}")
+    unknown = sorted(set(images) - set(cameras))
+    if unknown:
+        raise ValueError(f"{where}[{unknown[0]}]: not one of the agent's cameras {list(cameras)}")
+    out = {}
+    for cam, shape in cameras.items():
+        if cam not in images:
+            raise ValueError(f"{where}[{cam}]: missing (the agent's cameras are {list(cameras)})")
+        a = np.asarray(images[cam])
+        if a.dtype != np.uint8 or a.shape != shape:
+            raise ValueError(f"{where}[{cam}]: expected uint8 {shape}, got {a.dtype} {a.shape}")
+        out[cam] = a
+    return out
 
 
 def _step_field(where: str, value: npt.ArrayLike, dim: int, key: str) -> npt.NDArray[np.float32]:
@@ -305,6 +384,7 @@ def act_request(
     base_chunks: npt.ArrayLike | None = None,
     noise: npt.ArrayLike | None = None,
     request_id: str | None = None,
+    images: Images | None = None,
 ) -> agent_pb2.ActRequest:
     """Builds an `ActRequest`; a 1-D `obs` is sent as one row [1, obs_dim].
 
@@ -320,6 +400,11 @@ def act_request(
             the ones that made `base_chunks`), or for a server-side prior the latents to
             integrate from instead of those drawn from `seed`.
         request_id: Echoed in the reply.
+        images: Agents with cameras (`Agent.cameras`): camera name -> uint8 images of the
+            S states, [S, H, W, C] (or [H, W, C] with a 1-D `obs`).
+
+    Raises:
+        ValueError: A bad `mode`, `k` or `seed`, or an image array that is not uint8.
     """
     if mode not in _MODES:
         raise ValueError(
@@ -332,8 +417,10 @@ def act_request(
     ):
         raise ValueError(f"seed: expected an integer in [0, 2**64) or None, got {seed!r}")
     rows = np.asarray(obs, dtype=np.float32)
-    if rows.ndim == 1:
+    single = rows.ndim == 1
+    if single:
         rows = rows[None]
+    image_tensors = _image_map("images", images, single=single)
     req = agent_pb2.ActRequest(
         agent_id=agent_id,
         request_id=request_id or "",
@@ -348,6 +435,8 @@ def act_request(
         req.base_chunks.CopyFrom(to_tensor(base_chunks))
     if noise is not None:
         req.noise.CopyFrom(to_tensor(noise))
+    if image_tensors is not None:
+        req.images.CopyFrom(image_tensors)
     return req
 
 
@@ -470,6 +559,16 @@ class Agent:
         """Action length."""
         return int(self._info.chunk_spec.shape[-1])
 
+    @property
+    def cameras(self) -> dict[str, tuple[int, ...]]:
+        """Camera name -> image shape (H, W, C) of the images every observation carries.
+
+        From `AgentInfo.image_specs` (config `vision.cameras`), in the agent's feature
+        order; empty for an agent of state observations. `act`, `push` and the demos of
+        an agent with cameras carry one uint8 image per camera and observation.
+        """
+        return {s.name: tuple(int(d) for d in s.shape[1:]) for s in self._info.image_specs}
+
     def stats(self) -> agent_pb2.AgentStats:
         """Replay sizes, counters, recent losses, Q statistics, batching and latencies."""
         return self._unary(self._stub.GetStats, self._ref())
@@ -568,6 +667,7 @@ class Agent:
         base_chunks: npt.ArrayLike | None = None,
         noise: npt.ArrayLike | None = None,
         request_id: str | None = None,
+        images: Images | None = None,
     ) -> ActResult:
         """Chooses one action chunk per observation.
 
@@ -585,10 +685,14 @@ class Agent:
                 the ones that made `base_chunks`), or for a server-side prior the latents
                 to integrate from instead of those drawn from `seed`.
             request_id: Echoed in the reply.
+            images: Required for an agent with cameras (`cameras`), refused otherwise:
+                camera name -> uint8 images of the S states, [S, H, W, C] (or [H, W, C]
+                with a 1-D `obs`). Checked here for dtype only (a non-uint8 array raises
+                ValueError); the server checks cameras and shapes.
         """
         req = act_request(
             self.agent_id, obs, mode=mode, k=k, seed=seed, return_candidates=return_candidates,
-            base_chunks=base_chunks, noise=noise, request_id=request_id,
+            base_chunks=base_chunks, noise=noise, request_id=request_id, images=images,
         )  # fmt: skip
         return ActResult.from_proto(self._unary(self._stub.Act, req))
 
@@ -601,8 +705,9 @@ class Agent:
         not raised) carrying the code, the server's message and the request id.
 
         Args:
-            requests: Keyword dicts of `act` (`{"obs": ..., "seed": 3}`), or prebuilt
-                `ActRequest` messages (sent as they are, agent id filled in when empty).
+            requests: Keyword dicts of `act` (`{"obs": ..., "seed": 3}`, with `"images"`
+                for an agent with cameras), or prebuilt `ActRequest` messages (sent as
+                they are, agent id filled in when empty).
         """
 
         def messages() -> Iterator[agent_pb2.ActRequest]:
@@ -639,6 +744,8 @@ class Agent:
         proposal_chunks: npt.ArrayLike | None = None,
         final_proposal_noise: npt.ArrayLike | None = None,
         final_proposal_chunks: npt.ArrayLike | None = None,
+        images: Images | None = None,
+        final_images: Images | None = None,
     ) -> PushResult:
         """Stores N environment steps (possibly of several envs, each in time order).
 
@@ -664,7 +771,19 @@ class Agent:
             final_proposal_noise: External prior only: proposals for `next_obs` of the E
                 steps that end an episode, in order, [E, M, horizon, act_dim].
             final_proposal_chunks: External prior only: their raw base chunks, same shape.
+            images: Required for an agent with cameras (`cameras`), refused otherwise:
+                camera name -> uint8 images of `obs`, [N, H, W, C] (the server encodes
+                them and stores the features, never the images).
+            final_images: Agents with cameras, when some step ends an episode: per
+                camera the images of `next_obs` of the E steps that end an episode
+                (terminated or truncated), in order, [E, H, W, C] (the next observation
+                of any other step is its env's next `obs`), as `final_proposal_noise`.
+
+        Raises:
+            ValueError: An image array is not uint8 (nothing is sent).
         """
+        image_tensors = _image_map("images", images)
+        final_image_tensors = _image_map("final_images", final_images)
         req = agent_pb2.PushTransitionsRequest(
             agent_id=self.agent_id,
             session=self.session,
@@ -684,6 +803,10 @@ class Agent:
         ):
             if value is not None:
                 getattr(req, name).CopyFrom(to_tensor(value))
+        if image_tensors is not None:
+            req.images.CopyFrom(image_tensors)
+        if final_image_tensors is not None:
+            req.final_images.CopyFrom(final_image_tensors)
         with self._push_lock:
             req.seq_no = self._next_seq
             reply = self._push_request(req)
@@ -696,9 +819,12 @@ class Agent:
         """Stores the steps of `transitions` in one push (see `push`).
 
         Each env's steps must be in time order; steps of several envs may be mixed. Every
-        step is checked here first (shapes against the agent's dims, finite values), so a
-        bad one raises before anything is sent. For an external prior's proposals use
-        `push`.
+        step is checked here first (shapes against the agent's dims, finite values, and
+        for an agent with cameras one uint8 [H, W, C] image per camera in `images`, and
+        in `next_images` where the step ends its episode; no images otherwise), so a bad
+        one raises before anything is sent. The `next_images` of the steps that end an
+        episode are sent as `push`'s `final_images`. For an external prior's proposals
+        use `push`.
 
         Args:
             transitions: `Transition` objects, at least one.
@@ -719,6 +845,9 @@ class Agent:
         if not items:
             raise ValueError("transitions: expected at least one Transition, got none")
         obs, actions, next_obs = [], [], []
+        cameras = self.cameras
+        images: dict[str, list[npt.NDArray[np.uint8]]] = {c: [] for c in cameras}
+        final_images: dict[str, list[npt.NDArray[np.uint8]]] = {c: [] for c in cameras}
         for i, t in enumerate(items):
             where = f"transitions[{i}]"
             if not isinstance(t, Transition):
@@ -730,6 +859,17 @@ class Agent:
             )
             if not math.isfinite(float(t.reward)):
                 raise ValueError(f"{where}.reward: expected a finite number, got {t.reward!r}")
+            for cam, a in _step_images(f"{where}.images", t.images, cameras).items():
+                images[cam].append(a)
+            ends = bool(t.terminated) or bool(t.truncated)
+            if ends or t.next_images is not None:  # checked wherever given
+                nxt = _step_images(f"{where}.next_images", t.next_images, cameras)
+                if ends:
+                    for cam, a in nxt.items():
+                        final_images[cam].append(a)
+        stacked: dict[str, Any] = {"images": {c: np.stack(v) for c, v in images.items()}}
+        if any(final_images.values()):
+            stacked["final_images"] = {c: np.stack(v) for c, v in final_images.items()}
         return self.push(
             env_ids=np.array([int(t.env_id) for t in items], dtype=np.int64),
             obs=np.stack(obs),
@@ -738,6 +878,7 @@ class Agent:
             terminated=np.array([bool(t.terminated) for t in items], dtype=bool),
             truncated=np.array([bool(t.truncated) for t in items], dtype=bool),
             next_obs=np.stack(next_obs),
+            **(stacked if cameras else {}),
         )
 
     def _push_request(

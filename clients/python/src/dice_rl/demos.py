@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -45,6 +45,9 @@ class Episode:
         proposal_noise: External prior only: latents of M proposals for every observation,
             [T+1, M, horizon, act_dim].
         proposal_chunks: External prior only: the raw base chunks they made, same shape.
+        images: Agents with cameras (`Agent.cameras`; required then, refused otherwise):
+            camera name -> uint8 images of s_0 .. s_T, [T+1, H, W, C] (HWC). Empty for
+            state observations.
     """
 
     obs: npt.NDArray[np.float32]
@@ -53,6 +56,7 @@ class Episode:
     terminated: bool = True
     proposal_noise: npt.NDArray[np.float32] | None = None
     proposal_chunks: npt.NDArray[np.float32] | None = None
+    images: dict[str, npt.NDArray[np.uint8]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.obs = np.asarray(self.obs, dtype=np.float32)
@@ -63,6 +67,16 @@ class Episode:
             self.proposal_noise = np.asarray(self.proposal_noise, dtype=np.float32)
         if self.proposal_chunks is not None:
             self.proposal_chunks = np.asarray(self.proposal_chunks, dtype=np.float32)
+        images = {}
+        for name, value in dict(self.images or {}).items():
+            a = np.asarray(value)
+            if a.dtype != np.uint8:
+                # No cast: float images in [0, 1] would silently become zeros.
+                raise ValueError(
+                    f"images[{name}]: expected uint8 [T+1, H, W, C], got dtype {a.dtype}"
+                )
+            images[str(name)] = a
+        self.images = images
 
     def __len__(self) -> int:
         """Steps T (actions)."""
@@ -80,6 +94,8 @@ class Episode:
             msg.proposal_noise.CopyFrom(to_tensor(self.proposal_noise))
         if self.proposal_chunks is not None:
             msg.proposal_chunks.CopyFrom(to_tensor(self.proposal_chunks))
+        for name, frames in self.images.items():
+            msg.images.tensors[name].CopyFrom(to_tensor(frames, np.uint8))
         return msg
 
     @classmethod
@@ -94,6 +110,7 @@ class Episode:
             proposal_chunks=(
                 to_numpy(msg.proposal_chunks) if msg.HasField("proposal_chunks") else None
             ),
+            images={name: to_numpy(t) for name, t in sorted(msg.images.tensors.items())},
         )
 
 

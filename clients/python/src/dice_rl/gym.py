@@ -7,6 +7,9 @@ truncation or success (`info["success"]` or `info["is_success"]`, `dice_rl.succe
 queue is then dropped, so every episode starts with index 0 of a chunk chosen on its first
 observation. Every real transition is pushed (the action as executed, clipped to the action
 space), and finished episodes are reported like Gymnasium's `RecordEpisodeStatistics`.
+For an agent with cameras (`Agent.cameras`) its envs have a `Dict` observation space: the
+camera keys' uint8 images go with the act calls and pushes (`images`, `final_images`) and
+one flat key (e.g. `proprio`) is the agent's `obs`.
 `EnvRunner` does the same for one plain `gymnasium.Env`. `StepPolicy` is for a loop of
 your own: one action per call from the same chunks, the executed steps recorded and pushed.
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -42,18 +46,43 @@ class _Rows:
     terminated: list[Array] = field(default_factory=list)
     truncated: list[Array] = field(default_factory=list)
     next_obs: list[Array] = field(default_factory=list)
+    # Camera -> its images of `obs` / `next_obs` (agents with cameras; else empty).
+    images: dict[str, list[Array]] = field(default_factory=dict)
+    next_images: dict[str, list[Array]] = field(default_factory=dict)
 
-    def add(self, mask: npt.ArrayLike, **cols: npt.ArrayLike) -> None:
+    def add(
+        self,
+        mask: npt.ArrayLike,
+        *,
+        images: Mapping[str, Array] | None = None,
+        next_images: Mapping[str, Array] | None = None,
+        **cols: npt.ArrayLike,
+    ) -> None:
         keep = np.asarray(mask, dtype=bool)
         for name, col in cols.items():
             getattr(self, name).append(np.asarray(col)[keep])
+        for name, frames in (("images", images), ("next_images", next_images)):
+            for cam, a in (frames or {}).items():
+                getattr(self, name).setdefault(cam, []).append(np.asarray(a)[keep])
 
     def __len__(self) -> int:
         return sum(len(e) for e in self.env_ids)
 
-    def columns(self) -> dict[str, Array]:
-        """Every column concatenated, keyed by `Agent.push`'s argument names."""
-        return {c: np.concatenate(getattr(self, c)) for c in _Rows.__dataclass_fields__}
+    def columns(self) -> dict[str, Any]:
+        """Every column concatenated, keyed by `Agent.push`'s argument names.
+
+        With images: `images`, and `final_images` (the `next_images` of the rows that end
+        an episode, in order) when some row does.
+        """
+        out: dict[str, Any] = {c: np.concatenate(getattr(self, c)) for c in _COLUMNS}
+        if self.images:
+            out["images"] = {cam: np.concatenate(v) for cam, v in self.images.items()}
+        ends = np.asarray(out["terminated"], bool) | np.asarray(out["truncated"], bool)
+        if self.next_images and ends.any():
+            out["final_images"] = {
+                cam: np.concatenate(v)[ends] for cam, v in self.next_images.items()
+            }
+        return out
 
     def push(self, agent: Agent) -> int:
         n = len(self)
@@ -61,6 +90,9 @@ class _Rows:
             # By keyword: the column names are `Agent.push`'s argument names.
             agent.push(**self.columns())
         return n
+
+
+_COLUMNS = ("env_ids", "obs", "actions", "rewards", "terminated", "truncated", "next_obs")
 
 
 def _act_seed(act_seed: int | None, act_calls: int) -> int | None:
@@ -94,6 +126,45 @@ def _check_spaces(obs_space: gym.Space[Any], act_space: gym.Space[Any], agent: A
     _check_space("action", act_space, agent.act_dim, "task.act_dim")
 
 
+def _pixel_obs_key(space: gym.spaces.Dict, agent: Agent, obs_key: str | None) -> str:
+    """The key of a `Dict` observation space that is the agent's flat `obs`.
+
+    Raises ValueError unless every camera of the agent is a uint8 `Box` key of its image
+    shape and the obs key (`obs_key`, or the one key that is not a camera) is flat with
+    `obs_dim` entries.
+    """
+    cameras, keys = agent.cameras, list(space.spaces)
+    if not cameras:
+        raise ValueError(
+            f"observation space: a Dict {keys}, but the agent has no vision.cameras: create "
+            "it with -s vision.cameras=[...] naming the image keys, or flatten the space"
+        )
+    for cam, shape in cameras.items():
+        sub = space.spaces.get(cam)
+        if sub is None:
+            raise ValueError(
+                f"observation space: no key {cam!r} (the agent's cameras are {list(cameras)}); "
+                f"the Dict has {keys}"
+            )
+        if not isinstance(sub, gym.spaces.Box) or sub.dtype != np.uint8 or sub.shape != shape:
+            raise ValueError(
+                f"observation space[{cam!r}]: expected a uint8 Box of shape {shape} (the "
+                f"agent's image_specs), got {sub}"
+            )
+    rest = [k for k in keys if k not in cameras]
+    if obs_key is None:
+        if len(rest) != 1:
+            raise ValueError(
+                f"observation space: expected one key besides the cameras {list(cameras)} "
+                f"(the agent's obs), got {rest}: pass obs_key"
+            )
+        obs_key = rest[0]
+    elif obs_key not in rest:
+        raise ValueError(f"obs_key: {obs_key!r} is not a non-camera key of the Dict {keys}")
+    _check_space(f"observation[{obs_key!r}]", space.spaces[obs_key], agent.obs_dim, "task.obs_dim")
+    return obs_key
+
+
 class VectorRunner:
     """Runs a `VectorEnv` with an `Agent`; each env executes its chunks from index 0.
 
@@ -116,8 +187,17 @@ class VectorRunner:
     mode when a success ended an episode the env itself did not end. So every act is made
     on a real observation and every executed step is a real one, pushed.
 
+    Pixel envs: for an agent with cameras (`Agent.cameras`) the env's observation space is
+    a `gymnasium.spaces.Dict` holding a uint8 [H, W, C] `Box` per camera name and a flat
+    [obs_dim] key (`obs_key`; e.g. the robosuite adapter's `proprio` with `obs="pixels"`).
+    That key is the `obs` of every act and push, the cameras' images go with them
+    (`images`, and the pushes' `final_images`: those of the final observation of each
+    step that ends an episode, taken as its `next_obs` is), and `reset`, `step` and
+    `infos["final_obs"]` give Dict observations of those keys.
+
     Args:
-        envs: The vector env (`Box` observation [obs_dim] and action [act_dim] spaces).
+        envs: The vector env (`Box` observation [obs_dim] and action [act_dim] spaces; a
+            `Dict` observation space for an agent with cameras, see above).
         agent: The agent to act with and push to.
         mode: Act mode (None: the agent's rollout default).
         k: Candidates per state for best-of-N (None: the config's `act.k`).
@@ -128,6 +208,8 @@ class VectorRunner:
             agent apart).
         clip_actions: Clip every executed (and pushed) action to the bounds of
             `single_action_space` (a `Box`).
+        obs_key: Pixel envs: the `Dict` key that is the agent's `obs` (None: the one key
+            that is not a camera).
 
     Example:
         >>> import gymnasium as gym, dice_rl
@@ -152,6 +234,7 @@ class VectorRunner:
         end_on_success: bool = True,
         env_id_offset: int = 0,
         clip_actions: bool = True,
+        obs_key: str | None = None,
     ) -> None:
         self.envs, self.agent = envs, agent
         self.num_envs = envs.num_envs
@@ -161,6 +244,10 @@ class VectorRunner:
             envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         )
         self.horizon = agent.horizon
+        self.obs_key: str | None = obs_key
+        """Pixel envs: the `Dict` key sent as `obs` (None for a flat observation space)."""
+        self.cameras: tuple[str, ...] = ()
+        """Pixel envs: the `Dict` keys sent as `images` (the agent's cameras, in order)."""
         self._check_env_spaces()
         self.mode, self.k, self.act_seed = mode, k, act_seed
         self.push_transitions, self.end_on_success = push, end_on_success
@@ -176,6 +263,7 @@ class VectorRunner:
         """Every finished episode: `env`, `r` (return), `l` (length), `t` (seconds),
         `success`, `start_env_steps` (`env_steps` when it began)."""
         self._obs: Array | None = None
+        self._images: dict[str, Array] = {}  # camera -> uint8 [num_envs, H, W, C]
         # Per env: its current chunk and how many of its actions are left (0: act).
         self._chunks = np.zeros((self.num_envs, self.horizon, agent.act_dim), np.float32)
         self._left = np.zeros(self.num_envs, dtype=np.int64)
@@ -191,10 +279,10 @@ class VectorRunner:
         on the server).
         """
         obs, info = self.envs.reset(seed=seed, options=options)  # type: ignore[arg-type]
-        self._obs = np.array(obs, dtype=np.float32)
+        self._obs, self._images = self._split(obs)
         self._left[:] = 0
         self._reset_stats(np.ones(self.num_envs, dtype=bool))
-        return np.array(self._obs), info
+        return self._join(np.array(self._obs), self._images), info
 
     def step(self) -> tuple[Array, Array, Array, Array, dict[str, Any]]:
         """Runs `horizon` rounds: acts for the envs whose queue is empty, steps every env.
@@ -212,7 +300,8 @@ class VectorRunner:
             `success` arrays of that episode with the `_episode` mask, and
             `infos["final_obs"]` (mask `_final_obs`) its last observation. `infos["q"]`
             (mask `_q`) is the Q of the chunk each env got from an act call in this call
-            (its last one when it got several).
+            (its last one when it got several). Pixel envs: `obs` and `final_obs` are
+            Dicts of the obs key and the cameras (batched, like the vector env's).
         """
         if self._obs is None:
             raise RuntimeError("VectorRunner.step() before reset(): call reset(seed=...) first")
@@ -220,6 +309,7 @@ class VectorRunner:
         rewards = np.zeros(n, dtype=np.float64)
         terms, truncs, ended = (np.zeros(n, dtype=bool) for _ in range(3))
         final_obs = np.zeros_like(self._obs)
+        final_images = {cam: np.zeros_like(a) for cam, a in self._images.items()}
         ep = {
             "r": np.zeros(n),
             "l": np.zeros(n, dtype=np.int64),
@@ -231,7 +321,7 @@ class VectorRunner:
         for _ in range(self.horizon):
             need = self._left == 0
             if need.any():
-                result = self._act(self._obs[need])
+                result = self._act(self._obs[need], {c: a[need] for c, a in self._images.items()})
                 self._chunks[need] = np.asarray(result.chunks, dtype=np.float32)
                 self._left[need] = self.horizon
                 q[need], got_chunk[need] = np.asarray(result.q), True
@@ -240,7 +330,7 @@ class VectorRunner:
             if self._bounds is not None:
                 actions = np.clip(actions, *self._bounds).astype(np.float32)
             obs, rew, term, trunc, infos = self.envs.step(actions)
-            obs = np.array(obs, dtype=np.float32)
+            obs, images = self._split(obs)
             rew = np.asarray(rew, dtype=np.float64)
             env_done = np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool)
             success = self._success(infos, env_done)
@@ -248,14 +338,21 @@ class VectorRunner:
             done_trunc = np.asarray(trunc, dtype=bool) & ~done_term
             done = done_term | done_trunc
             next_obs = np.array(obs)
+            next_images = {cam: np.array(a) for cam, a in images.items()}
             if self.autoreset_mode == AutoresetMode.SAME_STEP and env_done.any():
                 fin = np.asarray(infos.get("_final_obs", np.zeros(n, bool)), bool) & env_done
                 for i in np.flatnonzero(fin):
-                    next_obs[i] = np.asarray(infos["final_obs"][i], dtype=np.float32)
+                    final = infos["final_obs"][i]
+                    if self.obs_key is None:
+                        next_obs[i] = np.asarray(final, dtype=np.float32)
+                    else:
+                        next_obs[i] = np.asarray(final[self.obs_key], dtype=np.float32)
+                        for cam, frames in next_images.items():
+                            frames[i] = final[cam]
             rows.add(
                 everyone, env_ids=self.env_ids, obs=self._obs, actions=actions,
                 rewards=rew.astype(np.float32), terminated=done_term, truncated=done_trunc,
-                next_obs=next_obs,
+                next_obs=next_obs, images=self._images, next_images=next_images,
             )  # fmt: skip
             self.env_steps += n
             self._ep_return += rew
@@ -267,9 +364,11 @@ class VectorRunner:
                 if not ended[i]:
                     ended[i], terms[i], truncs[i] = True, done_term[i], done_trunc[i]
                     final_obs[i] = next_obs[i]
+                    for cam, frames in final_images.items():
+                        frames[i] = next_images[cam][i]
                     for key in ep:
                         ep[key][i] = record[key]
-            self._obs = obs
+            self._obs, self._images = obs, images
             self._left[done] = 0  # the next episode starts with a fresh chunk
             # SAME_STEP has already reset the envs that ended themselves.
             forced = done & ~env_done if self.autoreset_mode == AutoresetMode.SAME_STEP else done
@@ -278,10 +377,10 @@ class VectorRunner:
         if self.push_transitions:
             self.pushed_steps += self._push_rows(rows)
         infos_out: dict[str, Any] = {
-            "episode": ep, "_episode": ended, "final_obs": final_obs, "_final_obs": ended,
-            "q": q, "_q": got_chunk,
+            "episode": ep, "_episode": ended, "final_obs": self._join(final_obs, final_images),
+            "_final_obs": ended, "q": q, "_q": got_chunk,
         }  # fmt: skip
-        return np.array(self._obs), rewards, terms, truncs, infos_out
+        return self._join(np.array(self._obs), self._images), rewards, terms, truncs, infos_out
 
     def run(
         self,
@@ -337,8 +436,29 @@ class VectorRunner:
     # the act call's arguments and the push of one `step()`'s rows.
 
     def _check_env_spaces(self) -> None:
-        """Raises ValueError unless the env's flat spaces match the agent's dims."""
-        _check_spaces(self.single_observation_space, self.single_action_space, self.agent)
+        """Raises ValueError unless the env's spaces match the agent's dims (and cameras).
+
+        Sets `obs_key` and `cameras` for a `Dict` observation space (pixel envs).
+        """
+        space = self.single_observation_space
+        if isinstance(space, gym.spaces.Dict):
+            self.obs_key = _pixel_obs_key(space, self.agent, self.obs_key)
+            self.cameras = tuple(self.agent.cameras)
+            _check_space("action", self.single_action_space, self.agent.act_dim, "task.act_dim")
+            return
+        if self.obs_key is not None:
+            raise ValueError(
+                f"obs_key: {self.obs_key!r} names a key of a Dict observation space; the "
+                f"env's is {space}"
+            )
+        cameras = getattr(self.agent, "cameras", {})  # stand-ins for an Agent may lack it
+        if cameras:
+            raise ValueError(
+                f"observation space: {space}, but the agent has cameras {list(cameras)}: its "
+                "envs need a Dict observation space with a uint8 image per camera and the "
+                "flat obs (e.g. robosuite obs='pixels')"
+            )
+        _check_spaces(space, self.single_action_space, self.agent)
 
     def _act_kwargs(self, obs: Array) -> dict[str, Any]:
         """`Agent.act`'s arguments (all but `seed`) for the observations `obs` [S, ...]."""
@@ -348,8 +468,29 @@ class VectorRunner:
         """Pushes the steps of one `step()` call; returns how many were pushed."""
         return rows.push(self.agent)
 
-    def _act(self, obs: Array) -> ActResult:
+    def _split(self, obs: Any) -> tuple[Array, dict[str, Array]]:
+        """A batch of env observations as float32 `obs` rows and camera -> uint8 images.
+
+        No images for a flat observation space.
+        """
+        if self.obs_key is None:
+            return np.array(obs, dtype=np.float32), {}
+        images = {cam: np.array(obs[cam], dtype=np.uint8) for cam in self.cameras}
+        return np.array(obs[self.obs_key], dtype=np.float32), images
+
+    def _join(self, obs: Array, images: Mapping[str, Array]) -> Any:
+        """The observations as the env gives them: `obs`, or for pixel envs a Dict.
+
+        The Dict has the obs key and the cameras' images (copies).
+        """
+        if self.obs_key is None:
+            return obs
+        return {self.obs_key: obs, **{cam: np.array(a) for cam, a in images.items()}}
+
+    def _act(self, obs: Array, images: Mapping[str, Array] | None = None) -> ActResult:
         kwargs = self._act_kwargs(obs)
+        if images:
+            kwargs["images"] = dict(images)
         seed = _act_seed(self.act_seed, self.act_calls)
         self.act_calls += 1
         return self.agent.act(**kwargs, seed=seed)
@@ -361,7 +502,10 @@ class VectorRunner:
     def _reset_envs(self, mask: Array) -> None:
         obs, _ = self.envs.reset(options={"reset_mask": np.array(mask, dtype=bool)})
         assert self._obs is not None
-        self._obs[mask] = np.asarray(obs, dtype=np.float32)[mask]
+        rows, images = self._split(obs)
+        self._obs[mask] = rows[mask]
+        for cam, frames in images.items():
+            self._images[cam][mask] = frames[mask]
 
     def _reset_stats(self, mask: Array) -> None:
         if not hasattr(self, "_ep_return"):

@@ -24,7 +24,8 @@ for external-prior episodes.
 Reading concatenates the low-dimensional keys ([T] or [T, d]) into the flat observation,
 in the order asked for, else the `dice_obs_keys` order, else sorted by name (image keys
 are left out unless named, and then refused); `read_hdf5_images` reads the image keys
-(uint8 [T+1, H, W, C] per demo, HWC and the right way up as robomimic stores them).
+(uint8 [T+1, H, W, C] per demo, HWC and the right way up as robomimic stores them), and
+`read_hdf5(..., cameras=[...])` puts them in each episode's `images` (pixel demos).
 Row T is `next_obs[T-1]`; `terminated` is `dones[-1]`. Float32 values pass exactly through
 the float64 datasets. Demos are read as stored: robomimic's own datasets may go on for
 steps after the first reward (the dice-rl adapters end an episode at its success step); the
@@ -199,7 +200,8 @@ def write_hdf5(
         states: Simulator states per episode, [T, state_dim] each (robomimic's `states`).
         images: Camera images per episode: key (e.g. `agentview_image`) -> uint8
             [T+1, H, W, C], the same keys and sizes in every episode; written as
-            `obs/<key>` and `next_obs/<key>` (uint8, gzip, one chunk per frame).
+            `obs/<key>` and `next_obs/<key>` (uint8, gzip, one chunk per frame). None:
+            the episodes' own `images`, when any episode has some.
         mask: Write `mask/train` and `mask/valid` (robomimic's train/valid split).
         valid_fraction: Share of the demos in `mask/valid` (robomimic: int(0.1 * N)).
         mask_seed: Seed of the shuffle that picks the validation demos.
@@ -217,6 +219,8 @@ def write_hdf5(
     layout = _layout(obs_keys, obs_dim)
     if states is not None and len(states) != len(episodes):
         raise ValueError(f"states: {len(states)} arrays for {len(episodes)} episodes")
+    if images is None and any(ep.images for ep in episodes):
+        images = [ep.images for ep in episodes]
     frames = None if images is None else _check_images(images, episodes, [k for k, _ in layout])
     target = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -342,7 +346,10 @@ def _read_obs(path: str, g: Any, where: str, keys: list[str], t: int) -> list[np
 
 
 def read_hdf5_layout(
-    path: str | os.PathLike[str], *, obs_keys: Sequence[str] | None = None
+    path: str | os.PathLike[str],
+    *,
+    obs_keys: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
 ) -> tuple[list[Episode], dict[str, Any], dict[str, slice]]:
     """Reads a robomimic file: its episodes, `env_args` and where each key sits in obs.
 
@@ -350,6 +357,9 @@ def read_hdf5_layout(
         path: A robomimic HDF5 file (written by `write_hdf5` or by robomimic).
         obs_keys: Observation keys to concatenate, in this order (None: see the module
             docstring).
+        cameras: Image keys (e.g. `agentview_image`) to read into each episode's
+            `images` (`read_hdf5_images`), for an agent whose `vision.cameras` are these
+            names; None: no images.
 
     Returns:
         (episodes, env_args, key -> slice of the flat observation).
@@ -417,6 +427,9 @@ def read_hdf5_layout(
                 )
             )
     assert widths is not None
+    if cameras is not None:
+        for ep, frames in zip(episodes, read_hdf5_images(path, keys=cameras), strict=True):
+            ep.images = frames
     bounds = np.cumsum([0, *widths])
     spans = zip(keys, bounds[:-1], bounds[1:], strict=True)
     layout = {k: slice(int(a), int(b)) for k, a, b in spans}
@@ -480,15 +493,28 @@ def read_hdf5_images(
 
 
 def read_hdf5(
-    path: str | os.PathLike[str], *, obs_keys: Sequence[str] | None = None
+    path: str | os.PathLike[str],
+    *,
+    obs_keys: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
 ) -> tuple[list[Episode], dict[str, Any]]:
     """Reads the episodes and `env_args` of a robomimic file.
+
+    Example (pixel demos for an agent with `vision.cameras` set; its `task.obs_dim` is
+    the 9 proprio values)::
+
+        from dice_rl.envs.robosuite import PROPRIO_KEYS
+        episodes, _ = read_hdf5("lift.hdf5", obs_keys=PROPRIO_KEYS,
+                                cameras=["agentview_image", "robot0_eye_in_hand_image"])
+        agent.upload_demos(episodes)
 
     Args:
         path: A robomimic HDF5 file (written by `write_hdf5` or by robomimic).
         obs_keys: Observation keys to concatenate into the flat observation, in this
             order. None: the writer's order (`dice_obs_keys`), else every low-dimensional
             key of `obs/` sorted by name.
+        cameras: Image keys to read into each episode's `images` (uint8 [T+1, H, W, C]
+            per key); None: no images.
 
     Returns:
         (episodes in demo-number order, env_args).
@@ -496,5 +522,5 @@ def read_hdf5(
     Raises:
         Hdf5FormatError: See `read_hdf5_layout`.
     """
-    episodes, env_args, _ = read_hdf5_layout(path, obs_keys=obs_keys)
+    episodes, env_args, _ = read_hdf5_layout(path, obs_keys=obs_keys, cameras=cameras)
     return episodes, env_args

@@ -276,7 +276,7 @@ class ActStreamResponse(_message.Message):
     def __init__(self, request_id: _Optional[str] = ..., response: _Optional[_Union[ActResponse, _Mapping]] = ..., error: _Optional[_Union[ActError, _Mapping]] = ...) -> None: ...
 
 class PushTransitionsRequest(_message.Message):
-    __slots__ = ("agent_id", "session", "seq_no", "env_ids", "obs", "actions", "rewards", "terminated", "truncated", "next_obs", "proposal_noise", "proposal_chunks", "final_proposal_noise", "final_proposal_chunks", "images", "next_images")
+    __slots__ = ("agent_id", "session", "seq_no", "env_ids", "obs", "actions", "rewards", "terminated", "truncated", "next_obs", "proposal_noise", "proposal_chunks", "final_proposal_noise", "final_proposal_chunks", "images", "final_images")
     AGENT_ID_FIELD_NUMBER: _ClassVar[int]
     SESSION_FIELD_NUMBER: _ClassVar[int]
     SEQ_NO_FIELD_NUMBER: _ClassVar[int]
@@ -292,7 +292,7 @@ class PushTransitionsRequest(_message.Message):
     FINAL_PROPOSAL_NOISE_FIELD_NUMBER: _ClassVar[int]
     FINAL_PROPOSAL_CHUNKS_FIELD_NUMBER: _ClassVar[int]
     IMAGES_FIELD_NUMBER: _ClassVar[int]
-    NEXT_IMAGES_FIELD_NUMBER: _ClassVar[int]
+    FINAL_IMAGES_FIELD_NUMBER: _ClassVar[int]
     agent_id: str
     session: str
     seq_no: int
@@ -308,8 +308,8 @@ class PushTransitionsRequest(_message.Message):
     final_proposal_noise: _tensor_pb2.Tensor
     final_proposal_chunks: _tensor_pb2.Tensor
     images: _tensor_pb2.TensorMap
-    next_images: _tensor_pb2.TensorMap
-    def __init__(self, agent_id: _Optional[str] = ..., session: _Optional[str] = ..., seq_no: _Optional[int] = ..., env_ids: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., truncated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., images: _Optional[_Union[_tensor_pb2.TensorMap, _Mapping]] = ..., next_images: _Optional[_Union[_tensor_pb2.TensorMap, _Mapping]] = ...) -> None: ...
+    final_images: _tensor_pb2.TensorMap
+    def __init__(self, agent_id: _Optional[str] = ..., session: _Optional[str] = ..., seq_no: _Optional[int] = ..., env_ids: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., terminated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., truncated: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_obs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_noise: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., final_proposal_chunks: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., images: _Optional[_Union[_tensor_pb2.TensorMap, _Mapping]] = ..., final_images: _Optional[_Union[_tensor_pb2.TensorMap, _Mapping]] = ...) -> None: ...
 
 class PushTransitionsResponse(_message.Message):
     __slots__ = ("accepted", "duplicate", "committed", "env_steps")
