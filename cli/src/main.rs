@@ -689,13 +689,14 @@ struct BenchVision {
 }
 
 impl BenchVision {
-    fn run(self) -> Result<()> {
+    fn run(self, device: tch::Device) -> Result<()> {
         let widths: Vec<usize> = self
             .widths
             .split(',')
             .map(|w| w.trim().parse().with_context(|| format!("--widths: {w:?}")))
             .collect::<Result<_>>()?;
         let rows = dice_server::bench::bench_vision(
+            device,
             &widths,
             self.cameras,
             self.image_size,
@@ -879,7 +880,7 @@ fn main() -> Result<()> {
             BenchCmd::Serve(c) => c.run(device),
             BenchCmd::Load(c) => c.run(),
             BenchCmd::Env(c) => c.run(),
-            BenchCmd::Vision(c) => c.run(),
+            BenchCmd::Vision(c) => c.run(device),
         },
     }
 }

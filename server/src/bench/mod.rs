@@ -389,9 +389,11 @@ pub struct VisionBench {
     pub batch: usize,
 }
 
-/// Times the image encoder of `cameras` views at each of `widths` (uint8 `image_size`
-/// images, `crop` crops, 32 keypoints), `reps` timed runs after one warm-up each.
+/// Times the image encoder of `cameras` views at each of `widths` on `device` (uint8
+/// `image_size` images, `crop` crops, 32 keypoints), `reps` timed runs after one warm-up
+/// each; a CUDA device is synchronised before each clock read.
 pub fn bench_vision(
+    device: Device,
     widths: &[usize],
     cameras: usize,
     image_size: usize,
@@ -407,7 +409,7 @@ pub fn bench_vision(
                 Tensor::randint(
                     256,
                     [n, image_size as i64, image_size as i64, 3],
-                    (Kind::Uint8, Device::Cpu),
+                    (Kind::Uint8, device),
                 )
             })
             .collect()
@@ -416,10 +418,16 @@ pub fn bench_vision(
     widths
         .iter()
         .map(|&width| {
-            let vs = tch::nn::VarStore::new(Device::Cpu);
+            let vs = tch::nn::VarStore::new(device);
+            let sync = || {
+                if let Device::Cuda(i) = device {
+                    tch::Cuda::synchronize(i as i64);
+                }
+            };
             let enc = ImageEncoder::new(&vs.root(), cameras, 3, width as i64, 32, crop as i64);
             let mut encode = |views: &[Tensor]| -> Result<()> {
                 let _features = tch::no_grad(|| enc.encode(views, Crop::Center, &mut rng));
+                sync();
                 Ok(())
             };
             let encode_1_ms = time_ms(reps, || encode(&one))?;
@@ -433,6 +441,7 @@ pub fn bench_vision(
                 vs.variables().values().for_each(|t| {
                     let _ = t.grad().zero_();
                 });
+                sync();
                 Ok(())
             })?;
             Ok(VisionBench {
