@@ -318,3 +318,11 @@ class LiftController:
             a[:3] += self.noise * latents[row, 0, 0, :3]
             chunks[row] = np.clip(a, -1, 1)
         return SimpleNamespace(chunks=chunks, q=np.zeros(len(obs)))
+
+
+RECORD_FIELDS = {
+    "env_steps", "grad_steps", "success", "eval_episodes", "prior_success", "train_success",
+    "train_episodes", "wall_s", "segment_wall_s", "segments", "policy_version", "checkpoint",
+    "demos", "demo_noise", "preset", "config_hash", "learner",
+}  # fmt: skip
+"""The keys of every `metrics.jsonl` record of `dice-rl finetune`."""

@@ -25,13 +25,8 @@ from dice_rl.cli import build_parser, main
 from dice_rl.client import Agent, format_overrides
 from dice_rl.tb import read_scalars
 
-from conftest import decode_mp4, dice_binary, start_server
+from conftest import RECORD_FIELDS, decode_mp4, dice_binary, start_server
 
-FIELDS = {
-    "env_steps", "grad_steps", "success", "eval_episodes", "prior_success", "train_success",
-    "train_episodes", "wall_s", "segment_wall_s", "segments", "policy_version", "checkpoint",
-    "demos", "demo_noise", "preset", "config_hash", "learner",
-}  # fmt: skip
 SUMMARY = {"task", "prior_success", "finetuned_success", "env_steps", "grad_steps", "wall_s"}
 
 
@@ -99,7 +94,7 @@ def test_preset_is_the_tasks_with_the_size_overlay_and_cpu_overrides_go_first() 
     assert overrides[: len(cpu)] == cpu
     assert "task.obs_dim=23" in overrides and "task.act_dim=7" in overrides
     assert overrides[-2:] == ["learner.batch_size=64", "pretrain.steps=7"]  # -s wins
-    assert "act.warmup_vector_steps=62" in overrides and "learner.ratio_steps=20000" in cpu
+    assert "act.warmup_vector_steps=62" in overrides and "learner.ratio_steps=10000" in cpu
 
     paper = parse("--size", "none", "--preset", "square")
     assert ft.preset_of(paper) == "square"
@@ -161,7 +156,7 @@ def test_finetune_then_resume(
     assert summary["env_steps"] == 160 and summary["out"] == str(out)
     first = records(out)
     assert [r["env_steps"] for r in first] == [80, 160]
-    assert all(set(r) >= FIELDS for r in first)
+    assert all(set(r) >= RECORD_FIELDS for r in first)
     assert [r["eval_episodes"] for r in first] == [2, 3]  # --final-eval-episodes at the end
     config = (out / "config.toml").read_text()
     config_hash = hashlib.sha256(config.encode()).hexdigest()[:12]

@@ -44,6 +44,19 @@ fn push(
     )
 }
 
+/// An empty data folder for a test's registry, and durability on with snapshots only when
+/// asked.
+fn durable_dir(tag: &str) -> (std::path::PathBuf, DurabilitySettings) {
+    let dir = std::env::temp_dir().join(format!("dice-registry-{tag}-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let settings = DurabilitySettings {
+        enabled: true,
+        snapshot_every_s: 0,
+        ..Default::default()
+    };
+    (dir, settings)
+}
+
 /// What a client can see of what an agent stored.
 fn stored(h: &AgentHandle) -> [u64; 5] {
     let s = super::stats_of(h);
@@ -59,13 +72,7 @@ fn stored(h: &AgentHandle) -> [u64; 5] {
 
 #[test]
 fn a_durable_agent_resumes_with_every_stored_push_once_and_its_window() {
-    let dir = std::env::temp_dir().join(format!("dice-registry-durable-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    let settings = DurabilitySettings {
-        enabled: true,
-        snapshot_every_s: 0,
-        ..Default::default()
-    };
+    let (dir, settings) = durable_dir("durable");
     let ov: Vec<String> = [
         "prior.width=32",
         "prior.blocks=1",
@@ -187,13 +194,7 @@ fn image_map(data: &[u8], rows: usize) -> dice_proto::pb::TensorMap {
 
 #[test]
 fn a_durable_pixel_agent_stores_the_features_of_each_image_and_replays_them() {
-    let dir = std::env::temp_dir().join(format!("dice-registry-pixels-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    let settings = DurabilitySettings {
-        enabled: true,
-        snapshot_every_s: 0,
-        ..Default::default()
-    };
+    let (dir, settings) = durable_dir("pixels");
     let ov: Vec<String> = [
         "prior.width=32",
         "prior.blocks=1",
@@ -244,7 +245,9 @@ fn a_durable_pixel_agent_stores_the_features_of_each_image_and_replays_them() {
         .unwrap();
     h.pretrain(10, None, &mut |_| {}).unwrap();
     // The pretrained agent in a snapshot; the push below only in the log.
-    h.snapshot(false).unwrap().expect("a durable, ready agent snapshots");
+    h.snapshot(false)
+        .unwrap()
+        .expect("a durable, ready agent snapshots");
 
     // Two envs in one push: env 0 ends at its 3rd step, env 1 at its 2nd, so the final
     // images come in the order env 1, env 0.

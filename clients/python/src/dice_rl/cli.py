@@ -20,7 +20,8 @@ Subcommands (run `dice-rl demos SUBCOMMAND --help` for every option):
 - `dice-rl finetune --task robosuite/lift [--num-envs 4 --env-steps 20000 ...]`: demos ->
   pretrain -> online finetuning with evaluations, metrics, checkpoints, a learning curve
   (`dice_rl.finetune`; `--resume` continues a run; TensorBoard files in OUT/tb unless
-  `--no-tensorboard`; `--video N` keeps MP4s of N episodes per evaluation).
+  `--no-tensorboard`; `--video N` keeps MP4s of N episodes per evaluation; `--obs pixels`
+  a pixel agent on the task's camera images and proprio, robosuite tasks).
 
 `dice-rl --version` prints the package version; every subcommand's `--help` shows the
 defaults and the environment variables it reads.

@@ -16,6 +16,13 @@ action, and its steps count for nothing.
 Acting needs a server-side prior (flow or diffusion): an external prior's latents come
 from its client with their base chunks (`dice_rl.vla`).
 
+Pixel envs (an agent with cameras, `Agent.cameras`): the envs' observation space is a
+`gymnasium.spaces.Dict` of a uint8 image per camera and one flat key, the agent's `obs`
+(`obs_key`, as `dice_rl.gym.VectorRunner` takes it; e.g. the robosuite adapter's `proprio`
+with `obs="pixels"`). Every act call then carries the cameras' images of exactly its
+states. Envs with a flat `Box` observation are evaluated as they always were: the same act
+calls, with no images.
+
 Example:
     >>> outcomes = evaluate_episodes(agent, envs, "best_of_n", 100)  # doctest: +SKIP
     >>> episode_noise(1_000_000, 0, 2, 4, 7).shape
@@ -24,11 +31,15 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
 from dice_rl.client import ActMode, Agent
+from dice_rl.gym import pixel_obs_key
 from dice_rl.success import step_success
 
 __all__ = ["EVAL_SEED", "episode_noise", "evaluate_episodes", "evaluate_recorded"]
@@ -56,18 +67,23 @@ def evaluate_episodes(
     episodes: int,
     seed: int = EVAL_SEED,
     k: int | None = None,
+    *,
+    obs_key: str | None = None,
 ) -> npt.NDArray[np.int64]:
     """Success (0 / 1) of episode i from seed `seed + i`, for i < `episodes`; nothing pushed.
 
     Args:
         agent: The agent to act with (a server-side prior).
-        envs: Evaluation envs with `Box` spaces.
+        envs: Evaluation envs with `Box` spaces (a `Dict` observation space of images and
+            one flat key for an agent with cameras: see the module docstring).
         mode: Act mode, e.g. "prior_only" or "best_of_n".
         episodes: Number of episodes.
         seed: Seed of episode 0.
         k: Candidates per best-of-N act (None: the agent's `act.k`); 1 in the other modes.
+        obs_key: Pixel envs: the `Dict` key that is the agent's `obs` (None: the one key
+            that is not a camera).
     """
-    return evaluate_recorded(agent, envs, mode, episodes, 0, seed, k)[0]
+    return evaluate_recorded(agent, envs, mode, episodes, 0, seed, k, obs_key=obs_key)[0]
 
 
 def evaluate_recorded(
@@ -78,16 +94,24 @@ def evaluate_recorded(
     record: int,
     seed: int = EVAL_SEED,
     k: int | None = None,
+    *,
+    obs_key: str | None = None,
 ) -> tuple[npt.NDArray[np.int64], list[npt.NDArray[np.float32]]]:
     """`evaluate_episodes`, plus the actions the first `record` episodes executed.
 
     Recording reads the actions on their way to `envs.step`, so the outcomes are the same;
     episode i replays exactly from `reset(seed=seed + i)` and its actions in an env of the
-    same task.
+    same task (for a pixel task, its state-observation env too: rendering only reads the
+    simulation).
 
     Returns:
         `(outcomes, actions)`: `actions[i]` is episode i's [steps, act_dim] float32 array,
         for i < min(`record`, `episodes`).
+
+    Raises:
+        ValueError: The action space is not `Box(act_dim,)`, or the observation space does
+            not fit the agent (a `Dict` of its cameras and one flat `obs_dim` key for an
+            agent with cameras, a flat one otherwise); the message says which.
     """
     n, h, a_dim = envs.num_envs, agent.horizon, agent.act_dim
     kk = (k or int(agent.info.default_k)) if mode == "best_of_n" else 1
@@ -95,6 +119,7 @@ def evaluate_recorded(
     if not isinstance(space, gym.spaces.Box) or space.shape != (a_dim,):
         raise ValueError(f"envs.single_action_space: expected Box({a_dim},), got {space}")
     low, high = space.low.astype(np.float32), space.high.astype(np.float32)
+    split = _splitter(envs.single_observation_space, agent, obs_key, n)
     same_step = envs.metadata.get("autoreset_mode") == gym.vector.AutoresetMode.SAME_STEP
     outcomes = np.full(episodes, -1, dtype=np.int64)
     logs: list[list[npt.NDArray[np.float32]]] = [[] for _ in range(min(record, episodes))]
@@ -105,7 +130,7 @@ def evaluate_recorded(
     started = min(n, episodes)
     episode[:started] = np.arange(started)
     obs_raw, _ = envs.reset(seed=[seed + j if j < started else None for j in range(n)])
-    obs = np.asarray(obs_raw, dtype=np.float32).reshape(n, -1)
+    obs, images = split(obs_raw)
     rows_of_env = np.arange(n)
     while (outcomes < 0).any():
         running = episode >= 0
@@ -115,8 +140,10 @@ def evaluate_recorded(
             noise = np.stack(
                 [episode_noise(seed + int(episode[j]), int(calls[j]), kk, h, a_dim) for j in rows]
             )
+            # Images only for an agent with cameras: a state agent's calls are unchanged.
+            seen = {"images": {c: a[rows] for c, a in images.items()}} if images else {}
             reply = agent.act(
-                obs[rows], mode=mode, k=kk if mode == "best_of_n" else None, noise=noise
+                obs[rows], mode=mode, k=kk if mode == "best_of_n" else None, noise=noise, **seen
             )
             chunks[rows] = np.asarray(reply.chunks, dtype=np.float32)
             left[rows], calls[rows] = h, calls[rows] + 1
@@ -128,7 +155,7 @@ def evaluate_recorded(
             logs[episode[j]].append(actions[j].copy())
         left[running] -= 1
         obs_raw, _, term, trunc, infos = envs.step(actions)
-        obs = np.asarray(obs_raw, dtype=np.float32).reshape(n, -1)
+        obs, images = split(obs_raw)
         env_done = np.asarray(term, dtype=bool) | np.asarray(trunc, dtype=bool)
         success = step_success(infos, env_done, n, same_step)
         ended = running & (env_done | success)
@@ -145,5 +172,41 @@ def evaluate_recorded(
             # else idle: reset unseeded all the same, so that it never steps past an end
         if reset.any():
             new_raw, _ = envs.reset(seed=next_seeds, options={"reset_mask": reset})
-            obs[reset] = np.asarray(new_raw, dtype=np.float32).reshape(n, -1)[reset]
+            new_obs, new_images = split(new_raw)
+            obs[reset] = new_obs[reset]
+            for cam, frames in images.items():
+                frames[reset] = new_images[cam][reset]
     return outcomes, [np.stack(a) if a else np.zeros((0, a_dim), np.float32) for a in logs]
+
+
+def _splitter(
+    space: gym.Space[Any], agent: Agent, obs_key: str | None, n: int
+) -> Callable[[Any], tuple[npt.NDArray[np.float32], dict[str, npt.NDArray[np.uint8]]]]:
+    """What turns a batch of `n` env observations into float32 `obs` rows and camera images.
+
+    A flat space: the rows reshaped to [n, -1] and no images (an agent with cameras is
+    refused). A `Dict` space: its `obs_key` rows and the agent's cameras' uint8 images
+    (`dice_rl.gym`'s checks of the keys, shapes and dtypes).
+    """
+    cameras = getattr(agent, "cameras", {})  # stand-ins for an Agent may lack it
+    if not isinstance(space, gym.spaces.Dict):
+        if cameras:
+            raise ValueError(
+                f"envs.single_observation_space: {space}, but the agent has cameras "
+                f"{list(cameras)}: evaluate it on envs with a Dict observation space of "
+                "those images and its obs (e.g. robosuite obs='pixels')"
+            )
+        if obs_key is not None:
+            raise ValueError(f"obs_key: {obs_key!r} names a key of a Dict observation space")
+
+        def flat(raw: Any) -> tuple[npt.NDArray[np.float32], dict[str, npt.NDArray[np.uint8]]]:
+            return np.asarray(raw, dtype=np.float32).reshape(n, -1), {}
+
+        return flat
+    key = pixel_obs_key(space, agent, obs_key)
+
+    def pixels(raw: Any) -> tuple[npt.NDArray[np.float32], dict[str, npt.NDArray[np.uint8]]]:
+        obs = np.asarray(raw[key], dtype=np.float32).reshape(n, -1)
+        return obs, {cam: np.array(raw[cam], dtype=np.uint8) for cam in cameras}
+
+    return pixels

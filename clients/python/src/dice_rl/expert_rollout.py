@@ -6,7 +6,8 @@ Used by `dice-rl demos generate` (`dice_rl.cli`) and by `dice-rl finetune`'s gen
 
 Pixel envs (a `Dict` observation, e.g. `dice_rl.envs.robosuite` with `obs="pixels"`): the
 scripted experts act on the state, so the expert reads the env's `state_obs()` (the same
-step's state vector), the episode's `obs` are those state vectors and the image keys
+step's state vector), the episode's `obs` are those state vectors (or, with `obs_key`, the
+observation's flat key, e.g. `proprio`: what a pixel agent takes) and the image keys
 (`*_image`) are collected apart (`rollout_images`).
 """
 
@@ -44,7 +45,7 @@ def rollout(env: Any, expert: Expert, seed: int) -> tuple[Episode, bool, np.ndar
 
 
 def rollout_images(
-    env: Any, expert: Expert, seed: int
+    env: Any, expert: Expert, seed: int, *, obs_key: str | None = None
 ) -> tuple[Episode, bool, np.ndarray | None, dict[str, npt.NDArray[np.uint8]]]:
     """`rollout`, and the images of a pixel env: key -> uint8 [T+1, H, W, C].
 
@@ -57,6 +58,9 @@ def rollout_images(
         env: A Gymnasium env (see `rollout`).
         expert: Its scripted expert.
         seed: Seeds both the env reset and the expert's noise.
+        obs_key: With a `Dict` observation: the episode's `obs` are this key's values
+            (e.g. `proprio`, a pixel agent's obs) instead of the state vectors; the expert
+            still reads the state.
 
     Returns:
         (episode, success, states or None, images).
@@ -66,18 +70,24 @@ def rollout_images(
     obs, _ = env.reset(seed=seed)
     pixels = isinstance(obs, Mapping)
     keys = sorted(k for k in obs if k.endswith("_image")) if pixels else []
+    if obs_key is not None and not (pixels and obs_key in obs):
+        raise ValueError(f"obs_key: {obs_key!r} is not a key of the observation")
     frames: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    rows: list[Any] = []
 
     def state(o: Any) -> Any:
         if not pixels:
+            rows.append(o)
             return o
         for k in keys:
             frames[k].append(np.asarray(o[k], dtype=np.uint8))
-        return unwrapped.state_obs()
+        s = unwrapped.state_obs()
+        rows.append(s if obs_key is None else np.array(o[obs_key]))
+        return s
 
     s = state(obs)
     expert.reset(s, seed=seed)
-    rows, actions, rewards, states = [s], [], [], []
+    actions, rewards, states = [], [], []
     terminated = truncated = False
     info: Mapping[str, Any] = {}
     while not (terminated or truncated):
@@ -88,7 +98,6 @@ def rollout_images(
         s = state(obs)
         actions.append(action)
         rewards.append(float(reward))
-        rows.append(s)
     success = bool(terminated) or is_success(info)
     episode = Episode(np.array(rows), np.array(actions), rewards, bool(terminated))
     images = {k: np.stack(v) for k, v in frames.items()}

@@ -48,6 +48,26 @@ actions each recorded episode executed are kept and replayed afterwards in one r
 env (same seed, same actions: the same episode, checked against the evaluated outcome), in
 the driver process with training paused.
 
+Pixels (`--obs pixels`; robosuite/lift, can, square: `tasks.pixel_obs`): every env of the
+run (the demos', the training and the evaluation envs) is the task's pixel env, with the
+same settings, so they all see the same images: a `Dict` of uint8 `agentview_image` and
+`robot0_eye_in_hand_image` (96 x 96 x 3, robosuite's renderer with its shadows and
+reflections) and the 9-value `proprio`. The agent is created with `task.obs_dim` = the
+proprio size and `vision.cameras`, `vision.image_size` and `vision.channels` read from
+that space, then `PIXEL_OVERRIDES` (with `--size cpu-small` also `PIXEL_CPU_OVERRIDES`: a
+ResNet-18 of base width 16), before the `-s` overrides. Generated demos keep the scripted
+expert's images (the expert acts on the state; the demo `obs` is the proprio); a `--demos`
+file must have them: a `.pb` with every camera's images, or a robomimic `.hdf5` with the
+image keys (`dice-rl demos generate --obs pixels`), read with the proprio keys. Training
+(`VectorRunner`), evaluation, prior selection and `--ray` send every observation's images;
+the server encodes them with its frozen encoder. `--video` replays the recorded actions in
+the task's state env with a renderer: the same simulation, so the same episodes. `obs` is
+kept in `state.json` and `--resume` takes it from there. Not with `--prior` (an imported
+prior takes flat observations). Rendering makes a simulator step about 20x dearer than
+with state observations (Mesa's llvmpipe without a GPU: `bench/pixels_env.py`); on 2 busy
+cores an online env step of the loop costs about 6x a state run's, an evaluation episode
+12x and a pretraining step 11x (`bench/finetune_pixels.py`).
+
 Evaluation episode i starts from `reset(seed=1_000_000 + i)` and act call c of it
 integrates the latents `dice_rl.evaluation.episode_noise(1_000_000 + i, c, K)`, so each
 episode is a function of the weights alone, whatever the number of eval envs; envs take
@@ -87,7 +107,7 @@ from dice_rl.client import ActMode, Agent, format_overrides
 from dice_rl.credentials import Credentials
 from dice_rl.demos import Episode, load_episodes, save_episodes
 from dice_rl.evaluation import EVAL_SEED, evaluate_episodes, evaluate_recorded
-from dice_rl.expert_rollout import rollout
+from dice_rl.expert_rollout import rollout, rollout_images
 from dice_rl.gym import VectorRunner
 from dice_rl.server import Server, launch_server
 from dice_rl.success import is_success
@@ -97,6 +117,9 @@ __all__ = [
     "DEMO_EPISODES",
     "DEMO_NOISE",
     "EVAL_SEED",
+    "OBS_MODES",
+    "PIXEL_CPU_OVERRIDES",
+    "PIXEL_OVERRIDES",
     "SELECT_SEED",
     "TB_TAGS",
     "RunState",
@@ -110,6 +133,7 @@ __all__ = [
     "run",
     "select_prior",
     "train_window",
+    "vision_overrides",
 ]
 
 DEMO_EPISODES = 25
@@ -129,15 +153,31 @@ CPU_OVERRIDES: dict[str, Any] = {
     "learner.k_target": 2,
     "learner.utd": 4,
     # The schedules scaled to a 20k-env-step budget (the presets' are sized for 160k+):
-    # warm-ups of 2k and 1k env steps at 4 envs x h=4, the demo ratio's decay over 20k.
+    # warm-ups of 2k and 1k env steps at 4 envs x h=4, the demo ratio's decay over half
+    # the budget (Lift, 3 seeds on 300 episodes: 0.840 against 0.787 when it decays over
+    # all 20k; 155 episodes won, 107 lost, bench/RESULTS.md).
     "learner.filter_warmup_vector_steps": 125,
     "act.warmup_vector_steps": 62,
-    "learner.ratio_steps": 20000,
+    "learner.ratio_steps": 10000,
     # The residual starts at exactly the prior (measured on Lift seed 0 with the ratio
     # above: 0.57 -> 0.85 at 15k env steps, against 0.60 -> 0.78 without both).
     "actor.zero_init": True,
 }
 """Applied before the `-s` overrides with `--size cpu-small` (what 2 CPU cores force)."""
+OBS_MODES = ("state", "pixels")
+"""`--obs`: the task's state vector, or its camera images and proprio (`tasks.pixel_obs`)."""
+PIXEL_OVERRIDES: dict[str, Any] = {
+    # The paper's pretraining batch of its pixel agents.
+    "pretrain.batch_size": 64,
+}
+"""Applied with `--obs pixels` after `CPU_OVERRIDES`, before the `-s` overrides."""
+PIXEL_CPU_OVERRIDES: dict[str, Any] = {
+    # A ResNet-18 of base width 16 (1.4M parameters for two cameras): encoding a state
+    # costs about 3.4 ms and a pretraining batch of 64 about 0.47 s on one busy core,
+    # against 36 ms and 4.9 s at torchvision's width 64 (`dice bench vision`).
+    "vision.width": 16,
+}
+"""Applied with `--obs pixels` and `--size cpu-small`, after `PIXEL_OVERRIDES`."""
 TB_TAGS: dict[str, str] = {
     "eval/success": "success",
     "eval/prior_success": "prior_success",
@@ -153,7 +193,7 @@ diagnostic), at step `env_steps`."""
 
 # `state.json`'s keys in the order a fresh run writes them.
 _STATE_KEYS = (
-    "task", "seed", "eval_episodes", "final_eval_episodes", "prior_success",
+    "task", "obs", "seed", "eval_episodes", "final_eval_episodes", "prior_success",
     "prior_success_final", "env_steps", "grad_steps", "finetuned_success", "preset",
     "config_hash", "demos", "demo_noise", "segments", "prior_checkpoints", "prior_step",
     "checkpoint", "checkpoint_path", "wall_s",
@@ -172,6 +212,7 @@ class RunState:
     Attributes:
         task: Task id.
         seed: Agent, demo and train-env seed.
+        obs: `--obs`, `state` or `pixels` (None: a file from before it was kept, state).
         eval_episodes: Episodes of an evaluation.
         prior_success: The prior's success over `eval_episodes` episodes.
         final_eval_episodes: Episodes of the last evaluation (None: from an older file).
@@ -211,6 +252,7 @@ class RunState:
     checkpoint: str | None = None
     checkpoint_path: str | None = None
     wall_s: float = 0.0
+    obs: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -266,6 +308,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="config override (repeatable; wins over the preset's defaults)",
     )  # fmt: skip
     p.add_argument("--pretrain-steps", type=int, default=None, help="= -s pretrain.steps=N")
+    pixel = ", ".join(f"{k}={v}" for k, v in {**PIXEL_OVERRIDES, **PIXEL_CPU_OVERRIDES}.items())
+    p.add_argument(
+        "--obs", choices=OBS_MODES, default=None,
+        help="observations of every env of the run (default state; --resume: the run's): "
+        "pixels (robosuite tasks) gives the agent the task's camera images (agentview, "
+        "robot0_eye_in_hand, 96x96 RGB) and its proprio: -s vision.cameras, "
+        f"vision.image_size, vision.channels and task.obs_dim from the env, then {pixel} "
+        "(vision.width with cpu-small), before -s; demos keep the expert's images (a "
+        "--demos file needs them); rendering: about 20x the cost of a state env step",
+    )  # fmt: skip
     p.add_argument(
         "--prior", default=None, metavar="FOLDER",
         help="a prior trained elsewhere (`dice-rl priors import`): no BC pretraining here",
@@ -368,33 +420,55 @@ def _quiet_env(task: str, **kwargs: Any) -> gym.Env[Any, Any]:
     return tasks.make_env(task, **kwargs)
 
 
-def _make_envs(task: str, n: int, asynchronous: bool) -> gym.vector.VectorEnv:
-    """`n` copies of the task's env, autoreset in the same step."""
-    fns = [functools.partial(_quiet_env, task) for _ in range(n)]
+def _make_envs(task: str, n: int, asynchronous: bool, **env_kwargs: Any) -> gym.vector.VectorEnv:
+    """`n` copies of the task's env (`make_env(task, **env_kwargs)`), autoreset in the same step."""
+    fns = [functools.partial(_quiet_env, task, **env_kwargs) for _ in range(n)]
     mode = gym.vector.AutoresetMode.SAME_STEP
     if asynchronous:
         return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode)
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
 
 
-def _load_demos(args: argparse.Namespace, log: _Log) -> list[Episode]:
-    """The demos of `--demos`, or `--demo-episodes` successful scripted-expert episodes."""
+def _load_demos(
+    args: argparse.Namespace, log: _Log, pixels: tasks.PixelObs | None = None, obs_dim: int = 0
+) -> list[Episode]:
+    """The demos of `--demos`, or `--demo-episodes` successful scripted-expert episodes.
+
+    With `pixels` (`--obs pixels`): their `obs` are the proprio (`obs_dim` values) and they
+    carry the images of `pixels.cameras`; a file without them is refused.
+    """
     if args.demos:
         if not Path(args.demos).is_file():
             raise ValueError(f"--demos {args.demos}: no such file")
         from dice_rl.robomimic import is_hdf5, read_hdf5
 
-        episodes = read_hdf5(args.demos)[0] if is_hdf5(args.demos) else load_episodes(args.demos)
+        if is_hdf5(args.demos):
+            keys = {} if pixels is None else {
+                "obs_keys": pixels.hdf5_obs_keys, "cameras": pixels.cameras,
+            }  # fmt: skip
+            episodes = read_hdf5(args.demos, **keys)[0]
+        else:
+            episodes = load_episodes(args.demos)
+        if pixels is not None:
+            _check_pixel_demos(args.demos, episodes, pixels, obs_dim)
         log(f"demos: {len(episodes)} episodes from {args.demos}")
         return list(episodes)
-    env, expert = _quiet_env(args.task), tasks.make_expert(args.task, args.demo_noise)
+    env = _quiet_env(args.task, **({} if pixels is None else pixels.env_kwargs))
+    expert = tasks.make_expert(args.task, args.demo_noise)
     kept: list[Episode] = []
     attempts, max_attempts = 0, 4 * args.demo_episodes + 10
     try:
         bar = tqdm(total=args.demo_episodes, desc="demos", unit="ep", disable=args.quiet)
         with bar:
             while len(kept) < args.demo_episodes and attempts < max_attempts:
-                episode, success, _ = rollout(env, expert, args.seed + attempts)
+                if pixels is None:
+                    episode, success, _ = rollout(env, expert, args.seed + attempts)
+                else:
+                    # The expert reads the state; the demo is what the agent sees.
+                    episode, success, _, images = rollout_images(
+                        env, expert, args.seed + attempts, obs_key=pixels.obs_key
+                    )
+                    episode.images = {cam: images[cam] for cam in pixels.cameras}
                 attempts += 1
                 if success:
                     kept.append(episode)
@@ -407,6 +481,25 @@ def _load_demos(args: argparse.Namespace, log: _Log) -> list[Episode]:
     return kept
 
 
+def _check_pixel_demos(
+    path: str, episodes: Sequence[Episode], pixels: tasks.PixelObs, obs_dim: int
+) -> None:
+    """Raises ValueError unless every episode has `obs_dim` obs and each camera's images."""
+    for i, ep in enumerate(episodes):
+        missing = [cam for cam in pixels.cameras if cam not in ep.images]
+        if missing:
+            raise ValueError(
+                f"--demos {path}: episode {i} has no images of {missing} (--obs pixels needs "
+                "demos with the cameras' images: dice-rl demos generate --obs pixels, or "
+                "--demos left out)"
+            )
+        if ep.obs.shape[-1] != obs_dim:
+            raise ValueError(
+                f"--demos {path}: episode {i} has {ep.obs.shape[-1]}-value obs, expected the "
+                f"{obs_dim} {pixels.obs_key} values of --obs pixels"
+            )
+
+
 def evaluate(
     agent: Agent,
     envs: gym.vector.VectorEnv,
@@ -414,9 +507,48 @@ def evaluate(
     episodes: int,
     seed: int = EVAL_SEED,
     k: int | None = None,
+    *,
+    obs_key: str | None = None,
 ) -> float:
     """The success rate of `evaluate_episodes` (same arguments)."""
-    return float(evaluate_episodes(agent, envs, mode, episodes, seed, k).mean())
+    return float(evaluate_episodes(agent, envs, mode, episodes, seed, k, obs_key=obs_key).mean())
+
+
+def vision_overrides(space: gym.Space[Any], pixels: tasks.PixelObs) -> dict[str, Any]:
+    """`task.obs_dim` and the `vision.*` config of a pixel env's observation space.
+
+    Args:
+        space: The `Dict` observation space of the task's pixel env.
+        pixels: The task's `tasks.pixel_obs`.
+
+    Returns:
+        `task.obs_dim` (the size of `pixels.obs_key`), `vision.cameras` (`pixels.cameras`),
+        `vision.image_size` and `vision.channels` (of their images).
+
+    Raises:
+        ValueError: The space is not a `Dict` of those uint8 images (square, all of one
+            shape) and a flat obs key.
+    """
+    if not isinstance(space, gym.spaces.Dict):
+        raise ValueError(f"--obs pixels: the env's observation space is {space}, not a Dict")
+    shapes = set()
+    for cam in pixels.cameras:
+        sub = space.spaces.get(cam)
+        if not (isinstance(sub, gym.spaces.Box) and sub.dtype == np.uint8 and len(sub.shape) == 3):
+            raise ValueError(f"--obs pixels: observation[{cam!r}] is {sub}, not uint8 [H, W, C]")
+        shapes.add(sub.shape)
+    (height, width, channels), *rest = sorted(shapes)
+    if rest or height != width:
+        raise ValueError(f"--obs pixels: expected square images of one shape, got {shapes}")
+    flat = space.spaces.get(pixels.obs_key)
+    if not (isinstance(flat, gym.spaces.Box) and flat.shape is not None and len(flat.shape) == 1):
+        raise ValueError(f"--obs pixels: observation[{pixels.obs_key!r}] is {flat}, not flat")
+    return {
+        "task.obs_dim": int(flat.shape[0]),
+        "vision.cameras": list(pixels.cameras),
+        "vision.image_size": int(height),
+        "vision.channels": int(channels),
+    }
 
 
 class _Videos:
@@ -572,13 +704,20 @@ def config_hash(config_toml: str) -> str:
 
 
 def select_prior(
-    agent: Agent, envs: gym.vector.VectorEnv, steps: Sequence[int], episodes: int, log: _Log
+    agent: Agent,
+    envs: gym.vector.VectorEnv,
+    steps: Sequence[int],
+    episodes: int,
+    log: _Log,
+    *,
+    obs_key: str | None = None,
 ) -> list[dict[str, Any]]:
     """Makes the most successful pretraining checkpoint the prior, measured, not guessed.
 
     Each checkpoint in `steps` becomes the prior in turn and is evaluated on `episodes`
     episodes from seeds `SELECT_SEED + i`; the best one (the earliest of equals) is kept.
-    Nothing happens with `episodes` 0 or fewer than two checkpoints.
+    Nothing happens with `episodes` 0 or fewer than two checkpoints. `obs_key`: pixel
+    envs' flat key (`evaluate_episodes`).
 
     Returns:
         One record per checkpoint: `step`, `success`, `chosen`.
@@ -588,7 +727,8 @@ def select_prior(
     results = []
     for step in tqdm(steps, desc="prior checkpoints", unit="ckpt", disable=log.quiet):
         agent.select_prior(step)
-        results.append((step, evaluate(agent, envs, "prior_only", episodes, seed=SELECT_SEED)))
+        success = evaluate(agent, envs, "prior_only", episodes, seed=SELECT_SEED, obs_key=obs_key)
+        results.append((step, success))
     best = max(results, key=lambda r: (r[1], -r[0]))[0]
     agent.select_prior(best)
     log(
@@ -643,9 +783,20 @@ def _write_json(path: Path, value: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _overrides(args: argparse.Namespace, obs_dim: int, act_dim: int) -> list[str]:
-    """`CPU_OVERRIDES` (`--size cpu-small`), dims, num_envs, seed, `-s`, `--pretrain-steps`."""
-    base = dict(CPU_OVERRIDES) if args.size == "cpu-small" else {}
+def _overrides(
+    args: argparse.Namespace, obs_dim: int, act_dim: int, vision: Mapping[str, Any] | None = None
+) -> list[str]:
+    """The overrides of a new agent, in the order the server applies them.
+
+    `CPU_OVERRIDES` (`--size cpu-small`); with `vision` (`--obs pixels`: `vision_overrides`)
+    `PIXEL_OVERRIDES`, `PIXEL_CPU_OVERRIDES` (cpu-small) and `vision`; then dims, num_envs,
+    seed, `-s`, `--pretrain-steps`.
+    """
+    small = args.size == "cpu-small"
+    base = dict(CPU_OVERRIDES) if small else {}
+    if vision is not None:
+        base.update({**PIXEL_OVERRIDES, **(PIXEL_CPU_OVERRIDES if small else {}), **vision})
+        obs_dim = int(vision["task.obs_dim"])
     base.update({
         "task.obs_dim": obs_dim, "task.act_dim": act_dim, "finetune.num_envs": args.num_envs,
         "seed": args.seed,
@@ -693,6 +844,13 @@ def run(args: argparse.Namespace) -> int:
         tasks.require_packages("ray")
     if args.workers is not None and (args.ray is None or args.workers < 1):
         raise ValueError(f"--workers: expected an integer >= 1 with --ray, got {args.workers}")
+    if args.obs == "pixels":
+        tasks.pixel_obs(args.task)  # a task without camera observations fails here
+        if args.prior is not None:
+            raise ValueError(
+                "--prior: not with --obs pixels (an imported prior takes flat observations; "
+                "the server's image encoder is trained with its own prior)"
+            )
     if not args.no_tensorboard:
         try:
             tasks.require_packages("tensorboard")
@@ -716,6 +874,11 @@ def run(args: argparse.Namespace) -> int:
         state = RunState.from_json(json.loads((out / "state.json").read_text()))
         if state.task != args.task:
             raise ValueError(f"--resume: {out} holds task {state.task!r}, not {args.task!r}")
+        if args.obs is not None and args.obs != (state.obs or "state"):
+            raise ValueError(
+                f"--resume: {out} holds a run with --obs {state.obs or 'state'}, not {args.obs}"
+            )
+        args.obs = state.obs or "state"
         args.eval_episodes, args.seed = int(state.eval_episodes), int(state.seed)
         if final_eval is None:  # state.json from before it was kept: None
             final_eval = state.final_eval_episodes
@@ -724,6 +887,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         (out / "metrics.jsonl").unlink(missing_ok=True)
     args.final_eval_episodes = final_eval = args.eval_episodes if final_eval is None else final_eval
+    args.obs = args.obs or "state"
+    pixels = tasks.pixel_obs(args.task) if args.obs == "pixels" else None
+    env_kwargs = {} if pixels is None else dict(pixels.env_kwargs)
+    obs_key = None if pixels is None else pixels.obs_key
     wall0 = 0.0 if state is None else float(state.wall_s)
     inv = _Invocation(args, out, log, t0, wall0)
     earlier = [] if state is None else state.segments
@@ -744,14 +911,28 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_tensorboard:
         board = _Board(out / "tb", 0 if state is None else int(state.env_steps) + 1)
     try:
-        probe = _quiet_env(args.task)
-        obs_dim = int(probe.observation_space.shape[-1])  # type: ignore[index]
-        act_dim = int(probe.action_space.shape[-1])  # type: ignore[index]
-        probe.close()
+        if args.ray:
+            # Ray first, before this process holds simulators, GL contexts, subprocess envs
+            # or gRPC channels: from a pixel run's driver, a Ray started later timed out
+            # while its GCS or raylet started (twice on 2 busy cores; a state run's did not).
+            from dice_rl.ray import init_ray
+
+            init_ray(args.ray, log_to_driver=False)  # stdout stays the summary line alone
+        probe = _quiet_env(args.task, **env_kwargs)
+        try:
+            act_dim = int(probe.action_space.shape[-1])  # type: ignore[index]
+            if pixels is None:
+                vision = None
+                obs_dim = int(probe.observation_space.shape[-1])  # type: ignore[index]
+            else:
+                vision = vision_overrides(probe.observation_space, pixels)
+                obs_dim = int(vision["task.obs_dim"])
+        finally:
+            probe.close()
         if videos is not None:
             videos.open()  # before any work: the env renders (and a GL context exists)
-        preset, overrides = preset_of(args), _overrides(args, obs_dim, act_dim)
-        demos = [] if state is not None else _load_demos(args, log)
+        preset, overrides = preset_of(args), _overrides(args, obs_dim, act_dim, vision)
+        demos = [] if state is not None else _load_demos(args, log, pixels, obs_dim)
         if demos:
             save_episodes(out / "demos.pb", demos)
         address = args.server
@@ -763,10 +944,13 @@ def run(args: argparse.Namespace) -> int:
             log_file.close()
             address = server.address
         n_eval = min(args.num_envs, args.eval_episodes)
-        train_envs = None if args.ray else _make_envs(args.task, args.num_envs, args.num_envs > 1)
-        eval_envs = _make_envs(args.task, n_eval, asynchronous=n_eval > 1)
+        train_envs = None
+        if not args.ray:
+            train_envs = _make_envs(args.task, args.num_envs, args.num_envs > 1, **env_kwargs)
+        eval_envs = _make_envs(args.task, n_eval, asynchronous=n_eval > 1, **env_kwargs)
         if state is not None:
             agent = Agent.create(address, checkpoint=state.checkpoint, credentials=creds)
+            _check_cameras(agent, pixels, f"--resume: checkpoint {state.checkpoint}")
             log(f"resumed {state.checkpoint} at {state.env_steps} env steps")
             resumed_hash = _write_config(agent, out, log)
             if state.config_hash is not None and state.config_hash != resumed_hash:
@@ -777,19 +961,21 @@ def run(args: argparse.Namespace) -> int:
         else:
             agent = Agent.create(address, preset, overrides, credentials=creds)
             log(f"agent {agent.agent_id}: preset {preset}, overrides {' '.join(overrides)}")
+            _check_cameras(agent, pixels, "the agent")
             hash_ = _write_config(agent, out, log)
             up = agent.upload_demos(demos)
             log(f"uploaded {up.episodes} episodes, {up.steps} steps")
             p = agent.pretrain(progress=not args.quiet)
             log(f"pretrained {p.total} steps: train loss {p.train_loss:.4f}, val {p.val_loss:.4f}")
             checkpoints = select_prior(
-                agent, eval_envs, p.checkpoint_steps, args.select_prior_episodes, log
-            )
+                agent, eval_envs, p.checkpoint_steps, args.select_prior_episodes, log,
+                obs_key=obs_key,
+            )  # fmt: skip
             # The prior on the final evaluation's seeds too, so the last point compares both
             # on the same episodes.
             n_prior = max(args.eval_episodes, final_eval)
             outcomes, actions = evaluate_recorded(
-                agent, eval_envs, "prior_only", n_prior, args.video
+                agent, eval_envs, "prior_only", n_prior, args.video, obs_key=obs_key
             )
             prior = float(outcomes[: args.eval_episodes].mean())
             prior_final = float(outcomes[:final_eval].mean())
@@ -801,7 +987,7 @@ def run(args: argparse.Namespace) -> int:
             if videos is not None:
                 videos.write(0, actions, outcomes)
             state = RunState(
-                task=args.task, seed=args.seed, eval_episodes=args.eval_episodes,
+                task=args.task, obs=args.obs, seed=args.seed, eval_episodes=args.eval_episodes,
                 final_eval_episodes=final_eval, prior_success=prior,
                 prior_success_final=prior_final, env_steps=0, grad_steps=0,
                 finetuned_success=None, preset=preset, config_hash=hash_, demos=len(demos),
@@ -810,7 +996,7 @@ def run(args: argparse.Namespace) -> int:
                 prior_step=next((c["step"] for c in checkpoints if c["chosen"]), p.chosen_step),
             )  # fmt: skip
             _checkpoint(agent, state, inv)
-        _finetune(inv, state, agent, train_envs, eval_envs, videos, board)
+        _finetune(inv, state, agent, train_envs, eval_envs, videos, board, pixels)
     finally:
         # Unwinding (Ctrl-C, SIGTERM, an error) can leave a vector env's step half-read:
         # waiting for it would hang, so its workers are terminated instead.
@@ -845,6 +1031,17 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_cameras(agent: Agent, pixels: tasks.PixelObs | None, what: str) -> None:
+    """Raises ValueError unless the agent's cameras are those of `pixels` (none for state)."""
+    want = [] if pixels is None else list(pixels.cameras)
+    if list(agent.cameras) != want:
+        obs = "state" if pixels is None else "pixels"
+        raise ValueError(
+            f"{what} has cameras {list(agent.cameras)}, but --obs {obs} envs give {want}"
+            + (" (pass --obs pixels)" if pixels is None else "")
+        )
+
+
 def _write_config(agent: Agent, out: Path, log: _Log) -> str:
     """Writes the agent's resolved config to `out/config.toml` and log.txt; its hash."""
     toml = agent.info.config_toml
@@ -863,6 +1060,7 @@ def _finetune(
     eval_envs: gym.vector.VectorEnv,
     videos: _Videos | None = None,
     board: _Board | None = None,
+    pixels: tasks.PixelObs | None = None,
 ) -> None:
     """The online loop: train chunks up to each eval point, then evaluate and checkpoint.
 
@@ -874,12 +1072,14 @@ def _finetune(
         eval_envs: Evaluation envs (never pushed).
         videos: `--video`'s recorder (None: no videos).
         board: The TensorBoard writer (None: `--no-tensorboard`).
+        pixels: `--obs pixels`: the task's camera observations (the envs' `Dict` keys).
     """
     args, out, log = inv.args, inv.out, inv.log
+    obs_key = None if pixels is None else pixels.obs_key
     records = []
     if (out / "metrics.jsonl").is_file():
         records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x]
-    runner = None if train_envs is None else VectorRunner(train_envs, agent)
+    runner = None if train_envs is None else VectorRunner(train_envs, agent, obs_key=obs_key)
     done = int(state.env_steps)
     chunk = args.num_envs * agent.horizon
     train_seed = 10_000 * (args.seed + 1) + done
@@ -887,7 +1087,7 @@ def _finetune(
     if done >= args.env_steps:
         log(f"{done} env steps already done (--env-steps {args.env_steps})")
         return
-    pool = _ray_pool(args, agent, train_seed, log) if runner is None else None
+    pool = _ray_pool(args, agent, train_seed, log, pixels) if runner is None else None
     agent.set_background_training(True)
     bar = tqdm(total=args.env_steps, initial=done, desc="finetune", unit="step", disable=args.quiet)
     with bar, pool or contextlib.nullcontext():
@@ -908,7 +1108,7 @@ def _finetune(
             last = done >= args.env_steps
             episodes = args.final_eval_episodes if last else args.eval_episodes
             outcomes, actions = evaluate_recorded(
-                agent, eval_envs, "best_of_n", episodes, args.video
+                agent, eval_envs, "best_of_n", episodes, args.video, obs_key=obs_key
             )
             success = float(outcomes.mean())
             # The last point compares with the prior on the final evaluation's episodes.
@@ -950,10 +1150,17 @@ def _finetune(
                 agent.set_background_training(True)
 
 
-def _ray_pool(args: argparse.Namespace, agent: Agent, seed: int, log: _Log) -> Any:
+def _ray_pool(
+    args: argparse.Namespace,
+    agent: Agent,
+    seed: int,
+    log: _Log,
+    pixels: tasks.PixelObs | None = None,
+) -> Any:
     """`--ray`'s `dice_rl.ray.WorkerPool`: `--workers` workers of one env, seeded from `seed`.
 
     Each worker reserves one CPU when the Ray cluster has one per worker, else an equal share.
+    With `pixels` the workers' envs are the task's pixel envs (an `EnvFactory`).
     """
     import ray
 
@@ -964,12 +1171,24 @@ def _ray_pool(args: argparse.Namespace, agent: Agent, seed: int, log: _Log) -> A
     cpus = float(ray.cluster_resources().get("CPU", 1.0))
     if agent.address.startswith("127.") and args.ray != "local":
         log(f"the server listens on {agent.address}: Ray workers on other nodes cannot reach it")
+    task: Any = args.task
+    if pixels is not None:
+        task = functools.partial(_numbered_env, args.task, dict(pixels.env_kwargs))
     pool = WorkerPool(
-        agent.address, agent.agent_id, args.task, workers, seed=seed,
+        agent.address, agent.agent_id, task, workers, seed=seed,
         credentials=agent.credentials, num_cpus=min(1.0, cpus / workers),
     )  # fmt: skip
     log(f"{workers} Ray workers ({args.ray}, {cpus:g} CPUs), {pool.push_steps} env steps per push")
     return pool
+
+
+def _numbered_env(task: str, env_kwargs: Mapping[str, Any], number: int) -> gym.Env[Any, Any]:
+    """`dice_rl.ray`'s `EnvFactory` of `make_env(task, **env_kwargs)`, whatever the number.
+
+    A module-level function, so that Ray pickles it by reference.
+    """
+    del number
+    return _quiet_env(task, **env_kwargs)
 
 
 def _ray_segment(

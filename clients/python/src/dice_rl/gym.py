@@ -126,7 +126,7 @@ def _check_spaces(obs_space: gym.Space[Any], act_space: gym.Space[Any], agent: A
     _check_space("action", act_space, agent.act_dim, "task.act_dim")
 
 
-def _pixel_obs_key(space: gym.spaces.Dict, agent: Agent, obs_key: str | None) -> str:
+def pixel_obs_key(space: gym.spaces.Dict, agent: Agent, obs_key: str | None) -> str:
     """The key of a `Dict` observation space that is the agent's flat `obs`.
 
     Raises ValueError unless every camera of the agent is a uint8 `Box` key of its image
@@ -442,7 +442,7 @@ class VectorRunner:
         """
         space = self.single_observation_space
         if isinstance(space, gym.spaces.Dict):
-            self.obs_key = _pixel_obs_key(space, self.agent, self.obs_key)
+            self.obs_key = pixel_obs_key(space, self.agent, self.obs_key)
             self.cameras = tuple(self.agent.cameras)
             _check_space("action", self.single_action_space, self.agent.act_dim, "task.act_dim")
             return

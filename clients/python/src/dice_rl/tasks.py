@@ -23,6 +23,11 @@ Ids are `family/name`:
 `default_preset(task)` names the server's config preset of a task (`lift`, `can`, `square`,
 `pick-place`; `default` for the others).
 
+Camera observations: `pixel_obs(task)` says how a task's env gives them (`robosuite/*`
+only, `obs="pixels"`: the images of `agentview` and `robot0_eye_in_hand` and a flat
+`proprio`), for `dice-rl demos generate --obs pixels` and `dice-rl finetune --obs pixels`;
+other tasks raise `ValueError` naming the families that have them (`PIXEL_FAMILIES`).
+
 Example:
     >>> from dice_rl.tasks import parse_task
     >>> parse_task("robosuite/can")
@@ -33,6 +38,7 @@ from __future__ import annotations
 
 import difflib
 import importlib.util
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -40,13 +46,16 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "PIXEL_FAMILIES",
     "Expert",
+    "PixelObs",
     "check_task",
     "default_preset",
     "make_env",
     "make_expert",
     "make_registered_env",
     "parse_task",
+    "pixel_obs",
     "require_packages",
 ]
 
@@ -77,6 +86,28 @@ PRESETS: dict[str, str] = {
     "metaworld/pick-place-v3": "pick-place",
 }
 """Task id -> the server's config preset of that task (`default_preset`)."""
+PIXEL_FAMILIES = ("robosuite",)
+"""The families whose env adapter has camera observations (`pixel_obs`)."""
+
+
+@dataclass(frozen=True)
+class PixelObs:
+    """How the env of a task gives camera observations (`pixel_obs`).
+
+    Attributes:
+        env_kwargs: The `make_env` arguments of the pixel env (its observation space is a
+            `gymnasium.spaces.Dict` of uint8 [H, W, C] images and one flat key).
+        cameras: The `Dict` keys of the images, in the order an agent takes them
+            (`vision.cameras`); also their key names in a robomimic HDF5 demo file.
+        obs_key: The flat `Dict` key: the agent's `obs` (`task.obs_dim` values).
+        hdf5_obs_keys: The robomimic low-dim keys that make `obs_key` in a demo file, in
+            order.
+    """
+
+    env_kwargs: dict[str, Any]
+    cameras: tuple[str, ...]
+    obs_key: str
+    hdf5_obs_keys: tuple[str, ...]
 
 
 class Expert(Protocol):
@@ -174,6 +205,36 @@ def default_preset(task: str) -> str:
     """
     parse_task(task)
     return PRESETS.get(task, "default")
+
+
+def pixel_obs(task: str, field: str = "--obs pixels") -> PixelObs:
+    """How the env of `task` gives camera observations.
+
+    Example:
+        >>> spec = pixel_obs("robosuite/can")
+        >>> spec.env_kwargs, spec.cameras, spec.obs_key
+        ({'obs': 'pixels'}, ('agentview_image', 'robot0_eye_in_hand_image'), 'proprio')
+        >>> pixel_obs("metaworld/pick-place-v3")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: --obs pixels: no camera observations for metaworld/pick-place-v3 (...)
+
+    Raises:
+        ValueError: The task's family has none (`PIXEL_FAMILIES`); the message starts with
+            `field`.
+    """
+    family, _ = parse_task(task)
+    if family not in PIXEL_FAMILIES:
+        known = ", ".join(f"{f}/*" for f in PIXEL_FAMILIES)
+        raise ValueError(f"{field}: no camera observations for {task} (tasks with them: {known})")
+    # The robosuite adapter's (dice_rl.envs.robosuite: PIXEL_CAMERAS, PROPRIO_KEYS), written
+    # out so that naming them imports no simulator.
+    return PixelObs(
+        env_kwargs={"obs": "pixels"},
+        cameras=("agentview_image", "robot0_eye_in_hand_image"),
+        obs_key="proprio",
+        hdf5_obs_keys=("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"),
+    )
 
 
 def make_env(task: str, **kwargs: Any) -> gym.Env[Any, Any]:
