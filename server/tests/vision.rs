@@ -226,6 +226,11 @@ fn images_that_do_not_match_the_cameras_are_refused_by_name() {
         other => panic!("expected an invalid argument, got {other:?}"),
     }
     assert_eq!(agent.replay.demo.len(), 0);
+    // And by pretraining.
+    match agent.pretrain(&bare, None, false) {
+        Err(DiceError::InvalidArgument { field, .. }) => assert_eq!(field, "episode.images"),
+        other => panic!("expected an invalid argument, got {other:?}"),
+    }
     // A state agent takes no images.
     let state = Config::resolve("builtin", &[]).unwrap();
     let norm = dice_server::agent::normalize::Normalizer::identity(6, 2);

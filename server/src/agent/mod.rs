@@ -664,6 +664,9 @@ impl Agent {
         let (mut obs, mut chunks) = (Vec::new(), Vec::new());
         for ep in episodes {
             let ep = self.cut_demo(ep);
+            if self.cfg.vision.enabled() {
+                check_views(&self.cfg.vision, "episode.images", &ep.images, ep.len() + 1)?;
+            }
             let tr = build_chunk_transitions(&cfg, &ep)?;
             obs.extend_from_slice(&tr.obs);
             chunks.extend_from_slice(&tr.actions);
