@@ -763,7 +763,6 @@ fn staged_after(agent: &Agent, steps: &[PushedStep]) -> usize {
     agent.staged_steps() - before + open.values().sum::<usize>()
 }
 
-/// The engine's view of a pushed step.
 /// `steps` with the agent's states as observations: the raw proprio and the frozen
 /// encoder's features of the step's images ([`Agent::encode_states`]), every `obs` and
 /// every final `next_obs` of a push in one encoder call; the images are dropped. The
@@ -816,6 +815,7 @@ fn encode_pushed(agent: &Agent, steps: &[PushedStep]) -> Result<Vec<PushedStep>>
         .collect())
 }
 
+/// The engine's view of a pushed step.
 fn as_step(s: &PushedStep) -> Step<'_> {
     Step {
         obs: &s.obs,
