@@ -39,7 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dice_rl.client import ActMode, Agent
-from dice_rl.gym import pixel_obs_key
+from dice_rl.gym import observation_layout
 from dice_rl.success import step_success
 
 __all__ = ["EVAL_SEED", "episode_noise", "evaluate_episodes", "evaluate_recorded"]
@@ -184,26 +184,17 @@ def _splitter(
 ) -> Callable[[Any], tuple[npt.NDArray[np.float32], dict[str, npt.NDArray[np.uint8]]]]:
     """What turns a batch of `n` env observations into float32 `obs` rows and camera images.
 
-    A flat space: the rows reshaped to [n, -1] and no images (an agent with cameras is
-    refused). A `Dict` space: its `obs_key` rows and the agent's cameras' uint8 images
-    (`dice_rl.gym`'s checks of the keys, shapes and dtypes).
+    A flat space: the rows reshaped to [n, -1] and no images. A `Dict` space: its `obs_key`
+    rows and the agent's cameras' uint8 images (`dice_rl.gym.observation_layout` checks
+    the space against the agent).
     """
-    cameras = getattr(agent, "cameras", {})  # stand-ins for an Agent may lack it
-    if not isinstance(space, gym.spaces.Dict):
-        if cameras:
-            raise ValueError(
-                f"envs.single_observation_space: {space}, but the agent has cameras "
-                f"{list(cameras)}: evaluate it on envs with a Dict observation space of "
-                "those images and its obs (e.g. robosuite obs='pixels')"
-            )
-        if obs_key is not None:
-            raise ValueError(f"obs_key: {obs_key!r} names a key of a Dict observation space")
+    key, cameras = observation_layout(space, agent, obs_key)
+    if key is None:
 
         def flat(raw: Any) -> tuple[npt.NDArray[np.float32], dict[str, npt.NDArray[np.uint8]]]:
             return np.asarray(raw, dtype=np.float32).reshape(n, -1), {}
 
         return flat
-    key = pixel_obs_key(space, agent, obs_key)
 
     def pixels(raw: Any) -> tuple[npt.NDArray[np.float32], dict[str, npt.NDArray[np.uint8]]]:
         obs = np.asarray(raw[key], dtype=np.float32).reshape(n, -1)

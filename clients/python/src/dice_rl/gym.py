@@ -165,6 +165,34 @@ def pixel_obs_key(space: gym.spaces.Dict, agent: Agent, obs_key: str | None) -> 
     return obs_key
 
 
+def observation_layout(
+    space: gym.Space[Any], agent: Agent, obs_key: str | None
+) -> tuple[str | None, tuple[str, ...]]:
+    """`(obs_key, cameras)` of an env observation space for `agent`.
+
+    A `Dict` space (pixel envs): its flat key and the agent's cameras, checked by
+    `pixel_obs_key`. A flat space: `(None, ())`.
+
+    Raises:
+        ValueError: A flat space with `obs_key` given, or for an agent with cameras; or a
+            `Dict` space that does not fit the agent (`pixel_obs_key`).
+    """
+    if isinstance(space, gym.spaces.Dict):
+        return pixel_obs_key(space, agent, obs_key), tuple(agent.cameras)
+    if obs_key is not None:
+        raise ValueError(
+            f"obs_key: {obs_key!r} names a key of a Dict observation space; the env's is {space}"
+        )
+    cameras = getattr(agent, "cameras", {})  # stand-ins for an Agent may lack it
+    if cameras:
+        raise ValueError(
+            f"observation space: {space}, but the agent has cameras {list(cameras)}: its "
+            "envs need a Dict observation space with a uint8 image per camera and the flat "
+            "obs (e.g. robosuite obs='pixels')"
+        )
+    return None, ()
+
+
 class VectorRunner:
     """Runs a `VectorEnv` with an `Agent`; each env executes its chunks from index 0.
 
@@ -441,24 +469,11 @@ class VectorRunner:
         Sets `obs_key` and `cameras` for a `Dict` observation space (pixel envs).
         """
         space = self.single_observation_space
-        if isinstance(space, gym.spaces.Dict):
-            self.obs_key = pixel_obs_key(space, self.agent, self.obs_key)
-            self.cameras = tuple(self.agent.cameras)
+        self.obs_key, self.cameras = observation_layout(space, self.agent, self.obs_key)
+        if self.obs_key is None:
+            _check_spaces(space, self.single_action_space, self.agent)
+        else:
             _check_space("action", self.single_action_space, self.agent.act_dim, "task.act_dim")
-            return
-        if self.obs_key is not None:
-            raise ValueError(
-                f"obs_key: {self.obs_key!r} names a key of a Dict observation space; the "
-                f"env's is {space}"
-            )
-        cameras = getattr(self.agent, "cameras", {})  # stand-ins for an Agent may lack it
-        if cameras:
-            raise ValueError(
-                f"observation space: {space}, but the agent has cameras {list(cameras)}: its "
-                "envs need a Dict observation space with a uint8 image per camera and the "
-                "flat obs (e.g. robosuite obs='pixels')"
-            )
-        _check_spaces(space, self.single_action_space, self.agent)
 
     def _act_kwargs(self, obs: Array) -> dict[str, Any]:
         """`Agent.act`'s arguments (all but `seed`) for the observations `obs` [S, ...]."""
