@@ -14,9 +14,9 @@ repeats are compared:
 
 `ratio` is state / pixels (how many times slower pixels are), for both rates. The pixel env
 renders two 96 x 96 cameras (agentview, robot0_eye_in_hand) per step with robosuite's own
-renderer, shadows on (as robosuite and robomimic's image datasets have them). For
-reference, `pixels_no_shadows` is the same env with shadows and reflections switched off in
-robosuite's render context (not an adapter option; here only to show their cost).
+renderer, shadows on (as robosuite and robomimic's image datasets have them);
+`pixels_no_shadows` is the same env with `render_effects=False` (no shadows, no
+reflections).
 
 `LP_NUM_THREADS` (llvmpipe's render threads) defaults to 1 here, so the pixel rate is that
 of one core; set it to measure otherwise. Without a GPU, rendering is Mesa's llvmpipe
@@ -42,15 +42,13 @@ import numpy as np
 
 def make(mode: str) -> Any:
     """The Lift env of `mode` (`state`, `pixels` or `pixels_no_shadows`), reset once."""
-    import mujoco
     from dice_rl.envs.robosuite import make_robosuite_env
 
-    env = make_robosuite_env("lift", obs="state" if mode == "state" else "pixels")
-    env.reset(seed=0)  # robosuite's render context exists after the first reset
-    if mode == "pixels_no_shadows":
-        scene = env._sim.sim._render_context_offscreen.scn
-        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+    if mode == "state":
+        env = make_robosuite_env("lift")
+    else:
+        env = make_robosuite_env("lift", obs="pixels", render_effects=mode == "pixels")
+    env.reset(seed=0)
     return env
 
 

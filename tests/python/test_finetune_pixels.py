@@ -2,13 +2,14 @@
 
 The real CLI (`python -m dice_rl.cli finetune`) against the real server, with tiny budgets:
 2 clean scripted-expert demos with their images, 30 pretraining steps of a ResNet of base
-width 8, 2 pixel envs, 80 + 80 env steps, evaluations of 2 episodes. Every Lift episode
-of the untrained prior runs to the 150-step time limit, so each evaluation is 300 rendered
-env steps: the run takes about 2.4 min on one busy core and the resume about 1.3 min.
-The plumbing is checked (cameras in the config, demos with images that are the env's
-observations, exact env-step accounting against the server's counters, videos, resume),
-not learning. Evaluation and prior selection on pixel envs are checked on their own with
-a 6-step time limit: each act carries the images of exactly the state it acts on.
+width 8, 2 pixel envs rendered without shadows and reflections (`--no-render-effects`), 80
++ 80 env steps, evaluations of 2 episodes. Every Lift episode of the untrained prior runs
+to the 150-step time limit, so each evaluation is 300 rendered env steps: the run takes
+about 2.4 min on one busy core and the resume about 1.3 min. The plumbing is checked
+(cameras in the config, demos with images that are the env's observations, exact env-step
+accounting against the server's counters, videos, resume), not learning. Evaluation and
+prior selection on pixel envs are checked on their own with a 6-step time limit: each act
+carries the images of exactly the state it acts on.
 """
 
 from __future__ import annotations
@@ -86,12 +87,15 @@ class Run:
 def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     """A fresh pixel run to 80 env steps (one evaluation after the prior's), with videos."""
     out = tmp_path_factory.mktemp("pixels") / "run"
-    return Run(out, cli(finetune(out, 80, "--obs", "pixels", "--video", "1", "--video-size", "64")))
+    argv = finetune(out, 80, "--obs", "pixels", "--no-render-effects", "--video", "1",
+                    "--video-size", "64")  # fmt: skip
+    return Run(out, cli(argv))
 
 
 @dataclass
 class Envs:
-    """Lift pixel envs with a 6-step time limit: a 1-env vector env and a replay env."""
+    """Lift pixel envs with a 6-step time limit: a 1-env vector env and a replay env, both
+    rendered like the run (`render_effects=False`)."""
 
     vector: Any
     replay: Any
@@ -99,10 +103,11 @@ class Envs:
 
 @pytest.fixture(scope="module")
 def short_envs() -> Iterator[Envs]:
-    vector = ft._make_envs("robosuite/lift", 1, False, obs="pixels", horizon=SHORT)
+    kwargs = {"obs": "pixels", "horizon": SHORT, "render_effects": False}
+    vector = ft._make_envs("robosuite/lift", 1, False, **kwargs)
     replay = None
     try:
-        replay = ft._quiet_env("robosuite/lift", obs="pixels", horizon=SHORT)
+        replay = ft._quiet_env("robosuite/lift", **kwargs)
         yield Envs(vector, replay)
     finally:
         vector.close()
@@ -170,6 +175,8 @@ def test_pixels_are_refused_where_they_cannot_run(
     assert "robosuite/*" in err
     assert main([*base, "--task", "robosuite/lift", "--prior", str(tmp_path)]) == 2
     assert "--prior: not with --obs pixels" in capsys.readouterr().err
+    assert main([*base[:-2], "--task", "robosuite/lift", "--no-render-effects"]) == 2
+    assert "--no-render-effects: only with --obs pixels" in capsys.readouterr().err
     assert not out.exists(), "nothing is created before the options are known"
     # A demo file without images: refused before any server or training env.
     rng = np.random.default_rng(0)
@@ -207,6 +214,7 @@ def test_a_pixel_run_records_its_cameras_and_every_env_step(run: Run) -> None:
     assert (state["obs"], state["env_steps"], state["checkpoint"]) == (
         "pixels", 80, summary["checkpoint"],
     )  # fmt: skip
+    assert state["render_effects"] is False
     assert first[0]["prior_success"] == state["prior_success"]
     # The demos: the proprio and both cameras' images of each step.
     demos = dice_rl.load_episodes(out / "demos.pb")
@@ -235,7 +243,8 @@ def test_evaluation_and_prior_selection_send_the_images_of_each_state(
     run: Run, server: dice_rl.Server, short_envs: Envs, tmp_path: Path
 ) -> None:
     demos = dice_rl.load_episodes(run.out / "demos.pb")
-    # The demos are the pixel env's observations: demo 0 was seeded 0.
+    # The demos are the pixel env's observations, without render effects (an env with
+    # them draws other agentview images, tests/python/test_pixels.py): demo 0 was seeded 0.
     first, _ = short_envs.replay.reset(seed=0)
     np.testing.assert_array_equal(demos[0].obs[0], first["proprio"])
     for cam in CAMERAS:
@@ -304,7 +313,8 @@ def test_resume_continues_a_pixel_run(run: Run, capsys: pytest.CaptureFixture[st
     log = (out / "log.txt").read_text()
     assert f"resumed {summary['checkpoint']} at 80 env steps" in log
     assert log.count("pretrained") == 1 and log.count("demos:") == 1  # nothing redone
-    assert json.loads((out / "state.json").read_text())["obs"] == "pixels"
+    state = json.loads((out / "state.json").read_text())
+    assert (state["obs"], state["render_effects"]) == ("pixels", False)  # kept by --resume
     counters, cameras = counters_of(out, resumed["checkpoint"])
     assert counters.env_steps == 160 and counters.grad_steps == resumed["grad_steps"]
     assert counters.grad_steps > later[0]["grad_steps"]

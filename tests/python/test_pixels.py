@@ -151,6 +151,27 @@ def test_two_pixel_envs_in_one_process_draw_their_own_scenes(env: RobosuiteEnv) 
         np.testing.assert_array_equal(b[key], b_again[key])
 
 
+def test_render_effects_off_drops_shadows_from_the_first_image_on(env: RobosuiteEnv) -> None:
+    ref, _ = env.reset(seed=4)
+    plain = make_robosuite_env("lift", obs="pixels", render_effects=False)
+    try:
+        first, _ = plain.reset(seed=4)
+        plain.step(np.full(7, 0.5, np.float32))
+        again, _ = plain.reset(seed=4)
+    finally:
+        plain.close()
+    after, _ = env.reset(seed=4)
+    np.testing.assert_array_equal(first["proprio"], ref["proprio"])  # the same simulation
+    for key in IMAGE_KEYS:
+        # The flags hold from the env's very first image, and only in its own context.
+        np.testing.assert_array_equal(first[key], again[key])
+        np.testing.assert_array_equal(after[key], ref[key])
+    # Without shadows and reflections a good part of the image changes, far beyond rounding.
+    off, on = first["agentview_image"].astype(int), ref["agentview_image"].astype(int)
+    changed = (np.abs(off - on).max(axis=-1) > 8).mean()
+    assert changed > 0.02, changed
+
+
 def test_the_expert_succeeds_from_the_pixel_env_at_the_success_step(
     env: RobosuiteEnv, recorded: Recorded
 ) -> None:

@@ -52,21 +52,22 @@ Pixels (`--obs pixels`; robosuite/lift, can, square: `tasks.pixel_obs`): every e
 run (the demos', the training and the evaluation envs) is the task's pixel env, with the
 same settings, so they all see the same images: a `Dict` of uint8 `agentview_image` and
 `robot0_eye_in_hand_image` (96 x 96 x 3, robosuite's renderer with its shadows and
-reflections) and the 9-value `proprio`. The agent is created with `task.obs_dim` = the
-proprio size and `vision.cameras`, `vision.image_size` and `vision.channels` read from
-that space, then `PIXEL_OVERRIDES` (with `--size cpu-small` also `PIXEL_CPU_OVERRIDES`: a
-ResNet-18 of base width 16), before the `-s` overrides. Generated demos keep the scripted
-expert's images (the expert acts on the state; the demo `obs` is the proprio); a `--demos`
-file must have them: a `.pb` with every camera's images, or a robomimic `.hdf5` with the
-image keys (`dice-rl demos generate --obs pixels`), read with the proprio keys. Training
-(`VectorRunner`), evaluation, prior selection and `--ray` send every observation's images;
-the server encodes them with its frozen encoder. `--video` replays the recorded actions in
-the task's state env with a renderer: the same simulation, so the same episodes. `obs` is
-kept in `state.json` and `--resume` takes it from there. Not with `--prior` (an imported
-prior takes flat observations). Rendering makes a simulator step about 20x dearer than
-with state observations (Mesa's llvmpipe without a GPU: `bench/pixels_env.py`); on 2 busy
-cores an online env step of the loop costs about 6x a state run's, an evaluation episode
-12x and a pretraining step 11x (`bench/finetune_pixels.py`).
+reflections, or without both under `--no-render-effects`) and the 9-value `proprio`. The
+agent is created with `task.obs_dim` = the proprio size and `vision.cameras`,
+`vision.image_size` and `vision.channels` read from that space, then `PIXEL_OVERRIDES`
+(with `--size cpu-small` also `PIXEL_CPU_OVERRIDES`: a ResNet-18 of base width 16), before
+the `-s` overrides. Generated demos keep the scripted expert's images (the expert acts on
+the state; the demo `obs` is the proprio); a `--demos` file must have them: a `.pb` with
+every camera's images, or a robomimic `.hdf5` with the image keys (`dice-rl demos generate
+--obs pixels`), read with the proprio keys. Training (`VectorRunner`), evaluation, prior
+selection and `--ray` send every observation's images; the server encodes them with its
+frozen encoder. `--video` replays the recorded actions in the task's state env with a
+renderer: the same simulation, so the same episodes. `obs` and `render_effects` are kept in
+`state.json` and `--resume` takes them from there. Not with `--prior` (an imported prior
+takes flat observations). Rendering makes a simulator step about 20x dearer than with state
+observations (Mesa's llvmpipe without a GPU: `bench/pixels_env.py`); on 2 busy cores an
+online env step of the loop costs about 6x a state run's, an evaluation episode 12x and a
+pretraining step 11x (`bench/finetune_pixels.py`).
 
 Evaluation episode i starts from `reset(seed=1_000_000 + i)` and act call c of it
 integrates the latents `dice_rl.evaluation.episode_noise(1_000_000 + i, c, K)`, so each
@@ -92,7 +93,7 @@ import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -196,7 +197,7 @@ _STATE_KEYS = (
     "task", "obs", "seed", "eval_episodes", "final_eval_episodes", "prior_success",
     "prior_success_final", "env_steps", "grad_steps", "finetuned_success", "preset",
     "config_hash", "demos", "demo_noise", "segments", "prior_checkpoints", "prior_step",
-    "checkpoint", "checkpoint_path", "wall_s",
+    "checkpoint", "checkpoint_path", "wall_s", "render_effects",
 )  # fmt: skip
 _STATE_KEYS_REQUIRED = ("task", "seed", "eval_episodes", "prior_success", "env_steps", "checkpoint")
 
@@ -213,6 +214,8 @@ class RunState:
         task: Task id.
         seed: Agent, demo and train-env seed.
         obs: `--obs`, `state` or `pixels` (None: a file from before it was kept, state).
+        render_effects: With `--obs pixels`, False under `--no-render-effects` (None: a
+            file from before it was kept, or a state run: robosuite's default, True).
         eval_episodes: Episodes of an evaluation.
         prior_success: The prior's success over `eval_episodes` episodes.
         final_eval_episodes: Episodes of the last evaluation (None: from an older file).
@@ -253,6 +256,7 @@ class RunState:
     checkpoint_path: str | None = None
     wall_s: float = 0.0
     obs: str | None = None
+    render_effects: bool | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -317,6 +321,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         f"vision.image_size, vision.channels and task.obs_dim from the env, then {pixel} "
         "(vision.width with cpu-small), before -s; demos keep the expert's images (a "
         "--demos file needs them); rendering: about 20x the cost of a state env step",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-render-effects", action="store_true",
+        help="with --obs pixels: camera images without robosuite's shadows and reflections "
+        "(about 2x the render rate without a GPU), in every env of the run and its generated "
+        "demos (a --demos file must be rendered the same way); --resume keeps it",
     )  # fmt: skip
     p.add_argument(
         "--prior", default=None, metavar="FOLDER",
@@ -844,6 +854,8 @@ def run(args: argparse.Namespace) -> int:
         tasks.require_packages("ray")
     if args.workers is not None and (args.ray is None or args.workers < 1):
         raise ValueError(f"--workers: expected an integer >= 1 with --ray, got {args.workers}")
+    if args.no_render_effects and args.obs != "pixels" and not args.resume:
+        raise ValueError("--no-render-effects: only with --obs pixels")
     if args.obs == "pixels":
         tasks.pixel_obs(args.task)  # a task without camera observations fails here
         if args.prior is not None:
@@ -879,6 +891,10 @@ def run(args: argparse.Namespace) -> int:
                 f"--resume: {out} holds a run with --obs {state.obs or 'state'}, not {args.obs}"
             )
         args.obs = state.obs or "state"
+        if args.no_render_effects and state.render_effects is not False:
+            what = "with render effects" if args.obs == "pixels" else "with --obs state"
+            raise ValueError(f"--no-render-effects: {out} holds a run {what}")
+        args.no_render_effects = state.render_effects is False
         args.eval_episodes, args.seed = int(state.eval_episodes), int(state.seed)
         if final_eval is None:  # state.json from before it was kept: None
             final_eval = state.final_eval_episodes
@@ -889,6 +905,9 @@ def run(args: argparse.Namespace) -> int:
     args.final_eval_episodes = final_eval = args.eval_episodes if final_eval is None else final_eval
     args.obs = args.obs or "state"
     pixels = tasks.pixel_obs(args.task) if args.obs == "pixels" else None
+    if pixels is not None and args.no_render_effects:
+        # Every env of the run (demos, training, evaluation, Ray workers) takes these.
+        pixels = replace(pixels, env_kwargs={**pixels.env_kwargs, "render_effects": False})
     env_kwargs = {} if pixels is None else dict(pixels.env_kwargs)
     obs_key = None if pixels is None else pixels.obs_key
     wall0 = 0.0 if state is None else float(state.wall_s)
@@ -988,6 +1007,7 @@ def run(args: argparse.Namespace) -> int:
                 videos.write(0, actions, outcomes)
             state = RunState(
                 task=args.task, obs=args.obs, seed=args.seed, eval_episodes=args.eval_episodes,
+                render_effects=None if pixels is None else not args.no_render_effects,
                 final_eval_episodes=final_eval, prior_success=prior,
                 prior_success_final=prior_final, env_steps=0, grad_steps=0,
                 finetuned_success=None, preset=preset, config_hash=hash_, demos=len(demos),

@@ -48,23 +48,24 @@ key                           space                       meaning
 
 with `S = image_size` (96 by default). The images are robosuite's own camera observables
 (`use_camera_obs=True`, `camera_names=PIXEL_CAMERAS`, no depth), drawn offscreen by
-robosuite's renderer with its default settings (shadows, reflections, 4x multisampling)
-through its OpenGL context: EGL unless `MUJOCO_GL` is `osmesa` or `glx` (robosuite sets
-`MUJOCO_GL=egl` on import otherwise; without a GPU, Mesa's llvmpipe EGL works, at about 8
-Lift steps per second on one core against about 170 with `obs="state"`:
-`bench/pixels_env.py`). Images are the right way up, row 0 at the top, whatever
-`robosuite.macros.IMAGE_CONVENTION` was when the env was built (robosuite's default
-"opengl" convention gives them bottom row first; they are flipped here as robomimic's
-`EnvRobosuite.get_observation` flips them), and HWC, the layout of robomimic's HDF5 image
-datasets. `proprio` is robomimic's low-dim part of its image configs (`PROPRIO_KEYS`); the
-object pose is left to the images. Rendering is deterministic: the same seed gives the same
-images. The simulation, rewards, success steps and seeding are those of `obs="state"`
-(rendering only reads the simulation): the same seed and actions give the same episode, and
-`state_obs()` returns the state vector of the current step, which the scripted experts read.
-Each pixel env makes its own context current before robosuite draws and frees it (robosuite
-does neither), so several pixel envs in one process do not draw into, or free, each
-other's; close a pixel env rather than drop it (robosuite's finalizer frees its GL objects
-in whichever context is current then).
+robosuite's renderer with its default settings (shadows, reflections, 4x multisampling;
+`render_effects=False` switches shadows and reflections off, about twice the frame rate
+with llvmpipe, for a run whose demos are rendered the same way) through its OpenGL context:
+EGL unless `MUJOCO_GL` is `osmesa` or `glx` (robosuite sets `MUJOCO_GL=egl` on import
+otherwise; without a GPU, Mesa's llvmpipe EGL works, at about 8 Lift steps per second on
+one core against about 170 with `obs="state"`: `bench/pixels_env.py`). Images are the right
+way up, row 0 at the top, whatever `robosuite.macros.IMAGE_CONVENTION` was when the env was
+built (robosuite's default "opengl" convention gives them bottom row first; they are
+flipped here as robomimic's `EnvRobosuite.get_observation` flips them), and HWC, the layout
+of robomimic's HDF5 image datasets. `proprio` is robomimic's low-dim part of its image
+configs (`PROPRIO_KEYS`); the object pose is left to the images. Rendering is
+deterministic: the same seed gives the same images. The simulation, rewards, success steps
+and seeding are those of `obs="state"` (rendering only reads the simulation): the same seed
+and actions give the same episode, and `state_obs()` returns the state vector of the
+current step, which the scripted experts read. Each pixel env makes its own context current
+before robosuite draws and frees it (robosuite does neither), so several pixel envs in one
+process do not draw into, or free, each other's; close a pixel env rather than drop it
+(robosuite's finalizer frees its GL objects in whichever context is current then).
 
 Episodes (`dice_rl.envs._episode`): the episode ends at the first step at which the task
 succeeds, with reward 1.0 and `terminated=True`; every other step has reward 0.0, so the
@@ -264,6 +265,9 @@ class RobosuiteEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         seed: Seeds the first `reset` that is given no seed.
         obs: `"state"` (the flat vector) or `"pixels"` (camera images and `proprio`).
         image_size: Image height and width with `obs="pixels"`.
+        render_effects: With `obs="pixels"`: robosuite's shadows and reflections in the
+            camera images (True, its default) or neither (False, about 2x the frame rate
+            with llvmpipe). Ignored with `obs="state"`.
         render_mode: None (no rendering) or `"rgb_array"` (`render()` returns a frame).
         width: Frame width in pixels.
         height: Frame height in pixels.
@@ -294,6 +298,7 @@ class RobosuiteEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         seed: int | None = None,
         obs: str = "state",
         image_size: int = IMAGE_SIZE,
+        render_effects: bool = True,
         render_mode: str | None = None,
         width: int = DEFAULT_SIZE,
         height: int = DEFAULT_SIZE,
@@ -322,6 +327,7 @@ class RobosuiteEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         self.task = name
         self.obs_mode = obs
         self.image_size = int(image_size)
+        self.render_effects = bool(render_effects)
         self.render_mode = render_mode
         self._frame_size, self._camera = (int(width), int(height)), camera
         # Videos play at the control rate.
@@ -349,6 +355,14 @@ class RobosuiteEnv(gym.Env[Obs, npt.NDArray[np.float32]]):
         )
         if render_mode is not None:
             camera_id(self._sim.sim.model._model, camera)  # a bad name fails here, not later
+        if pixels and not self.render_effects:
+            # robosuite.make made the camera observables' render context; the flags of its
+            # scene last (no hard reset), so the first image of the first episode has them.
+            import mujoco
+
+            scene = self._sim.sim._render_context_offscreen.scn
+            scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+            scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         obs_dim = 23 if self.task_spec.rel_pose else 19
         self.state_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
         """The space of `state_obs()` (the observation space of `obs="state"`)."""
@@ -500,9 +514,9 @@ def make_robosuite_env(
         name: The task name.
         horizon: Time limit in steps; default `HORIZONS[name]`.
         seed: Seeds the first `reset` that is given no seed.
-        **kwargs: `obs`, `image_size`, `render_mode`, `width`, `height`, `camera` (see
-            `RobosuiteEnv`), and more `robosuite.make` arguments (not the contract's fixed
-            settings).
+        **kwargs: `obs`, `image_size`, `render_effects`, `render_mode`, `width`, `height`,
+            `camera` (see `RobosuiteEnv`), and more `robosuite.make` arguments (not the
+            contract's fixed settings).
 
     Returns:
         A `RobosuiteEnv`.
