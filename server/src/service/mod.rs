@@ -28,8 +28,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::metadata::MetadataMap;
+use tonic::transport::server::TcpIncoming;
 use tonic::{Code, Status};
 
 /// Default message size limit: large enough for a best-of-N reply with every candidate at
@@ -265,7 +265,7 @@ pub async fn serve_agents_with_metrics(
                 .max_decoding_message_size(limit)
                 .max_encoding_message_size(limit),
         )
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+        .serve_with_incoming_shutdown(incoming(listener), async {
             let _ = stop_rx.await;
         });
     let mut server = tokio::spawn(server);
@@ -441,9 +441,16 @@ pub async fn serve_env(
         .add_service(reflection.v1())
         .add_service(reflection.v1alpha())
         .add_service(EnvServer::new(env))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming(listener), shutdown)
         .await?;
     Ok(())
+}
+
+/// The accepted connections of `listener`, with Nagle's algorithm off: a reply (or an
+/// HTTP/2 window update) held back until the client's delayed ACK cost some act calls
+/// 40 ms on loopback. tonic's own `tcp_nodelay` applies only to the listeners it binds.
+fn incoming(listener: tokio::net::TcpListener) -> TcpIncoming {
+    TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
 /// Reflection (v1 and v1alpha) listing `service`, health and reflection itself.
