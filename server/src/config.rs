@@ -597,7 +597,7 @@ pub struct VisionConfig {
     /// Channels per image (3 for RGB).
     pub channels: usize,
     /// Side of the square crop the encoder sees: random while pretraining, the centre
-    /// otherwise; `image_size` for none. Paper: 84 from 96 (Can, Square).
+    /// otherwise; `image_size` for none; at least [`MIN_CROP`]. Paper: 84 from 96 (Can, Square).
     pub crop: usize,
     /// ResNet-18 base width (channels of its first stage; torchvision's is 64).
     pub width: usize,
@@ -617,6 +617,10 @@ impl Default for VisionConfig {
         }
     }
 }
+
+/// The smallest `vision.crop`: the image encoder's input is halved five times, and its
+/// spatial-softmax head needs a last feature map of at least 2 x 2.
+pub const MIN_CROP: usize = 33;
 
 impl VisionConfig {
     /// True when observations carry images.
@@ -830,10 +834,17 @@ impl Config {
             pos("vision.channels", v.channels)?;
             pos("vision.width", v.width)?;
             pos("vision.keypoints", v.keypoints)?;
-            if v.crop == 0 || v.crop > v.image_size {
+            // The encoder halves its input five times (stem, max pool, three strided
+            // stages): from a crop of 32 or less its last map is 1 x 1, where the spatial
+            // softmax's keypoints cannot move, so every image gives the same features.
+            if v.crop < MIN_CROP || v.crop > v.image_size {
                 return Err(DiceError::invalid(
                     "vision.crop",
-                    format!("1 ..= image_size = {}", v.image_size),
+                    format!(
+                        "{MIN_CROP} ..= image_size = {} (the encoder's last feature map must \
+                         be at least 2 x 2)",
+                        v.image_size
+                    ),
                     v.crop,
                 ));
             }

@@ -244,6 +244,7 @@ fn images_that_do_not_match_the_cameras_are_refused_by_name() {
     // And the config checks its fields.
     for (ov, key) in [
         ("vision.crop=100", "vision.crop"),
+        ("vision.crop=32", "vision.crop"),
         (r#"vision.cameras=["a", "a"]"#, "vision.cameras"),
         ("vision.keypoints=0", "vision.keypoints"),
     ] {

@@ -25,4 +25,4 @@ pub use driver::{run_finetune, FinetuneOptions, FinetuneReport};
 pub use env::{EnvSpecInfo, RemoteEnv, StepOutcome};
 pub use error::ClientError;
 pub use process::{ServiceProcess, SpawnError};
-pub use transitions::Transitions;
+pub use transitions::{image_map, Camera, Transitions};

@@ -11,7 +11,8 @@ use std::process::{Command, Stdio};
 use dice_client::demos::read_episodes;
 use dice_client::pb::{self, ActMode};
 use dice_client::{
-    act_request, run_finetune, AgentClient, FinetuneOptions, RemoteEnv, Transitions,
+    act_request, image_map, run_finetune, AgentClient, Camera, FinetuneOptions, RemoteEnv,
+    Transitions,
 };
 
 /// `dice serve` with its data under `dir`.
@@ -241,6 +242,127 @@ async fn client_round_trip_against_the_binary() {
         .iter()
         .any(|a| a.agent_id == id));
     env.close().await.expect("close env");
+}
+
+/// Side of the test's square images.
+const SIDE: usize = 40;
+
+/// Images of the built-in task's observations for a one-camera pixel agent: `[rows, SIDE,
+/// SIDE, 3]`, a bright square on black whose place follows the observation's first two
+/// values (the encoder's spatial softmax sees where things are), so acting depends on it.
+fn pictures(obs: &[f32], obs_dim: usize) -> Vec<u8> {
+    let cell = |v: f32| ((v.clamp(-1.0, 1.0) + 1.0) * 14.0) as usize; // 0 ..= 28
+    obs.chunks(obs_dim)
+        .flat_map(|row| {
+            let (r0, c0) = (cell(row[1]), cell(row[0]));
+            (0..SIDE * SIDE * 3).map(move |i| {
+                let (r, c) = (i / (3 * SIDE), (i / 3) % SIDE);
+                let inside = (r0..r0 + 12).contains(&r) && (c0..c0 + 12).contains(&c);
+                if inside {
+                    250
+                } else {
+                    10
+                }
+            })
+        })
+        .collect()
+}
+
+/// A pixel agent through the typed client: demos with images, acting from images,
+/// pushes with their images and the final images of an ending step, and refusals.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pixel_agent_takes_images_with_every_observation() {
+    let dir = Scratch::new("pixels");
+    let server = serve(&dir.0);
+    let mut demos = read_episodes(write_demos(&dir.0, 6)).expect("read demos");
+    for ep in &mut demos {
+        let obs = ep.obs.as_ref().expect("obs");
+        let rows = obs.shape[0] as usize;
+        let values = dice_client::tensor::to_f32(obs).expect("f32 obs");
+        let cam = Camera {
+            name: "cam".into(),
+            shape: [SIDE, SIDE, 3],
+        };
+        let pics = pictures(&values, 6);
+        ep.images = Some(image_map(&[cam], &[&pics], rows).expect("episode images"));
+    }
+    let client = AgentClient::connect(server.addr()).await.expect("connect");
+    let overrides = [
+        r#"vision.cameras=["cam"]"#,
+        "vision.image_size=40",
+        "vision.crop=36",
+        "vision.width=8",
+        "vision.keypoints=4",
+        "pretrain.steps=30",
+        "pretrain.checkpoint_every=30",
+        "pretrain.batch_size=16",
+    ];
+    let req = pb::CreateAgentRequest {
+        preset: "builtin".into(),
+        overrides: overrides.iter().map(|s| s.to_string()).collect(),
+        ..Default::default()
+    };
+    let info = client.create_agent(req).await.expect("create pixel agent");
+    let id = info.agent_id.clone();
+    let cameras = Camera::of(&info).expect("cameras");
+    assert_eq!(
+        cameras,
+        vec![Camera {
+            name: "cam".into(),
+            shape: [SIDE, SIDE, 3]
+        }]
+    );
+    client.upload_demos(&id, demos).await.expect("upload");
+    client.pretrain(&id, 0, |_| {}).await.expect("pretrain");
+
+    // Acting: the same obs with other images gives other chunks (same seed and weights).
+    let obs = [
+        0.3f32, -0.2, 0.1, 0.0, 0.5, -0.5, -1.5, 0.2, 0.1, 0.0, 0.5, -0.5,
+    ];
+    let act = |pics: Vec<u8>| {
+        let mut req = act_request(&id, &obs, 6, ActMode::BestOfN, Some(4));
+        req.images = Some(image_map(&cameras, &[&pics], 2).expect("act images"));
+        client.act(req)
+    };
+    let a = act(pictures(&obs, 6)).await.expect("act with images");
+    let b = act(pictures(&obs, 6)).await.expect("act again");
+    let moved: Vec<f32> = obs.iter().map(|v| -v).collect();
+    let other = act(pictures(&moved, 6))
+        .await
+        .expect("act with other images");
+    assert_eq!(a.states, 2);
+    assert_eq!(a.chunks, b.chunks);
+    assert_ne!(a.chunks, other.chunks, "acting reads the images");
+    let blind = client
+        .act(act_request(&id, &obs, 6, ActMode::BestOfN, Some(4)))
+        .await
+        .expect_err("a pixel agent needs images");
+    assert_eq!(blind.code(), Some(tonic::Code::InvalidArgument), "{blind}");
+    assert!(blind.to_string().contains("images[cam]"), "{blind}");
+
+    // Pushing: two steps of one env, the second ends its episode.
+    let mut tr = Transitions::with_cameras(6, 2, cameras.clone());
+    let (s0, s1, s2) = (&obs[..6], &obs[6..], [0.9f32; 6]);
+    tr.push_step(0, s0, &[0.1, 0.2], 0.0, false, false, s1);
+    tr.push_images(&[&pictures(s0, 6)], None)
+        .expect("images of step 0");
+    tr.push_step(0, s1, &[0.1, 0.2], 1.0, true, false, &s2);
+    let final_pics = pictures(&s2, 6);
+    tr.push_images(&[&pictures(s1, 6)], Some(&[&final_pics]))
+        .expect("images of step 1");
+    let ack = client.push(&id, &tr).await.expect("push with images");
+    assert_eq!(ack.accepted, 2);
+    let stats = client.stats(&id).await.expect("stats");
+    assert_eq!(stats.counters.unwrap_or_default().env_steps, 2);
+    assert_eq!(stats.pushed_steps, 2);
+
+    // A push without its images is refused by the client before anything is sent.
+    let mut bare = Transitions::with_cameras(6, 2, cameras);
+    bare.push_step(1, s0, &[0.1, 0.2], 0.0, false, false, s1);
+    let err = client.push(&id, &bare).await.expect_err("no images");
+    assert!(err.to_string().contains("transitions.images[cam]"), "{err}");
+    let stats = client.stats(&id).await.expect("stats");
+    assert_eq!(stats.pushed_steps, 2, "nothing stored");
 }
 
 /// The driver against two Env services and one Agent service, on a small budget.
