@@ -804,12 +804,19 @@ fn encode_pushed(agent: &Agent, steps: &[PushedStep]) -> Result<Vec<PushedStep>>
             } else {
                 finals.next().map_or_else(Vec::new, <[f32]>::to_vec)
             };
+            // Field by field: `..s.clone()` would copy the images only to drop them.
             PushedStep {
+                env_id: s.env_id,
                 obs: st.to_vec(),
+                action: s.action.clone(),
+                reward: s.reward,
+                terminated: s.terminated,
+                truncated: s.truncated,
                 next_obs,
+                proposals: s.proposals.clone(),
+                next_proposals: s.next_proposals.clone(),
                 images: vec![],
                 next_images: vec![],
-                ..s.clone()
             }
         })
         .collect())
