@@ -127,6 +127,11 @@ def test_pretrain_flow_is_seeded_and_fits_the_demo_chunks(demos):
     assert any(not torch.equal(x, y) for x, y in zip(a.parameters(), c.parameters(), strict=True))
     assert np.mean(la[-10:]) < 0.7 * np.mean(la[:10]), (la[:10], la[-10:])
     assert a.velocity.training and a.encoder.training  # modules' flags restored
+    for kwargs, field in (({"batch_size": 0}, "batch_size"), ({"steps": -1}, "steps")):
+        with pytest.raises(ValueError, match=rf"^{field}: expected an integer"):
+            vla.pretrain_flow(small_policy(), obs, chunks, **kwargs)
+    with pytest.raises(ValueError, match=r"^obs: expected at least one row"):
+        vla.pretrain_flow(small_policy(), obs[:0], chunks[:0])
 
 
 def test_vla_runner_end_to_end_counts_match_the_server(server, demos, builtin_envs):

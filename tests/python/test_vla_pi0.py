@@ -101,6 +101,36 @@ def test_pizero_policy_is_a_deterministic_function_of_the_noise() -> None:
 
 
 @needs_vla
+def test_pretrain_pi0_learns_the_demos_deterministically() -> None:
+    r = run_child("pretrain")
+    steps, first, last = r["losses"]
+    assert steps == 120 and last < 0.25 * first, r["losses"]  # (a) the loss falls
+    assert r["callback"] and r["torch_rng_untouched"] and r["training_restored"]
+    # (b) The same seed from the same weights: the same losses and weights, to the bit.
+    assert r["same_seed_losses"] and r["same_seed_weights"] == 0.0
+    assert r["other_seed_losses"] and r["other_seed_weights"] > 1e-4
+    assert r["weights_moved"] > 1e-4
+    # (c) `sample` from fixed noise lands near the demo chunks after (on the training rows
+    # and on held-out states), far nearer than before and than the best state-blind guess.
+    for before, after, blind in zip(r["before"], r["after"], r["mean_guess"], strict=True):
+        assert after < 0.1 * before and after < 0.4 * blind, (before, after, blind)
+    # The objective is the field `sample` integrates (the package's loss from `velocity`).
+    assert r["package_loss_vs_velocity"] < 1e-5
+    # (d) Bad arguments are named.
+    errors = r["errors"]
+    for key in ("horizon", "rows"):
+        assert errors[key].startswith("ValueError: action_chunks: expected shape (64, 4, 2)")
+    assert "got (64, 3, 2)" in errors["horizon"] and "got (10, 4, 2)" in errors["rows"]
+    assert errors["obs"].startswith("ValueError: obs: expected shape (S, 4)")
+    assert "got (64, 3)" in errors["obs"]
+    assert errors["empty"].startswith("ValueError: obs: expected at least one row")
+    assert errors["nan"].startswith("ValueError: obs / action_chunks: expected finite")
+    assert errors["steps"].startswith("ValueError: steps: expected an integer >= 0")
+    assert errors["batch_size"].startswith("ValueError: batch_size: expected an integer >= 1")
+    assert r["bad_untouched"] == 0.0  # a rejected call trains nothing
+
+
+@needs_vla
 def test_vla_runner_through_pizero_counts_match_the_server(server: dice_rl.Server) -> None:
     r = run_child("runner", server.address, timeout=180)
     agent = dice_rl.Agent(server.address, r["agent_id"])

@@ -6,7 +6,9 @@ one line `RESULT <json>` that the test, in the project venv, asserts on:
 - `policy`: `PiZeroPolicy` shapes, determinism in the noise, the package's own sampler;
 - `runner ADDRESS`: a `VlaRunner` session through `PiZeroPolicy` on `PointReach` (below)
   against the `dice serve` at ADDRESS, what the client did;
-- `openpi`: `OpenPiPolicy` against `serve_standin`, and its errors.
+- `openpi`: `OpenPiPolicy` against `serve_standin`, and its errors;
+- `pretrain`: `pretrain_pi0` on synthetic demos (a chunk a function of the state): the
+  loss, determinism, what `sample` gives after, the objective against `velocity`, errors.
 """
 
 from __future__ import annotations
@@ -326,9 +328,108 @@ def check_openpi() -> dict[str, Any]:
     return out
 
 
+def demo_chunk(states: np.ndarray) -> np.ndarray:
+    """Synthetic demos: chunk step j is `tanh(s[:2] + (j / 2h) s[2:])`, [S, H, A]."""
+    j = np.arange(H, dtype=np.float32)[None, :, None]
+    return np.tanh(states[:, None, :2] + 0.5 * j / H * states[:, None, 2:]).astype(np.float32)
+
+
+def weights(policy: vla_pi0.PiZeroPolicy) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in policy.model.parameters()]
+
+
+def weight_diff(x: list[torch.Tensor], y: list[torch.Tensor]) -> float:
+    return max(float((a - b).abs().max()) for a, b in zip(x, y, strict=True) if a.numel())
+
+
+def check_pretrain() -> dict[str, Any]:
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1.0, 1.0, (64, STATE)).astype(np.float32)
+    held = rng.uniform(-1.0, 1.0, (32, STATE)).astype(np.float32)  # not trained on
+    chunks, held_chunks = demo_chunk(obs), demo_chunk(held)
+    noise = rng.standard_normal((64, 1, H, A), dtype=np.float32)
+    held_noise = rng.standard_normal((32, 1, H, A), dtype=np.float32)
+
+    def small() -> vla_pi0.PiZeroPolicy:  # state only (blank images)
+        return vla_pi0.PiZeroPolicy.small(STATE, A, H)
+
+    def mse(policy: vla_pi0.PiZeroPolicy) -> list[float]:
+        return [
+            float(np.mean((policy.sample(obs, noise)[:, 0] - chunks) ** 2)),
+            float(np.mean((policy.sample(held, held_noise)[:, 0] - held_chunks) ** 2)),
+        ]
+
+    def train(policy: vla_pi0.PiZeroPolicy, seed: int, steps: int, **kw: Any) -> list[float]:
+        return vla_pi0.pretrain_pi0(
+            policy, obs, chunks, steps=steps, lr=1e-3, batch_size=32, seed=seed, **kw
+        )
+
+    policy = small()
+    before = mse(policy)
+    torch_rng = torch.get_rng_state()
+    training = [m.training for m in policy.model.modules()]
+    seen: list[tuple[int, float]] = []
+    losses = train(policy, 0, 120, callback=lambda step, loss: seen.append((step, loss)))
+    out: dict[str, Any] = {
+        "losses": [len(losses), float(np.mean(losses[:10])), float(np.mean(losses[-10:]))],
+        "callback": seen == list(enumerate(losses)),
+        "torch_rng_untouched": bool(torch.equal(torch.get_rng_state(), torch_rng)),
+        "training_restored": [m.training for m in policy.model.modules()] == training,
+        "before": before,
+        "after": mse(policy),
+        # The error of the best state-blind guess (every row's mean chunk).
+        "mean_guess": [float(chunks.var(axis=0).mean()), float(held_chunks.var(axis=0).mean())],
+    }
+    # Determinism: a fresh model, the same seed: the same weights and losses, to the bit.
+    runs = {}
+    for name, seed in (("a", 1), ("b", 1), ("other", 2)):
+        fresh = small()
+        start = weights(fresh)
+        runs[name] = (train(fresh, seed, 15), weights(fresh), start)
+    out["same_seed_losses"] = runs["a"][0] == runs["b"][0]
+    out["same_seed_weights"] = weight_diff(runs["a"][1], runs["b"][1])
+    out["other_seed_losses"] = runs["a"][0] != runs["other"][0]
+    out["other_seed_weights"] = weight_diff(runs["a"][1], runs["other"][1])
+    out["weights_moved"] = weight_diff(runs["a"][1], runs["a"][2])
+    # The objective is the field `sample` integrates: the package's loss at given times and
+    # noise is the mean squared error of `velocity` at x_t = (1 - t) eps + t a onto a - eps.
+    eps = rng.standard_normal((8, H, A), dtype=np.float32)
+    t = np.linspace(0.05, 0.95, 8, dtype=np.float32)
+    x_t = (1.0 - t[:, None, None]) * eps + t[:, None, None] * chunks[:8]
+    flow = np.stack([policy.velocity(obs[i : i + 1], x_t[i : i + 1, None], float(t[i]))[0, 0]
+                     for i in range(8)])  # fmt: skip
+    images, tokens, state = policy.inputs(obs[:8])
+    with torch.no_grad(), policy._eval():
+        theirs, _ = policy.model(
+            images, tokens, state, torch.from_numpy(chunks[:8]), times=torch.from_numpy(t),
+            noise=torch.from_numpy(eps), return_language_loss=False,
+        )  # fmt: skip
+    out["package_loss_vs_velocity"] = abs(
+        float(theirs) - float(np.mean((flow - (chunks[:8] - eps)) ** 2))
+    )
+    bad = small()
+    out["errors"] = {
+        "horizon": error(lambda: vla_pi0.pretrain_pi0(bad, obs, chunks[:, :3], steps=1)),
+        "rows": error(lambda: vla_pi0.pretrain_pi0(bad, obs, chunks[:10], steps=1)),
+        "obs": error(lambda: vla_pi0.pretrain_pi0(bad, obs[:, :3], chunks, steps=1)),
+        "empty": error(lambda: vla_pi0.pretrain_pi0(bad, obs[:0], chunks[:0], steps=1)),
+        "nan": error(lambda: vla_pi0.pretrain_pi0(bad, obs, chunks * np.nan, steps=1)),
+        "steps": error(lambda: vla_pi0.pretrain_pi0(bad, obs, chunks, steps=-1)),
+        "batch_size": error(lambda: vla_pi0.pretrain_pi0(bad, obs, chunks, batch_size=0)),
+    }
+    out["bad_untouched"] = weight_diff(weights(bad), weights(small()))
+    return out
+
+
 def main(argv: list[str]) -> None:
     check, *args = argv
-    result = {"policy": check_policy, "runner": check_runner, "openpi": check_openpi}[check](*args)
+    checks = {
+        "policy": check_policy,
+        "runner": check_runner,
+        "openpi": check_openpi,
+        "pretrain": check_pretrain,
+    }
+    result = checks[check](*args)
     print("RESULT " + json.dumps(result), flush=True)
 
 

@@ -780,10 +780,15 @@ def pretrain_flow(
     Returns:
         The loss of every step.
     """
+    for name, value, low in (("steps", steps, 0), ("batch_size", batch_size, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
     s = policy._tensor(obs)
     a = policy._tensor(action_chunks)
     want = (policy.horizon, policy.act_dim)
-    if a.ndim != 3 or a.shape[1:] != want or len(a) != len(s) or len(a) == 0:
+    if len(s) == 0:
+        raise ValueError("obs: expected at least one row, got none")
+    if a.ndim != 3 or a.shape[1:] != want or len(a) != len(s):
         raise ValueError(
             f"action_chunks: expected shape ({len(s)}, {want[0]}, {want[1]}) (one chunk per "
             f"observation), got {tuple(a.shape)}"

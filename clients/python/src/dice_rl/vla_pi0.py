@@ -4,7 +4,8 @@
 a vision encoder such as its `SigLIP`), language tokens and the robot's joint state, with
 a flow-matching action expert that attends to the image and language prefix. No package
 ships pi0 weights: the model is built at any size with random weights (`PiZeroPolicy.small`)
-or from your own trained `PiZero`.
+or from your own trained `PiZero`, and `pretrain_pi0` trains it on demonstration chunks with
+the package's own flow-matching loss (the field `sample` integrates).
 
 It lives in its own venv (its opencv-python needs numpy >= 2, this project's venv pins
 numpy < 2 for robosuite): `bash scripts/setup_vla.sh` makes `.venv-vla`, with this package.
@@ -61,7 +62,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -83,7 +84,7 @@ except ModuleNotFoundError as _err:
 
 from dice_rl.vla import LatentPolicy  # noqa: E402 - after the friendlier import error
 
-__all__ = ["VOCAB_SIZE", "PackedObservation", "PiZeroPolicy", "tokenize"]
+__all__ = ["VOCAB_SIZE", "PackedObservation", "PiZeroPolicy", "pretrain_pi0", "tokenize"]
 
 F32 = npt.NDArray[np.float32]
 VOCAB_SIZE = 258
@@ -261,12 +262,7 @@ class PiZeroPolicy(LatentPolicy):
             [S, n] (the instruction's ids on every row), float [S, state_dim], as
             `PiZero.forward` / `sample_actions` take them.
         """
-        rows = np.asarray(obs, dtype=np.float32)
-        if rows.ndim != 2 or rows.shape[1] != self.obs_dim:
-            layout = "state" + (" + H*W*3 image" if self.obs_image else "")
-            raise ValueError(
-                f"obs: expected shape (S, {self.obs_dim}) (S rows of {layout}), got {rows.shape}"
-            )
+        rows = self._check_obs(obs)
         s = len(rows)
         state = torch.from_numpy(np.ascontiguousarray(rows[:, : self.state_dim]))
         h, w, c = self.image_shape
@@ -335,6 +331,15 @@ class PiZeroPolicy(LatentPolicy):
 
     # -- helpers --------------------------------------------------------------------
 
+    def _check_obs(self, obs: npt.ArrayLike) -> F32:
+        rows = np.asarray(obs, dtype=np.float32)
+        if rows.ndim != 2 or rows.shape[1] != self.obs_dim:
+            layout = "state" + (" + H*W*3 image" if self.obs_image else "")
+            raise ValueError(
+                f"obs: expected shape (S, {self.obs_dim}) (S rows of {layout}), got {rows.shape}"
+            )
+        return rows
+
     def _check_noise(self, obs: npt.ArrayLike, noise: npt.ArrayLike, field: str) -> F32:
         z = np.array(noise, dtype=np.float32)  # a copy: torch warns on read-only arrays
         s = len(np.asarray(obs))
@@ -352,13 +357,101 @@ class PiZeroPolicy(LatentPolicy):
 
     @contextmanager
     def _eval(self) -> Iterator[None]:
+        with self._mode(training=False):
+            yield
+
+    @contextmanager
+    def _mode(self, *, training: bool) -> Iterator[None]:
+        """The model in train / eval mode for a block, every module's flag restored after."""
         flags = [m.training for m in self.model.modules()]
-        self.model.eval()
+        self.model.train(training)
         try:
             yield
         finally:
             for m, flag in zip(self.model.modules(), flags, strict=True):
                 m.train(flag)
+
+
+def pretrain_pi0(
+    policy: PiZeroPolicy,
+    obs: npt.ArrayLike,
+    action_chunks: npt.ArrayLike,
+    *,
+    steps: int = 1000,
+    lr: float = 3e-4,
+    batch_size: int = 64,
+    seed: int = 0,
+    callback: Callable[[int, float], None] | None = None,
+) -> list[float]:
+    """Trains `policy.model` on demo chunks with pi-zero-pytorch's own flow loss, in place.
+
+    Each step draws a batch of rows `(s, a)` and calls `PiZero.forward(images, tokens,
+    state, a, return_language_loss=False)` in training mode: the package draws `eps ~
+    N(0, I)` and a time `t` from the model's `sample_times_fn` (pi0's Beta schedule by
+    default, `t = 0.999 (1 - u)`, `u ~ Beta(1.5, 1)`: weighted towards the noisy end),
+    and regresses the action expert's flow at `x_t = (1 - t) eps + t a` onto `a - eps`
+    (mean squared error, times the model's `flow_loss_weight`); Adam steps on every
+    trainable parameter (the vision encoder and the transformer included). That is the
+    field `sample` integrates: t = 0 the noise, t = 1 the chunk, the flow the velocity
+    `forward_with_reward_cfg` returns. The language loss is left out (every row carries
+    the same instruction, there is nothing to learn from it).
+
+    Every random draw (batches, noise, times) happens under `torch.manual_seed(seed)`
+    (the caller's torch random state is restored after), so the same seed, data and
+    initial weights give the same weights on CPU. Each module's training flag is
+    restored after.
+
+    Args:
+        policy: The policy whose model is trained.
+        obs: Observation rows [N, obs_dim] (the policy's layout, `PiZeroPolicy.inputs`).
+        action_chunks: Their chunks [N, horizon, act_dim] (`dice_rl.vla.demo_chunks`).
+        steps: Gradient steps.
+        lr: Adam learning rate.
+        batch_size: Rows per step (at most N).
+        seed: Seed of the batch, noise and time draws.
+        callback: Called as `callback(step, loss)` after every step.
+
+    Returns:
+        The loss of every step.
+    """
+    for name, value, low in (("steps", steps, 0), ("batch_size", batch_size, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+    rows = policy._check_obs(obs)  # batches become the model's inputs step by step
+    a = torch.from_numpy(np.array(action_chunks, dtype=np.float32)).to(policy.device)
+    n, want = len(rows), (policy.horizon, policy.act_dim)
+    if n == 0:
+        raise ValueError("obs: expected at least one row, got none")
+    if a.ndim != 3 or tuple(a.shape[1:]) != want or len(a) != n:
+        raise ValueError(
+            f"action_chunks: expected shape ({n}, {want[0]}, {want[1]}) (one chunk per "
+            f"observation), got {tuple(a.shape)}"
+        )
+    if not (torch.isfinite(a).all() and np.isfinite(rows).all()):
+        raise ValueError("obs / action_chunks: expected finite values")
+    opt = torch.optim.Adam([p for p in policy.model.parameters() if p.requires_grad], lr=lr)
+    b = min(batch_size, n)
+    losses: list[float] = []
+    # The package draws its noise and times on the model's device: fork that generator too.
+    dev = policy.device
+    devices: list[int] = []
+    if dev.type == "cuda":
+        devices = [torch.cuda.current_device() if dev.index is None else dev.index]
+    with torch.random.fork_rng(devices=devices), policy._mode(training=True):
+        torch.manual_seed(seed)
+        for step in range(steps):
+            idx = torch.randint(0, n, (b,))
+            images, tokens, state = policy.inputs(rows[idx.numpy()])
+            loss, _ = policy.model(
+                images, tokens, state, a[idx.to(policy.device)], return_language_loss=False
+            )
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            if callback is not None:
+                callback(step, losses[-1])
+    return losses
 
 
 @contextmanager
