@@ -127,6 +127,12 @@ def test_pretrain_flow_is_seeded_and_fits_the_demo_chunks(demos):
     assert any(not torch.equal(x, y) for x, y in zip(a.parameters(), c.parameters(), strict=True))
     assert np.mean(la[-10:]) < 0.7 * np.mean(la[:10]), (la[:10], la[-10:])
     assert a.velocity.training and a.encoder.training  # modules' flags restored
+    # ... each submodule's own: one set apart in eval mode stays there.
+    apart = next(m for m in a.encoder.modules() if m is not a.encoder)
+    apart.eval()
+    vla.pretrain_flow(a, obs, chunks, steps=1, seed=0)
+    a.embed(obs[:2])
+    assert a.encoder.training and not apart.training
     for kwargs, field in (({"batch_size": 0}, "batch_size"), ({"steps": -1}, "steps")):
         with pytest.raises(ValueError, match=rf"^{field}: expected an integer"):
             vla.pretrain_flow(small_policy(), obs, chunks, **kwargs)

@@ -39,7 +39,8 @@ from __future__ import annotations
 import itertools
 import math
 import sys
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, Protocol, cast, runtime_checkable
 
 import gymnasium as gym
@@ -707,7 +708,7 @@ class TorchFlowPolicy(LatentPolicy):
 
     def embed(self, obs: npt.ArrayLike) -> F32:
         """`encoder(obs)`: raw observations [S, ...] -> float32 [S, latent_dim]."""
-        with torch.no_grad(), _eval(self.velocity, self.encoder):
+        with torch.no_grad(), _mode(self.velocity, self.encoder, training=False):
             return self._encode(self._tensor(obs)).cpu().numpy()
 
     def sample(self, obs: npt.ArrayLike, noise: npt.ArrayLike) -> F32:
@@ -721,7 +722,7 @@ class TorchFlowPolicy(LatentPolicy):
                 f"x K x horizon x act_dim), got {z.shape}"
             )
         s, k = z.shape[:2]
-        with torch.no_grad(), _eval(self.velocity, self.encoder):
+        with torch.no_grad(), _mode(self.velocity, self.encoder, training=False):
             cond = self._encode(self._tensor(rows)).repeat_interleave(k, dim=0)
             x = self._tensor(z).reshape(s * k, *want)
             dt = 1.0 / self.steps
@@ -731,21 +732,21 @@ class TorchFlowPolicy(LatentPolicy):
         return x.reshape(z.shape).cpu().numpy()
 
 
-class _eval:  # noqa: N801 - used as a context manager
-    """Puts modules in eval mode for a block and restores their training flags after."""
+@contextmanager
+def _mode(*modules: nn.Module, training: bool) -> Iterator[None]:
+    """`modules` in train / eval mode for a block, every submodule's own flag restored after.
 
-    def __init__(self, *modules: nn.Module) -> None:
-        self.modules = modules
-        self.flags: list[bool] = []
-
-    def __enter__(self) -> None:
-        self.flags = [m.training for m in self.modules]
-        for m in self.modules:
-            m.eval()
-
-    def __exit__(self, *exc: object) -> None:
-        for m, flag in zip(self.modules, self.flags, strict=True):
-            m.train(flag)
+    Restoring only the top modules' flags would reset a submodule the caller had set apart.
+    """
+    every = [sub for m in modules for sub in m.modules()]
+    flags = [sub.training for sub in every]
+    for m in modules:
+        m.train(training)
+    try:
+        yield
+    finally:
+        for sub, flag in zip(every, flags, strict=True):
+            sub.training = flag
 
 
 def pretrain_flow(
@@ -798,28 +799,23 @@ def pretrain_flow(
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     b = min(int(batch_size), len(a))
     losses: list[float] = []
-    modules = (policy.velocity, policy.encoder)
-    flags = [m.training for m in modules]
-    with torch.random.fork_rng(devices=[]):
+    with (
+        torch.random.fork_rng(devices=[]),
+        _mode(policy.velocity, policy.encoder, training=True),
+    ):
         torch.manual_seed(seed)
-        for m in modules:
-            m.train()
-        try:
-            for step in range(int(steps)):
-                idx = torch.randint(0, len(a), (b,)).to(policy.device)
-                target_a = a[idx]
-                eps = torch.randn(target_a.shape).to(policy.device)
-                t = torch.rand(b).to(policy.device)
-                x_t = t[:, None, None] * target_a + (1.0 - t[:, None, None]) * eps
-                pred = policy.velocity(t, policy._encode(s[idx]), x_t)
-                loss = torch.mean((pred - (target_a - eps)) ** 2)
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                losses.append(float(loss.detach()))
-                if callback is not None:
-                    callback(step, losses[-1])
-        finally:
-            for m, flag in zip(modules, flags, strict=True):
-                m.train(flag)
+        for step in range(steps):
+            idx = torch.randint(0, len(a), (b,)).to(policy.device)
+            target_a = a[idx]
+            eps = torch.randn(target_a.shape).to(policy.device)
+            t = torch.rand(b).to(policy.device)
+            x_t = t[:, None, None] * target_a + (1.0 - t[:, None, None]) * eps
+            pred = policy.velocity(t, policy._encode(s[idx]), x_t)
+            loss = torch.mean((pred - (target_a - eps)) ** 2)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            if callback is not None:
+                callback(step, losses[-1])
     return losses
