@@ -536,4 +536,27 @@ mod tests {
         let dup = status_of(DiceError::AlreadyExists("agent_id: \"a\"".into()));
         assert_eq!(dup.code(), Code::AlreadyExists);
     }
+
+    #[tokio::test]
+    async fn accepted_connections_have_nagle_off() {
+        use tokio_stream::StreamExt;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let client = tokio::spawn(tokio::net::TcpStream::connect(addr));
+        let mut accepted = incoming(listener);
+        let stream = accepted
+            .next()
+            .await
+            .expect("a connection")
+            .expect("accepted");
+        assert!(
+            stream.nodelay().unwrap(),
+            "TCP_NODELAY on the server's side"
+        );
+        let own = client.await.unwrap().unwrap();
+        assert!(
+            !own.nodelay().unwrap(),
+            "a plain tokio socket has Nagle on: the test can fail"
+        );
+    }
 }
