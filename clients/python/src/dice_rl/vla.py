@@ -68,6 +68,7 @@ __all__ = [
     "VlaRunner",
     "act_kwargs",
     "check_policy",
+    "check_training",
     "demo_chunks",
     "demo_episodes",
     "evaluate_episodes",
@@ -749,6 +750,31 @@ def _mode(*modules: nn.Module, training: bool) -> Iterator[None]:
             sub.training = flag
 
 
+def check_training(
+    steps: int, batch_size: int, obs: torch.Tensor, chunks: torch.Tensor, want: tuple[int, int]
+) -> None:
+    """The checks of a flow pretraining call (`pretrain_flow`, `vla_pi0.pretrain_pi0`).
+
+    Raises:
+        ValueError: `steps` < 0 or `batch_size` < 1 (or not integers), no `obs` rows,
+            `chunks` not [N, horizon, act_dim] = `(N, *want)` for the N rows, or non-finite
+            values; the message names the argument.
+    """
+    for name, value, low in (("steps", steps, 0), ("batch_size", batch_size, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+    n = len(obs)
+    if n == 0:
+        raise ValueError("obs: expected at least one row, got none")
+    if chunks.ndim != 3 or tuple(chunks.shape[1:]) != want or len(chunks) != n:
+        raise ValueError(
+            f"action_chunks: expected shape ({n}, {want[0]}, {want[1]}) (one chunk per "
+            f"observation), got {tuple(chunks.shape)}"
+        )
+    if not (torch.isfinite(chunks).all() and torch.isfinite(obs).all()):
+        raise ValueError("obs / action_chunks: expected finite values")
+
+
 def pretrain_flow(
     policy: TorchFlowPolicy,
     obs: npt.ArrayLike,
@@ -781,21 +807,9 @@ def pretrain_flow(
     Returns:
         The loss of every step.
     """
-    for name, value, low in (("steps", steps, 0), ("batch_size", batch_size, 1)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
     s = policy._tensor(obs)
     a = policy._tensor(action_chunks)
-    want = (policy.horizon, policy.act_dim)
-    if len(s) == 0:
-        raise ValueError("obs: expected at least one row, got none")
-    if a.ndim != 3 or a.shape[1:] != want or len(a) != len(s):
-        raise ValueError(
-            f"action_chunks: expected shape ({len(s)}, {want[0]}, {want[1]}) (one chunk per "
-            f"observation), got {tuple(a.shape)}"
-        )
-    if not (torch.isfinite(a).all() and torch.isfinite(s).all()):
-        raise ValueError("obs / action_chunks: expected finite values")
+    check_training(steps, batch_size, s, a, (policy.horizon, policy.act_dim))
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     b = min(int(batch_size), len(a))
     losses: list[float] = []

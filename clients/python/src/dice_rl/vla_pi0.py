@@ -82,7 +82,7 @@ except ModuleNotFoundError as _err:
         name=_err.name,
     ) from _err
 
-from dice_rl.vla import LatentPolicy  # noqa: E402 - after the friendlier import error
+from dice_rl.vla import LatentPolicy, check_training  # noqa: E402 - after the import error
 
 __all__ = ["VOCAB_SIZE", "PackedObservation", "PiZeroPolicy", "pretrain_pi0", "tokenize"]
 
@@ -414,21 +414,10 @@ def pretrain_pi0(
     Returns:
         The loss of every step.
     """
-    for name, value, low in (("steps", steps, 0), ("batch_size", batch_size, 1)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
     rows = policy._check_obs(obs)  # batches become the model's inputs step by step
     a = torch.from_numpy(np.array(action_chunks, dtype=np.float32)).to(policy.device)
-    n, want = len(rows), (policy.horizon, policy.act_dim)
-    if n == 0:
-        raise ValueError("obs: expected at least one row, got none")
-    if a.ndim != 3 or tuple(a.shape[1:]) != want or len(a) != n:
-        raise ValueError(
-            f"action_chunks: expected shape ({n}, {want[0]}, {want[1]}) (one chunk per "
-            f"observation), got {tuple(a.shape)}"
-        )
-    if not (torch.isfinite(a).all() and np.isfinite(rows).all()):
-        raise ValueError("obs / action_chunks: expected finite values")
+    check_training(steps, batch_size, torch.from_numpy(rows), a, (policy.horizon, policy.act_dim))
+    n = len(rows)
     opt = torch.optim.Adam([p for p in policy.model.parameters() if p.requires_grad], lr=lr)
     b = min(batch_size, n)
     losses: list[float] = []
