@@ -45,6 +45,17 @@ impl Camera {
 /// `[rows, H, W, C]` back to back. For `ActRequest.images` (one row per `obs` row) and
 /// `Episode.images` (T + 1 rows).
 pub fn image_map(cameras: &[Camera], views: &[&[u8]], rows: usize) -> Result<pb::TensorMap> {
+    check_views(cameras, views, rows)?;
+    let mut tensors = HashMap::with_capacity(cameras.len());
+    for (cam, data) in cameras.iter().zip(views) {
+        let [h, w, c] = cam.shape.map(|d| d as i64);
+        tensors.insert(cam.name.clone(), u8_tensor(data, &[rows as i64, h, w, c]));
+    }
+    Ok(pb::TensorMap { tensors })
+}
+
+/// Checks that `views` holds `rows` images of each camera, in `cameras` order.
+fn check_views(cameras: &[Camera], views: &[&[u8]], rows: usize) -> Result<()> {
     if views.len() != cameras.len() {
         return Err(ClientError::InvalidInput(format!(
             "images: expected one array per camera ({}), got {}",
@@ -52,7 +63,6 @@ pub fn image_map(cameras: &[Camera], views: &[&[u8]], rows: usize) -> Result<pb:
             views.len()
         )));
     }
-    let mut tensors = HashMap::with_capacity(cameras.len());
     for (cam, data) in cameras.iter().zip(views) {
         if data.len() != rows * cam.bytes() {
             return Err(ClientError::InvalidInput(format!(
@@ -63,10 +73,8 @@ pub fn image_map(cameras: &[Camera], views: &[&[u8]], rows: usize) -> Result<pb:
                 data.len()
             )));
         }
-        let [h, w, c] = cam.shape.map(|d| d as i64);
-        tensors.insert(cam.name.clone(), u8_tensor(data, &[rows as i64, h, w, c]));
     }
-    Ok(pb::TensorMap { tensors })
+    Ok(())
 }
 
 /// N environment steps, possibly from several environments, in the column layout of
@@ -138,6 +146,12 @@ impl Transitions {
                 "images: these transitions have no cameras (Transitions::with_cameras)".into(),
             ));
         };
+        let cams = self.cameras.len();
+        if self.images.len() != cams || self.final_images.len() != cams {
+            return Err(ClientError::InvalidInput(format!(
+                "images: expected one buffer per camera ({cams}) in images and final_images"
+            )));
+        }
         if self.images[0].len() != i * first.bytes() {
             return Err(ClientError::InvalidInput(format!(
                 "images: step {i} has them already, or an earlier step has none"
@@ -152,9 +166,9 @@ impl Transitions {
             )));
         }
         // Checked in full before anything is kept.
-        image_map(&self.cameras, views, 1)?;
+        check_views(&self.cameras, views, 1)?;
         if let Some(f) = final_views {
-            image_map(&self.cameras, f, 1)?;
+            check_views(&self.cameras, f, 1)?;
         }
         for (c, view) in views.iter().enumerate() {
             self.images[c].extend_from_slice(view);
