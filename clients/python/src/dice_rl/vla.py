@@ -73,10 +73,12 @@ __all__ = [
     "demo_episodes",
     "evaluate_episodes",
     "external_overrides",
+    "fit",
     "pretrain_flow",
     "proposal_cache",
     "propose",
     "push",
+    "train_mode",
     "upload_demos",
 ]
 
@@ -709,7 +711,7 @@ class TorchFlowPolicy(LatentPolicy):
 
     def embed(self, obs: npt.ArrayLike) -> F32:
         """`encoder(obs)`: raw observations [S, ...] -> float32 [S, latent_dim]."""
-        with torch.no_grad(), _mode(self.velocity, self.encoder, training=False):
+        with torch.no_grad(), train_mode(self.velocity, self.encoder, training=False):
             return self._encode(self._tensor(obs)).cpu().numpy()
 
     def sample(self, obs: npt.ArrayLike, noise: npt.ArrayLike) -> F32:
@@ -723,7 +725,7 @@ class TorchFlowPolicy(LatentPolicy):
                 f"x K x horizon x act_dim), got {z.shape}"
             )
         s, k = z.shape[:2]
-        with torch.no_grad(), _mode(self.velocity, self.encoder, training=False):
+        with torch.no_grad(), train_mode(self.velocity, self.encoder, training=False):
             cond = self._encode(self._tensor(rows)).repeat_interleave(k, dim=0)
             x = self._tensor(z).reshape(s * k, *want)
             dt = 1.0 / self.steps
@@ -734,7 +736,7 @@ class TorchFlowPolicy(LatentPolicy):
 
 
 @contextmanager
-def _mode(*modules: nn.Module, training: bool) -> Iterator[None]:
+def train_mode(*modules: nn.Module, training: bool) -> Iterator[None]:
     """`modules` in train / eval mode for a block, every submodule's own flag restored after.
 
     Restoring only the top modules' flags would reset a submodule the caller had set apart.
@@ -810,26 +812,54 @@ def pretrain_flow(
     s = policy._tensor(obs)
     a = policy._tensor(action_chunks)
     check_training(steps, batch_size, s, a, (policy.horizon, policy.act_dim))
-    opt = torch.optim.Adam(policy.parameters(), lr=lr)
-    b = min(int(batch_size), len(a))
+
+    def loss(idx: torch.Tensor) -> torch.Tensor:
+        idx = idx.to(policy.device)
+        target_a = a[idx]
+        eps = torch.randn(target_a.shape).to(policy.device)
+        t = torch.rand(len(idx)).to(policy.device)
+        x_t = t[:, None, None] * target_a + (1.0 - t[:, None, None]) * eps
+        pred = policy.velocity(t, policy._encode(s[idx]), x_t)
+        return torch.mean((pred - (target_a - eps)) ** 2)
+
+    with train_mode(policy.velocity, policy.encoder, training=True):
+        return fit(policy.parameters(), loss, len(a), steps=steps, lr=lr,
+                   batch_size=batch_size, seed=seed, callback=callback)  # fmt: skip
+
+
+def fit(
+    params: Iterable[nn.Parameter],
+    loss: Callable[[torch.Tensor], torch.Tensor],
+    rows: int,
+    *,
+    steps: int,
+    lr: float,
+    batch_size: int,
+    seed: int,
+    callback: Callable[[int, float], None] | None = None,
+    devices: Sequence[int] = (),
+) -> list[float]:
+    """Adam on `params` for `steps` steps, each on `loss(idx)` of a batch of row indices.
+
+    Each step draws `min(batch_size, rows)` indices in `[0, rows)` (CPU, uniform with
+    replacement), then calls `loss` (which may draw more). Every draw happens under
+    `torch.manual_seed(seed)` with the caller's CPU random state, and that of the CUDA
+    `devices`, restored after: the loop of `pretrain_flow` and `vla_pi0.pretrain_pi0`.
+
+    Returns:
+        The loss of every step (`callback(step, loss)` is called after each).
+    """
+    opt = torch.optim.Adam(list(params), lr=lr)
+    b = min(batch_size, rows)
     losses: list[float] = []
-    with (
-        torch.random.fork_rng(devices=[]),
-        _mode(policy.velocity, policy.encoder, training=True),
-    ):
+    with torch.random.fork_rng(devices=list(devices)):
         torch.manual_seed(seed)
         for step in range(steps):
-            idx = torch.randint(0, len(a), (b,)).to(policy.device)
-            target_a = a[idx]
-            eps = torch.randn(target_a.shape).to(policy.device)
-            t = torch.rand(b).to(policy.device)
-            x_t = t[:, None, None] * target_a + (1.0 - t[:, None, None]) * eps
-            pred = policy.velocity(t, policy._encode(s[idx]), x_t)
-            loss = torch.mean((pred - (target_a - eps)) ** 2)
+            value = loss(torch.randint(0, rows, (b,)))
             opt.zero_grad()
-            loss.backward()
+            value.backward()
             opt.step()
-            losses.append(float(loss.detach()))
+            losses.append(float(value.detach()))
             if callback is not None:
                 callback(step, losses[-1])
     return losses

@@ -63,7 +63,7 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
 import gymnasium as gym
@@ -82,7 +82,12 @@ except ModuleNotFoundError as _err:
         name=_err.name,
     ) from _err
 
-from dice_rl.vla import LatentPolicy, check_training  # noqa: E402 - after the import error
+from dice_rl.vla import (  # noqa: E402 - after the friendlier import error
+    LatentPolicy,
+    check_training,
+    fit,
+    train_mode,
+)
 
 __all__ = ["VOCAB_SIZE", "PackedObservation", "PiZeroPolicy", "pretrain_pi0", "tokenize"]
 
@@ -355,21 +360,8 @@ class PiZeroPolicy(LatentPolicy):
     def _repeat(tensors: Sequence[torch.Tensor], k: int) -> tuple[torch.Tensor, ...]:
         return tuple(t.repeat_interleave(k, dim=0) for t in tensors)
 
-    @contextmanager
-    def _eval(self) -> Iterator[None]:
-        with self._mode(training=False):
-            yield
-
-    @contextmanager
-    def _mode(self, *, training: bool) -> Iterator[None]:
-        """The model in train / eval mode for a block, every module's flag restored after."""
-        flags = [m.training for m in self.model.modules()]
-        self.model.train(training)
-        try:
-            yield
-        finally:
-            for m, flag in zip(self.model.modules(), flags, strict=True):
-                m.train(flag)
+    def _eval(self) -> AbstractContextManager[None]:
+        return train_mode(self.model, training=False)
 
 
 def pretrain_pi0(
@@ -417,30 +409,23 @@ def pretrain_pi0(
     rows = policy._check_obs(obs)  # batches become the model's inputs step by step
     a = torch.from_numpy(np.array(action_chunks, dtype=np.float32)).to(policy.device)
     check_training(steps, batch_size, torch.from_numpy(rows), a, (policy.horizon, policy.act_dim))
-    n = len(rows)
-    opt = torch.optim.Adam([p for p in policy.model.parameters() if p.requires_grad], lr=lr)
-    b = min(batch_size, n)
-    losses: list[float] = []
+
+    def loss(idx: torch.Tensor) -> torch.Tensor:
+        images, tokens, state = policy.inputs(rows[idx.numpy()])
+        value, _ = policy.model(
+            images, tokens, state, a[idx.to(policy.device)], return_language_loss=False
+        )
+        return value
+
     # The package draws its noise and times on the model's device: fork that generator too.
     dev = policy.device
     devices: list[int] = []
     if dev.type == "cuda":
         devices = [torch.cuda.current_device() if dev.index is None else dev.index]
-    with torch.random.fork_rng(devices=devices), policy._mode(training=True):
-        torch.manual_seed(seed)
-        for step in range(steps):
-            idx = torch.randint(0, n, (b,))
-            images, tokens, state = policy.inputs(rows[idx.numpy()])
-            loss, _ = policy.model(
-                images, tokens, state, a[idx.to(policy.device)], return_language_loss=False
-            )
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-            if callback is not None:
-                callback(step, losses[-1])
-    return losses
+    params = [p for p in policy.model.parameters() if p.requires_grad]
+    with train_mode(policy.model, training=True):
+        return fit(params, loss, len(rows), steps=steps, lr=lr, batch_size=batch_size,
+                   seed=seed, callback=callback, devices=devices)  # fmt: skip
 
 
 @contextmanager
