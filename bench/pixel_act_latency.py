@@ -49,7 +49,6 @@ Prints a markdown table and, as the last line, one JSON object with every number
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
 import platform
@@ -63,7 +62,8 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from vla_latency import WARMUP_CALLS, Clients
+from vla_latency import WARMUP_CALLS, Clients, emit
+from vla_latency import dist as vla_dist
 
 TASK = "robosuite/lift"
 ACT_DIM, HORIZON = 7, 4  # robosuite Lift: OSC_POSE + gripper, chunks of 4 steps
@@ -242,16 +242,9 @@ def n_clients(n: int) -> str:
     return f"{n} client{'s' * (n != 1)}"
 
 
-def dist(x: Sequence[float] | np.ndarray, scale: float = 1e3) -> dict[str, float]:
-    """p50 / p95 / p99 / mean, times `scale` (seconds -> ms)."""
-    a = np.asarray(x, dtype=np.float64) * scale
-    p50, p95, p99 = np.percentile(a, [50, 95, 99])
-    return {
-        "p50": round(float(p50), 3),
-        "p95": round(float(p95), 3),
-        "p99": round(float(p99), 3),
-        "mean": round(float(a.mean()), 3),
-    }
+def dist(x: Sequence[float] | np.ndarray) -> dict[str, float]:
+    """p50 / p95 / p99 / mean in ms of seconds `x`."""
+    return vla_dist(x, q=(50, 95, 99))
 
 
 def summarise(
@@ -462,11 +455,7 @@ def main(argv: list[str] | None = None) -> int:
             + ", ".join(f"{k} {v}x" for k, v in r.items())
         )
     print()
-    line = json.dumps(result)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(line)
+    emit(result, args.out)
     return 0
 
 

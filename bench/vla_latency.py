@@ -278,16 +278,23 @@ def make_agent(
 # -- statistics and the table ----------------------------------------------------------
 
 
-def dist(x: Sequence[float] | np.ndarray, scale: float = 1e3) -> dict[str, float]:
-    """p50 / p90 / p99 / mean, times `scale` (seconds -> ms)."""
+def dist(
+    x: Sequence[float] | np.ndarray, scale: float = 1e3, q: Sequence[int] = (50, 90, 99)
+) -> dict[str, float]:
+    """The percentiles `q` (`p50`, `p90`, ...) and the mean, times `scale` (s -> ms)."""
     a = np.asarray(x, dtype=np.float64) * scale
-    p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {
-        "p50": round(float(p50), 3),
-        "p90": round(float(p90), 3),
-        "p99": round(float(p99), 3),
-        "mean": round(float(a.mean()), 3),
+    out = {
+        f"p{p}": round(float(v), 3) for p, v in zip(q, np.percentile(a, q), strict=True)
     }
+    return {**out, "mean": round(float(a.mean()), 3)}
+
+
+def emit(result: dict[str, Any], out: Path | None) -> None:
+    """Prints `result` as the last line, one JSON object; also to `out`, indented."""
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result))
 
 
 def summarise(
@@ -504,11 +511,7 @@ def main(argv: list[str] | None = None) -> int:
                 + ", ".join(f"{k} {v}x" for k, v in r.items())
             )
     print()
-    line = json.dumps(result)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(line)
+    emit(result, args.out)
     return 0
 
 
