@@ -15,8 +15,9 @@
 #   - torch 2.15.0 (the project venv's, and the `dice` binary's libtorch);
 #   - the `dice_rl` client package without extras (editable).
 #
-# About 6.4 GB on disk (torch and its CUDA wheels); about 2 min cold, mostly pip
-# fetching torch, seconds when present. Idempotent: a venv that already has the pinned
+# About 1.3 GB on disk of its own: torch 2.15.0 and its CUDA wheels are hard links to the
+# project venv's (scripts/share_dists.py; 6.4 GB and a 3 GB download without one). Seconds
+# when present. Idempotent: a venv that already has the pinned
 # packages is only re-linked to the checkout's dice_rl.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -35,6 +36,13 @@ has() { # has DIST VERSION: the venv holds exactly that version
   "$VENV/bin/python" -c "import importlib.metadata as m, sys; sys.exit(m.version('$1') != '$2')" \
     2>/dev/null
 }
+# torch and its CUDA wheels come from the project venv as hard links when it has the same
+# torch (5 GB shared instead of a 3 GB download and 5 GB more on disk).
+if ! has torch 2.15.0 && [ -x .venv/bin/python ] \
+  && .venv/bin/python -c "import importlib.metadata as m, sys; sys.exit(m.version('torch') != '2.15.0')" 2>/dev/null; then
+  .venv/bin/python scripts/share_dists.py torch \
+    --to "$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+fi
 if ! has pi-zero-pytorch 0.5.17 || ! has adam-atan2-pytorch 0.4.1 || ! has torch 2.15.0; then
   "$VENV/bin/pip" install --quiet "${PI0[@]}"
 fi

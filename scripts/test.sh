@@ -10,9 +10,11 @@ bash scripts/setup.sh
 bash scripts/setup_libero.sh
 export DICE_REQUIRE_LIBERO=1
 # pi-zero-pytorch and openpi-client (numpy 2) in `.venv-vla` for tests/python/test_vla_pi0.py:
-# about 2 min cold (6.4 GB, mostly torch's CUDA wheels), 10 s when present.
+# about 1 min cold (1.3 GB; torch is linked from the project venv), 10 s when present.
 bash scripts/setup_vla.sh
 export DICE_REQUIRE_VLA=1
+# The disk left once everything is installed (a CI machine ran out of it once).
+df -h . | tail -1
 
 export PATH="$PWD/.venv/bin:$PATH"
 export LIBTORCH_USE_PYTORCH=1
@@ -30,7 +32,7 @@ cargo test --release --locked -- --test-threads=2
 ruff check clients/python tests/python bench scripts
 ruff format --check clients/python tests/python bench scripts
 # The platform wheel (the package + `dice`) in a fresh venv, outside the checkout: about
-# 2-3.5 min, mostly pip fetching torch==2.15.0 and its CUDA wheels (~3 GB) again.
+# 30 s (torch==2.15.0 and its CUDA wheels are linked in from the project venv).
 bash scripts/test_wheel.sh
 # pytest exits 5 when it collects nothing: that is a broken suite here, not a pass.
 status=0

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The platform wheel end to end, as a user without a checkout gets it: builds it from the
 # release binary (scripts/build_wheel.py, no cargo run), installs it into a fresh venv in a
-# temporary folder (pip resolves torch==2.15.0 and the other requirements from the index,
-# or from pip's cache after the first time), then, from that folder, with no DICE_BIN, no
+# temporary folder (pip resolves the requirements from the index; torch==2.15.0 and its
+# CUDA wheels, which a user's pip fetches the same way, are hard links to the project
+# venv's: scripts/share_dists.py), then, from that folder, with no DICE_BIN, no
 # CARGO_TARGET_DIR, no user site-packages and nothing of the checkout on PATH or
 # PYTHONPATH: the `dice` command (`dice demos`), `dice_rl.launch_server()` from the
 # installed package, a builtin agent, the demos uploaded, a short pretraining, act; and the
@@ -10,8 +11,8 @@
 #
 #   bash scripts/test_wheel.sh          # after scripts/setup.sh (the binary and patchelf)
 #
-# Disk: about 5 GB in the temporary venv (torch and its CUDA wheels), removed at the end,
-# plus pip's cache of the downloads. Time: the install dominates (see the timings printed).
+# Disk: about 1 GB of its own in the temporary venv, removed at the end (8 GB at its peak
+# with torch fetched anew). Time: the install dominates (see the timings printed).
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 build_py=${BUILD_PYTHON:-$repo/.venv/bin/python}
@@ -25,6 +26,8 @@ echo "test_wheel: built $(basename "$wheel") ($(du -h "$wheel" | cut -f1))"
 # Everything below runs as a user would: from the temporary folder, a clean environment.
 cd "$work"
 "$build_py" -m venv "$work/venv"
+"$build_py" "$repo/scripts/share_dists.py" torch \
+  --to "$("$work/venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
 run() {
   env -u DICE_BIN -u CARGO_TARGET_DIR -u PYTHONPATH -u PYTHONHOME -u VIRTUAL_ENV \
     -u LD_LIBRARY_PATH -u DICE_TOKEN -u DICE_TLS_CA -u DICE_TLS_CERT -u DICE_TLS_KEY \
