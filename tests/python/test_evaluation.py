@@ -93,3 +93,27 @@ def test_a_wrong_action_space_is_refused() -> None:
             evaluation.evaluate_episodes(agent, envs, "best_of_n", 1)  # type: ignore[arg-type]
     finally:
         envs.close()
+
+
+def test_the_sign_test_is_exact_and_two_sided() -> None:
+    # Small cases by hand: 5-0 is 2 / 2^5; 1-1 and 0-0 are no evidence either way.
+    assert evaluation.sign_test(5, 0) == evaluation.sign_test(0, 5) == pytest.approx(2 / 32)
+    assert evaluation.sign_test(1, 1) == evaluation.sign_test(0, 0) == 1.0
+    assert evaluation.sign_test(3, 1) == pytest.approx(2 * (1 + 4) / 16)
+    # The splits bench/RESULTS.md reports for the demo-ratio lever.
+    assert round(evaluation.sign_test(51, 34), 2) == 0.08
+    assert round(evaluation.sign_test(56, 35), 3) == 0.035
+    assert round(evaluation.sign_test(155, 107), 3) == 0.004
+    with pytest.raises(ValueError, match="won and lost"):
+        evaluation.sign_test(-1, 3)
+
+
+def test_paired_counts_the_episodes_each_side_alone_solved() -> None:
+    prior = [1, 0, 0, 1, 0, 1, 1, 0]
+    tuned = [1, 1, 1, 0, 0, 1]  # a shorter evaluation: the first 6 episodes
+    vs = evaluation.paired(prior, tuned)
+    assert (vs.episodes, vs.won, vs.lost) == (6, 2, 1)
+    assert (vs.a, vs.b) == (pytest.approx(3 / 6), pytest.approx(4 / 6))
+    assert vs.p == evaluation.sign_test(2, 1)
+    with pytest.raises(ValueError, match="no episodes"):
+        evaluation.paired([], [1])

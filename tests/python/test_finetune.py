@@ -23,9 +23,10 @@ from dice_rl import finetune as ft
 from dice_rl import tasks
 from dice_rl.cli import build_parser, main
 from dice_rl.client import Agent, format_overrides
+from dice_rl.evaluation import paired
 from dice_rl.tb import read_scalars
 
-from conftest import RECORD_FIELDS, decode_mp4, dice_binary, start_server
+from conftest import RECORD_FIELDS, REPO, decode_mp4, dice_binary, start_server
 
 SUMMARY = {"task", "prior_success", "finetuned_success", "env_steps", "grad_steps", "wall_s"}
 
@@ -185,6 +186,29 @@ def test_finetune_then_resume(
     assert (state["checkpoint"], state["env_steps"]) == (summary["checkpoint"], 160)
     assert (state["preset"], state["config_hash"]) == ("lift+cpu-small", config_hash)
     assert "pretrained 30 steps" in (out / "log.txt").read_text()
+    # Per-episode outcomes: every evaluation's, the prior's on the longer one's episodes,
+    # and the summary's paired comparison of the last with the prior.
+    for r in first:
+        assert len(r["outcomes"]) == r["eval_episodes"] and set(r["outcomes"]) <= {0, 1}
+        assert sum(r["outcomes"]) / r["eval_episodes"] == pytest.approx(r["success"])
+    assert (
+        len(state["prior_outcomes"]) == 3 and state["finetuned_outcomes"] == first[-1]["outcomes"]
+    )
+    assert sum(state["prior_outcomes"][:2]) / 2 == pytest.approx(state["prior_success"])
+    vs = paired(state["prior_outcomes"], first[-1]["outcomes"])
+    assert (summary["won_vs_prior"], summary["lost_vs_prior"]) == (vs.won, vs.lost)
+    assert summary["sign_test_p"] == vs.p
+    assert f"{vs.won} won, {vs.lost} lost" in (out / "log.txt").read_text()
+    table = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "paired.py"), "--b", str(out), str(out),
+         "--out", str(tmp_path / "paired.json")],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    rows = json.loads((tmp_path / "paired.json").read_text())
+    assert [(r["won"], r["lost"], r["env_steps"]) for r in rows["rows"]] == [
+        (vs.won, vs.lost, 160)
+    ] * 2
+    assert rows["pooled"]["won"] == 2 * vs.won and "| pooled |" in table
 
     # --video 1: the first episode of the prior's evaluation and of each later one.
     videos = sorted((out / "videos").iterdir())

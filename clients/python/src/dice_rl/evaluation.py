@@ -5,7 +5,8 @@ Episode i starts from `reset(seed=seed + i)`, and the latents of its c-th act ca
 of a seed. So an episode's outcome does not depend on how many envs evaluate, which env
 runs it, or which other episodes share its act calls: an evaluation of 300 episodes
 contains the one of 100, and the prior and the finetuned policy meet the same starts and
-the same latents.
+the same latents. `paired` compares two such evaluations episode by episode (episodes
+won and lost, an exact sign test).
 
 Episodes are handed to envs as they free up: an env whose episode ended (termination,
 truncation or the success step) gets the next unstarted episode at once, by a seeded reset
@@ -31,7 +32,9 @@ Example:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -42,10 +45,69 @@ from dice_rl.client import ActMode, Agent
 from dice_rl.gym import observation_layout
 from dice_rl.success import step_success
 
-__all__ = ["EVAL_SEED", "episode_noise", "evaluate_episodes", "evaluate_recorded"]
+__all__ = [
+    "EVAL_SEED",
+    "Paired",
+    "episode_noise",
+    "evaluate_episodes",
+    "evaluate_recorded",
+    "paired",
+    "sign_test",
+]
 
 EVAL_SEED = 1_000_000
 """Evaluation episode i starts from seed EVAL_SEED + i."""
+
+
+def sign_test(won: int, lost: int) -> float:
+    """The exact two-sided sign test of `won` against `lost` discordant episodes.
+
+    Returns the chance of a split at least this uneven if each discordant episode went
+    either way with probability 1/2 (1.0 with none).
+    """
+    if won < 0 or lost < 0:
+        raise ValueError(f"won and lost must be >= 0, got {won} and {lost}")
+    n = won + lost
+    tail = sum(math.comb(n, i) for i in range(min(won, lost) + 1))
+    return min(1.0, 2.0 * tail / 2.0**n)
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Two policies' outcomes on the same episodes.
+
+    Attributes:
+        episodes: Episodes compared (the first `episodes` of each).
+        a: Success rate of the first over those episodes.
+        b: Success rate of the second.
+        won: Episodes the second succeeded on and the first failed.
+        lost: Episodes the first succeeded on and the second failed.
+        p: `sign_test(won, lost)`.
+    """
+
+    episodes: int
+    a: float
+    b: float
+    won: int
+    lost: int
+    p: float
+
+
+def paired(a: npt.ArrayLike, b: npt.ArrayLike) -> Paired:
+    """Compares `b` against `a`, per-episode outcomes (0/1) of the same seeded episodes.
+
+    The longer one is cut to the shorter: episode i is the same start and latents in every
+    evaluation (`evaluate_episodes`), so 300 episodes contain the 100.
+    """
+    x, y = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    if x.ndim != 1 or y.ndim != 1:
+        raise ValueError(f"outcomes must be 1-D, got shapes {x.shape} and {y.shape}")
+    n = min(len(x), len(y))
+    if n == 0:
+        raise ValueError("no episodes to compare")
+    x, y = x[:n], y[:n]
+    won, lost = int(np.sum(y & ~x)), int(np.sum(x & ~y))
+    return Paired(n, float(x.mean()), float(y.mean()), won, lost, sign_test(won, lost))
 
 
 def episode_noise(

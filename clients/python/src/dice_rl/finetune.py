@@ -7,7 +7,11 @@ pretrain -> the prior's success on fixed seeds -> background training on, then u
 point; training paused, the policy (best-of-N) evaluated on the same seeds as the prior
 (`--final-eval-episodes` at the last point, `--eval-episodes` elsewhere), a record appended
 to `OUT/metrics.jsonl`, a checkpoint saved, `OUT/state.json` and `OUT/curve.png`
-rewritten. The last line on stdout is one JSON summary.
+rewritten. The last line on stdout is one JSON summary; every evaluation's per-episode
+outcomes are kept (`outcomes` in each record, `prior_outcomes` in `state.json`), so the
+summary gives the last evaluation's episodes won and lost against the prior on the same
+episodes with an exact sign test, and two runs compare episode by episode
+(`bench/paired.py`).
 
 With `--ray auto|local|ADDRESS`, the training envs are `--workers` Ray actors of one env
 each (`dice_rl.ray.WorkerPool`, pushing to the same server) instead of the subprocess vector
@@ -107,7 +111,7 @@ from dice_rl._proto.dice.v1 import agent_pb2
 from dice_rl.client import ActMode, Agent, format_overrides
 from dice_rl.credentials import Credentials
 from dice_rl.demos import Episode, load_episodes, save_episodes
-from dice_rl.evaluation import EVAL_SEED, evaluate_episodes, evaluate_recorded
+from dice_rl.evaluation import EVAL_SEED, evaluate_episodes, evaluate_recorded, paired
 from dice_rl.expert_rollout import rollout, rollout_images
 from dice_rl.gym import VectorRunner
 from dice_rl.server import Server, launch_server
@@ -197,7 +201,8 @@ _STATE_KEYS = (
     "task", "obs", "seed", "eval_episodes", "final_eval_episodes", "prior_success",
     "prior_success_final", "env_steps", "grad_steps", "finetuned_success", "preset",
     "config_hash", "demos", "demo_noise", "segments", "prior_checkpoints", "prior_step",
-    "checkpoint", "checkpoint_path", "wall_s", "render_effects",
+    "checkpoint", "checkpoint_path", "wall_s", "render_effects", "prior_outcomes",
+    "finetuned_outcomes",
 )  # fmt: skip
 _STATE_KEYS_REQUIRED = ("task", "seed", "eval_episodes", "prior_success", "env_steps", "checkpoint")
 
@@ -233,6 +238,10 @@ class RunState:
         checkpoint: Name of the last checkpoint.
         checkpoint_path: Its path on the server.
         wall_s: Wall seconds over all invocations, at the last checkpoint.
+        prior_outcomes: The prior's per-episode outcomes (1 success, 0 failure) on the
+            evaluation episodes 0, 1, ... (as many as the larger of the two evaluations).
+        finetuned_outcomes: The policy's per-episode outcomes at the last evaluation, on
+            the same episodes.
         extra: Keys of the file this version does not know, kept as read.
     """
 
@@ -257,6 +266,8 @@ class RunState:
     wall_s: float = 0.0
     obs: str | None = None
     render_effects: bool | None = None
+    prior_outcomes: list[int] | None = None
+    finetuned_outcomes: list[int] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -1014,6 +1025,7 @@ def run(args: argparse.Namespace) -> int:
                 demo_noise=None if args.demos else args.demo_noise, segments=segments,
                 prior_checkpoints=checkpoints,
                 prior_step=next((c["step"] for c in checkpoints if c["chosen"]), p.chosen_step),
+                prior_outcomes=outcomes.astype(int).tolist(),
             )  # fmt: skip
             _checkpoint(agent, state, inv)
         _finetune(inv, state, agent, train_envs, eval_envs, videos, board, pixels)
@@ -1047,6 +1059,9 @@ def run(args: argparse.Namespace) -> int:
         "out": os.fspath(out),
         "checkpoint": state.checkpoint,
     }
+    if state.prior_outcomes and state.finetuned_outcomes:
+        vs = paired(state.prior_outcomes, state.finetuned_outcomes)
+        summary.update(won_vs_prior=vs.won, lost_vs_prior=vs.lost, sign_test_p=vs.p)
     print(json.dumps(summary), flush=True)
     return 0
 
@@ -1135,6 +1150,7 @@ def _finetune(
             prior_here = state.prior_success_final if last else None
             prior_here = state.prior_success if prior_here is None else prior_here
             state.env_steps, state.finetuned_success = done, success
+            state.finetuned_outcomes = outcomes.astype(int).tolist()
             counters = _checkpoint(agent, state, inv)
             # Means over the learner's last 100 gradient steps (filter rate, residual RMS, Q).
             learner = {k: round(v, 6) for k, v in sorted(agent.stats().losses.items())}
@@ -1148,6 +1164,7 @@ def _finetune(
                 "checkpoint": state.checkpoint, "demos": state.demos,
                 "demo_noise": state.demo_noise, "preset": state.preset,
                 "config_hash": state.config_hash, "learner": learner,
+                "outcomes": state.finetuned_outcomes,
             }  # fmt: skip
             records.append(record)
             with (out / "metrics.jsonl").open("a") as f:
@@ -1164,6 +1181,12 @@ def _finetune(
                 f"{_fmt(learner.get('actor/filter_rate'))}, residual RMS "
                 f"{_fmt(learner.get('actor/residual_rms'))}, Q {_fmt(learner.get('q/mean'))}"
             )
+            if last and state.prior_outcomes:
+                vs = paired(state.prior_outcomes, outcomes)
+                log(
+                    f"against the prior on the same {vs.episodes} episodes: {vs.won} won, "
+                    f"{vs.lost} lost (exact sign test p = {vs.p:.2g})"
+                )
             if videos is not None:  # training is still paused
                 videos.write(done, actions, outcomes)
             if done < args.env_steps:
