@@ -364,4 +364,32 @@ mod tests {
             );
         }
     }
+
+    #[test]
+    fn a_bf16_encoder_gives_the_f32_features_to_bf16_precision() {
+        // The encoder lives in the prior's store, so `prior.precision = "bf16"` runs it in
+        // bf16 (GroupNorm statistics and the spatial softmax's sums accumulate in f32
+        // inside libtorch); its features come back f32. Emulated where the CPU has no bf16
+        // units: this checks the numbers, not the speed.
+        tch::manual_seed(0);
+        let vs = VarStore::new(Device::Cpu);
+        let enc = ImageEncoder::new(&(vs.root() / "enc"), 2, 3, 16, 16, 84);
+        let mut half_vs = VarStore::new(Device::Cpu);
+        let half = ImageEncoder::new(&(half_vs.root() / "enc"), 2, 3, 16, 16, 84);
+        half_vs.copy(&vs).unwrap();
+        half_vs.set_kind(Kind::BFloat16);
+        let views = [images(8, 96, 4), images(8, 96, 5)];
+        let mut rng = StdRng::seed_from_u64(0);
+        let f32_feats = tch::no_grad(|| enc.encode(&views, Crop::Center, &mut rng));
+        let bf16_feats = tch::no_grad(|| half.encode(&views, Crop::Center, &mut rng));
+        assert_eq!(bf16_feats.kind(), Kind::Float);
+        assert_eq!(bf16_feats.size(), f32_feats.size());
+        let err = f64::try_from((&bf16_feats - &f32_feats).abs().max()).unwrap();
+        let spread = f64::try_from(f32_feats.std(true)).unwrap();
+        assert!(spread > 1e-3, "features do not vary: std {spread}");
+        assert!(
+            err < 0.05 && err < spread,
+            "bf16 features off by {err} (f32 std {spread})"
+        );
+    }
 }
