@@ -11,6 +11,8 @@ from __future__ import annotations
 import doctest
 import functools
 import json
+import os
+import subprocess
 from pathlib import Path
 
 import gymnasium as gym
@@ -65,6 +67,33 @@ def test_recording_changes_no_outcome_and_the_videos_replay_the_episodes(
         assert fps == 20  # robosuite's control rate
         assert len(frames) == len(a) + 1  # the first observation, then one per step
         assert frames[0].shape == (64, 64, 3) and frames[0].dtype == np.uint8
+
+
+def test_videos_start_ffmpeg_without_a_fork(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # imageio-ffmpeg's default `preexec_fn` makes Python fork, and a forked child runs
+    # gRPC's fork handlers, which can kill it before ffmpeg starts (a broken pipe, seen in
+    # CI with a server's channel open). The real ffmpeg runs; the spy only records.
+    calls: list[dict] = []
+
+    class Recording(subprocess.Popen):
+        def __init__(self, *args, **kwargs) -> None:
+            calls.append(kwargs)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(subprocess, "Popen", Recording)
+    monkeypatch.delenv("IMAGEIO_FFMPEG_NO_PREVENT_SIGINT", raising=False)
+    log = ft._Log(tmp_path / "log.txt", quiet=True)
+    videos = ft._Videos("robosuite/lift", tmp_path / "videos", log, width=32, height=32)
+    action = np.zeros((3, 7), np.float32)
+    try:
+        (path,) = videos.write(0, [action], np.array([0]))
+    finally:
+        videos.close()
+    assert calls and all(kw.get("preexec_fn") is None for kw in calls), calls
+    assert len(decode_mp4(path, 32, 32)[0]) == 4
+    assert "IMAGEIO_FFMPEG_NO_PREVENT_SIGINT" not in os.environ  # restored after the write
 
 
 def test_scalar_writer_round_trip_resume_and_purge(tmp_path: Path) -> None:

@@ -96,7 +96,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -572,6 +572,28 @@ def vision_overrides(space: gym.Space[Any], pixels: tasks.PixelObs) -> dict[str,
     }
 
 
+@contextlib.contextmanager
+def _ffmpeg_without_fork() -> Iterator[None]:
+    """imageio-ffmpeg's ffmpeg children started without a `preexec_fn`, inside the block.
+
+    It starts ffmpeg with `preexec_fn=os.setpgrp` (to keep Ctrl-C from it), which makes
+    Python fork instead of vfork. With a gRPC channel open, gRPC's fork handlers then run
+    in the child, and grpcio 1.80 and later can crash it there (epoll `EBADF`, grpc/grpc
+    issue 43055) before ffmpeg starts: the write fails with a broken pipe. Its own switch,
+    `IMAGEIO_FFMPEG_NO_PREVENT_SIGINT`, drops the `preexec_fn`.
+    """
+    name = "IMAGEIO_FFMPEG_NO_PREVENT_SIGINT"
+    before = os.environ.get(name)
+    os.environ[name] = "1"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = before
+
+
 class _Videos:
     """`--video`: replays recorded evaluation episodes in one rendering env, as MP4s.
 
@@ -618,7 +640,8 @@ class _Videos:
             path = self.folder / f"eval-{int(env_steps):08d}-ep{i}-{outcome}.mp4"
             tmp = path.with_name(f".{path.stem}.tmp.mp4")
             # 16-pixel blocks (the encoder's): 256 x 256 frames are not resized.
-            imageio.mimwrite(tmp, frames, fps=fps, codec="libx264", macro_block_size=16)
+            with _ffmpeg_without_fork():
+                imageio.mimwrite(tmp, frames, fps=fps, codec="libx264", macro_block_size=16)
             os.replace(tmp, path)
             paths.append(path)
             if success != bool(outcomes[i]):
