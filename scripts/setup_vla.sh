@@ -15,9 +15,9 @@
 #   - torch 2.15.0 (the project venv's, and the `dice` binary's libtorch);
 #   - the `dice_rl` client package without extras (editable).
 #
-# About 1.3 GB on disk of its own: torch 2.15.0 and its CUDA wheels are hard links to the
-# project venv's (scripts/share_dists.py; 6.4 GB and a 3 GB download without one). Seconds
-# when present. Idempotent: a venv that already has the pinned
+# About 1.1 GB on disk of its own: torch 2.15.0 and its CUDA wheels are hard links to the
+# project venv's (scripts/share_dists.py; 6.4 GB and a 3 GB download without one); about
+# 1 min cold, seconds when present. Idempotent: a venv that already has the pinned
 # packages is only re-linked to the checkout's dice_rl.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -10,7 +10,7 @@ bash scripts/setup.sh
 bash scripts/setup_libero.sh
 export DICE_REQUIRE_LIBERO=1
 # pi-zero-pytorch and openpi-client (numpy 2) in `.venv-vla` for tests/python/test_vla_pi0.py:
-# about 1 min cold (1.3 GB; torch is linked from the project venv), 10 s when present.
+# about 1 min cold (1.1 GB; torch is linked from the project venv), 10 s when present.
 bash scripts/setup_vla.sh
 export DICE_REQUIRE_VLA=1
 # The disk left once everything is installed (a CI machine ran out of it once).
