@@ -32,16 +32,15 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
   "$VENV/bin/pip" install --quiet --upgrade pip
 fi
-has() { # has DIST VERSION: the venv holds exactly that version
-  "$VENV/bin/python" -c "import importlib.metadata as m, sys; sys.exit(m.version('$1') != '$2')" \
-    2>/dev/null
+holds() { # holds VENV DIST VERSION: VENV holds exactly that version of DIST
+  [ -x "$1/bin/python" ] && "$1/bin/python" -c \
+    "import importlib.metadata as m, sys; sys.exit(m.version('$2') != '$3')" 2>/dev/null
 }
+has() { holds "$VENV" "$@"; } # has DIST VERSION: this venv holds it
 # torch and its CUDA wheels come from the project venv as hard links when it has the same
 # torch (5 GB shared instead of a 3 GB download and 5 GB more on disk).
-if ! has torch 2.15.0 && [ -x .venv/bin/python ] \
-  && .venv/bin/python -c "import importlib.metadata as m, sys; sys.exit(m.version('torch') != '2.15.0')" 2>/dev/null; then
-  .venv/bin/python scripts/share_dists.py torch \
-    --to "$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+if ! has torch 2.15.0 && holds .venv torch 2.15.0; then
+  .venv/bin/python scripts/share_dists.py torch --to "$VENV"
 fi
 if ! has pi-zero-pytorch 0.5.17 || ! has adam-atan2-pytorch 0.4.1 || ! has torch 2.15.0; then
   "$VENV/bin/pip" install --quiet "${PI0[@]}"

@@ -9,7 +9,7 @@ finds them installed at the same versions and fetches nothing. Hard links share 
 pip never writes into an installed file (it unlinks and writes anew), so an upgrade or an
 uninstall in one venv leaves the other intact. Across filesystems, files are copied.
 
-    .venv/bin/python scripts/share_dists.py torch --to .venv-vla/lib/python3.11/site-packages
+    .venv/bin/python scripts/share_dists.py torch --to .venv-vla
 
 A distribution the target already has (at any version) is left alone. Files outside
 site-packages (console scripts under bin/) are not linked.
@@ -21,21 +21,17 @@ import argparse
 import errno
 import importlib.metadata as md
 import os
-import re
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
-
-def canonical(name: str) -> str:
-    """A distribution name as pip compares them (PEP 503)."""
-    return re.sub(r"[-_.]+", "-", name).lower()
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name as canonical
 
 
 def requirements(dist: md.Distribution, extras: set[str]) -> list[tuple[str, set[str]]]:
     """What `dist` installed with `extras` requires here: (name, its extras) pairs."""
-    from packaging.requirements import Requirement
-
     out = []
     for line in dist.requires or []:
         req = Requirement(line)
@@ -72,6 +68,18 @@ def closure(roots: list[str]) -> list[md.Distribution]:
     return list(seen.values())
 
 
+def site_packages(venv: Path) -> Path:
+    """The site-packages directory of `venv`, as its own interpreter reports it."""
+    python = venv / "bin" / "python"
+    if not python.is_file():
+        raise SystemExit(f"share_dists: --to {venv}: no venv there (no bin/python)")
+    out = subprocess.run(
+        [python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    return Path(out.stdout.strip())
+
+
 def installed_names(site: Path) -> set[str]:
     """Canonical names of the distributions already installed in `site`."""
     return {canonical(d.metadata["Name"]) for d in md.distributions(path=[str(site)])}
@@ -106,26 +114,20 @@ def main() -> None:
     parser.add_argument(
         "dists", nargs="+", help="distributions to share, with their requirements"
     )
-    parser.add_argument(
-        "--to", required=True, type=Path, help="the target site-packages"
-    )
+    parser.add_argument("--to", required=True, type=Path, help="the target venv")
     args = parser.parse_args()
-    dst_site: Path = args.to.resolve()
-    if not dst_site.is_dir():
-        raise SystemExit(f"share_dists: --to {dst_site}: no such directory")
+    dst_site = site_packages(args.to)
     present = installed_names(dst_site)
-    total_files = total_bytes = 0
-    shared = []
+    shared = total_files = total_bytes = 0
     for dist in closure(args.dists):
-        name = canonical(dist.metadata["Name"])
-        if name in present:
+        if canonical(dist.metadata["Name"]) in present:
             continue
         files, bytes_ = link_dist(dist, dst_site)
+        shared += 1
         total_files += files
         total_bytes += bytes_
-        shared.append(f"{name}=={dist.version}")
     print(
-        f"share_dists: distributions linked: {len(shared)} ({total_files} files, "
+        f"share_dists: distributions linked: {shared} ({total_files} files, "
         f"{total_bytes / 2**30:.1f} GiB) into {dst_site}"
     )
 

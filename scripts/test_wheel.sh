@@ -26,8 +26,7 @@ echo "test_wheel: built $(basename "$wheel") ($(du -h "$wheel" | cut -f1))"
 # Everything below runs as a user would: from the temporary folder, a clean environment.
 cd "$work"
 "$build_py" -m venv "$work/venv"
-"$build_py" "$repo/scripts/share_dists.py" torch \
-  --to "$("$work/venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+"$build_py" "$repo/scripts/share_dists.py" torch --to "$work/venv"
 run() {
   env -u DICE_BIN -u CARGO_TARGET_DIR -u PYTHONPATH -u PYTHONHOME -u VIRTUAL_ENV \
     -u LD_LIBRARY_PATH -u DICE_TOKEN -u DICE_TLS_CA -u DICE_TLS_CERT -u DICE_TLS_KEY \

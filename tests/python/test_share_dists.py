@@ -54,7 +54,7 @@ def test_a_distribution_and_its_requirements_are_hard_links_the_target_imports(
     import jinja2
 
     python, site = fresh_venv(tmp_path / "v")
-    out = share("jinja2", to=site)
+    out = share("jinja2", to=tmp_path / "v")
     assert "distributions linked: 2 " in out, out
     assert version_in(python, "jinja2") == md.version("jinja2")
     assert version_in(python, "markupsafe") == md.version("markupsafe")
@@ -68,7 +68,7 @@ def test_a_distribution_and_its_requirements_are_hard_links_the_target_imports(
         check=True,
     )
     assert rendered.stdout.strip() == "42"
-    assert share("jinja2", to=site).startswith("share_dists: distributions linked: 0 ")
+    assert share("jinja2", to=tmp_path / "v").startswith("share_dists: distributions linked: 0 ")
 
 
 def test_requirements_behind_extras_come_along(tmp_path: Path) -> None:
@@ -76,7 +76,7 @@ def test_requirements_behind_extras_come_along(tmp_path: Path) -> None:
     # torch does not import without it.
     torch = pytest.importorskip("torch")
     python, site = fresh_venv(tmp_path / "v")
-    share("torch", to=site)
+    share("torch", to=tmp_path / "v")
     assert list(site.glob("nvidia_cuda_runtime-*.dist-info")), sorted(os.listdir(site))
     run = subprocess.run(
         [python, "-c", "import torch; print(torch.__version__, int(torch.ones(3).sum()))"],
@@ -92,16 +92,16 @@ def test_a_distribution_the_target_has_is_left_alone(tmp_path: Path) -> None:
     own = site / "MarkupSafe-0.1.dist-info"
     own.mkdir()
     (own / "METADATA").write_text("Metadata-Version: 2.1\nName: MarkupSafe\nVersion: 0.1\n")
-    out = share("jinja2", to=site)
+    out = share("jinja2", to=tmp_path / "v")
     assert "distributions linked: 1 " in out, out
     assert version_in(python, "markupsafe") == "0.1"
     assert not (site / "markupsafe").exists()
 
 
 def test_a_distribution_the_source_lacks_is_refused(tmp_path: Path) -> None:
-    _, site = fresh_venv(tmp_path / "v")
+    fresh_venv(tmp_path / "v")
     run = subprocess.run(
-        [sys.executable, str(SCRIPT), "no-such-dist", "--to", str(site)],
+        [sys.executable, str(SCRIPT), "no-such-dist", "--to", str(tmp_path / "v")],
         capture_output=True,
         text=True,
     )
