@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 import dice_rl
+from dice_rl.pb import agent_pb2, agent_pb2_grpc
+from dice_rl.tensor import to_tensor
 
 from conftest import SMALL
 
@@ -72,4 +74,43 @@ def test_a_prior_cannot_change_once_online_data_arrived(server, demos):
         assert "env steps" in err.value.message
         np.testing.assert_array_equal(prior_chunks(agent), before)
     finally:
+        agent.delete()
+
+
+def test_a_loaded_checkpoint_brings_no_sessions_or_prior_checkpoints_of_the_replaced_state(
+    server, demos
+):
+    cfg = {**SMALL, "pretrain.checkpoint_every": 100}
+    agent = dice_rl.Agent.create(server.address, "builtin", cfg)
+    name = f"load-{agent.agent_id}"
+    channel = grpc.insecure_channel(server.address)
+    stub = agent_pb2_grpc.AgentStub(channel)
+    try:
+        agent.upload_demos(demos)
+        assert agent.pretrain(progress=False).checkpoint_steps == (100, 200)
+        agent.save(name)
+        ep = demos[0]
+        req = agent_pb2.PushTransitionsRequest(
+            agent_id=agent.agent_id, session="s", seq_no=0,
+            env_ids=to_tensor(np.zeros(3), np.int64), obs=to_tensor(ep.obs[:3]),
+            actions=to_tensor(ep.actions[:3]), rewards=to_tensor(np.zeros(3)),
+            terminated=to_tensor(np.zeros(3), np.bool_),
+            truncated=to_tensor(np.zeros(3), np.bool_), next_obs=to_tensor(ep.obs[1:4]),
+        )  # fmt: skip
+        first = stub.PushTransitions(req)
+        assert (first.accepted, first.duplicate) == (3, False)
+        assert stub.PushTransitions(req).duplicate  # held, so a retry stores nothing
+        info = agent.load(name)
+        # The checkpoint was saved before the push: the loaded state does not hold it.
+        assert tuple(info.prior_checkpoints) == () and info.pending_demos == 0
+        with pytest.raises(dice_rl.DiceError) as err:
+            agent.select_prior(100)
+        assert err.value.code == grpc.StatusCode.FAILED_PRECONDITION
+        assert "loaded" in err.value.message
+        again = stub.PushTransitions(req)
+        assert (again.accepted, again.duplicate) == (3, False)
+        assert again.env_steps == first.env_steps
+        assert stub.PushTransitions(req).duplicate
+    finally:
+        channel.close()
         agent.delete()

@@ -15,7 +15,7 @@ from dice_rl.client import act_request
 from dice_rl.pb import agent_pb2, agent_pb2_grpc, tensor_pb2
 from dice_rl.tensor import to_tensor
 
-from conftest import SMALL, external_agent, start_server
+from conftest import SMALL, external_agent, new_agent, start_server
 
 INVALID = grpc.StatusCode.INVALID_ARGUMENT
 
@@ -418,6 +418,36 @@ def test_oversize_message_is_resource_exhausted(tmp_path):
         with pytest.raises(dice_rl.ResourceExhaustedError):
             agent.act(big)  # refused by the client channel at the advertised limit
         assert agent.describe().agent_id == agent.agent_id
+
+
+def test_a_reply_over_the_limit_is_resource_exhausted_too(tmp_path, demos):
+    limit = 64 * 1024
+    with start_server(tmp_path, "--max-message-bytes", str(limit)) as small:
+        agent = new_agent(small, demos)
+        obs = demos[0].obs[:8]
+        # 8 states x 256 candidates of [4, 2] float32 is 64 KiB of candidates alone.
+        req = act_request(
+            agent.agent_id, obs, mode="best_of_n", k=256, seed=1, return_candidates=True
+        )
+        assert req.ByteSize() < limit
+        with grpc.insecure_channel(small.address) as channel:
+            raw = agent_pb2_grpc.AgentStub(channel)
+            text = _refused(raw.Act, req, grpc.StatusCode.RESOURCE_EXHAUSTED, "too large")
+            assert str(limit) in text
+            fits = act_request(
+                agent.agent_id, obs[:2], mode="best_of_n", k=256, seed=1, return_candidates=True
+            )
+            assert list(raw.Act(fits).candidates.shape)[:2] == [2, 256]
+        _still_serves(agent, obs)
+
+
+def test_an_empty_agent_id_is_invalid_not_unknown(stub):
+    for call, req in (
+        (stub.DescribeAgent, agent_pb2.AgentRef(agent_id="")),
+        (stub.Act, act_request("", np.zeros((1, 6)))),
+        (stub.UploadDemos, iter([agent_pb2.UploadDemosRequest()])),
+    ):
+        _refused(call, req, INVALID, "agent_id")
 
 
 def test_tensor_dtype_unspecified_is_refused(agent, stub):

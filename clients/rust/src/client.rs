@@ -412,7 +412,8 @@ impl AgentClient {
         Ok(r.map_err(ClientError::rpc("SaveCheckpoint"))?.into_inner())
     }
 
-    /// Replaces the agent's state with the checkpoint `name`.
+    /// Replaces the agent's state with the checkpoint `name`; the replaced state's push
+    /// sessions, prior checkpoints and pending demos go with it (`LoadCheckpoint`).
     pub async fn load_checkpoint(&self, agent_id: &str, name: &str) -> Result<pb::AgentInfo> {
         let req = pb::LoadCheckpointRequest {
             agent_id: agent_id.to_string(),

@@ -338,6 +338,22 @@ impl AgentHandle {
         self.put_back(&mut eng, agent);
     }
 
+    /// Installs a loaded checkpoint's agent in place of this one. What belonged to the
+    /// replaced state and no checkpoint holds goes with it: the push sessions (a push is
+    /// `duplicate` only where the loaded state holds it, so a session starts afresh, as for
+    /// an agent created from a checkpoint), the pretraining checkpoints `SelectPrior`
+    /// chooses from with the demos kept for it, and demos pending pretraining.
+    pub(super) fn replace(&self, agent: Agent) {
+        {
+            let mut eng = self.engine();
+            eng.sessions.clear();
+            eng.prior_checkpoints.clear();
+            eng.pretrain_demos.clear();
+            eng.pending_demos.clear();
+        }
+        self.install(agent, true);
+    }
+
     /// Returns the agent to the engine and refreshes what readers see without it.
     fn put_back(&self, eng: &mut Engine, agent: Agent) {
         eng.counters = agent.counters.clone();
@@ -526,8 +542,9 @@ impl AgentHandle {
         self.with_agent(|agent, eng| {
             if eng.pretrain_demos.is_empty() {
                 return Err(DiceError::FailedPrecondition(format!(
-                    "agent {:?} was not pretrained by this server process; a prior \
-                     checkpoint can be selected only after Pretrain",
+                    "agent {:?} holds no pretraining checkpoints: a prior checkpoint can \
+                     be selected only after Pretrain in this server process, not for an \
+                     agent created from or loaded with a checkpoint",
                     self.id
                 )));
             }

@@ -71,6 +71,9 @@ impl Registry {
 
     /// The agent `id`, or NOT_FOUND.
     pub fn get(&self, id: &str) -> Result<Arc<AgentHandle>> {
+        if id.is_empty() {
+            return Err(DiceError::invalid("agent_id", "an agent's id", "\"\""));
+        }
         let agents = self.agents.read().unwrap_or_else(|e| e.into_inner());
         agents.get(id).cloned().ok_or_else(|| {
             DiceError::NotFound(format!(
@@ -329,11 +332,11 @@ impl Registry {
         Ok(dir)
     }
 
-    /// Replaces `handle`'s state with checkpoint `name`.
+    /// Replaces `handle`'s state with checkpoint `name` ([`AgentHandle::replace`]).
     pub fn load(&self, handle: &AgentHandle, name: &str) -> Result<()> {
         let agent = Agent::load(&self.saved_checkpoint_dir("name", name)?, self.opts.device)?;
         handle.with_agent(|_, _| Ok(()))?;
-        handle.install(agent, true);
+        handle.replace(agent);
         handle.snapshot(false)?;
         Ok(())
     }

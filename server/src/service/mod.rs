@@ -13,6 +13,7 @@ pub mod metrics;
 mod recovery_tests;
 pub mod reflection;
 pub mod settings;
+mod size_limit;
 
 use crate::error::DiceError;
 use crate::host::batcher::BatchLimits;
@@ -255,7 +256,9 @@ pub async fn serve_agents_with_metrics(
     let server = builder
         // Outermost, so it sees the code the client gets (after auth and the size limit).
         .layer(metrics::RpcMetricsLayer::new(rpc_metrics))
-        .layer(tower::util::MapResponseLayer::new(size_limit_code))
+        .layer(tower::util::MapResponseLayer::new(
+            size_limit::size_limit_code,
+        ))
         .layer(auth::AuthLayer::new(auth))
         .add_service(health)
         .add_service(reflection.v1())
@@ -469,21 +472,6 @@ fn reflection_for(service: &str) -> anyhow::Result<reflection::Reflection> {
             tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
         ],
     )
-}
-
-/// tonic refuses an oversize message with OUT_OF_RANGE; gRPC's convention (and every
-/// other gRPC implementation) is RESOURCE_EXHAUSTED, which is what clients check for.
-fn size_limit_code<B>(mut resp: http::Response<B>) -> http::Response<B> {
-    let h = resp.headers();
-    let oversize = h.get("grpc-status").is_some_and(|v| v == "11")
-        && h.get("grpc-message")
-            .and_then(|m| m.to_str().ok())
-            .is_some_and(|m| m.contains("length%20too%20large") || m.contains("length too large"));
-    if oversize {
-        resp.headers_mut()
-            .insert("grpc-status", http::HeaderValue::from_static("8"));
-    }
-    resp
 }
 
 /// A future that resolves on SIGINT or SIGTERM. The handlers are installed by this call

@@ -923,7 +923,13 @@ class Agent:
         return self._unary(self._stub.SaveCheckpoint, req)
 
     def load(self, name: str) -> agent_pb2.AgentInfo:
-        """Replaces this agent's state with checkpoint `name`."""
+        """Replaces this agent's state with checkpoint `name`.
+
+        What no checkpoint holds goes with the replaced state: the server's push sessions
+        (this client's next push starts a new window there, and a push made after the
+        checkpoint was saved is stored again if retried), `prior_checkpoints` and pending
+        demos.
+        """
         req = agent_pb2.LoadCheckpointRequest(agent_id=self.agent_id, name=name)
         self._info = self._unary(self._stub.LoadCheckpoint, req)
         return self._info

@@ -234,7 +234,9 @@ class AgentServicer:
         raise NotImplementedError('Method not implemented!')
 
     def LoadCheckpoint(self, request, context):
-        """Replaces an agent's state with a saved checkpoint.
+        """Replaces an agent's state with a saved checkpoint. What a checkpoint does not hold goes
+        with the replaced state: push sessions start afresh (a retried push is a duplicate only
+        if the loaded state holds it), `prior_checkpoints` is empty and `pending_demos` 0.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
