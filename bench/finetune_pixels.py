@@ -93,7 +93,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         log = ft._Log(Path(tmp) / "log.txt", quiet=True)
         t = time.perf_counter()
-        demos = ft._load_demos(fargs, log, pixels, obs_dim)
+        demos = ft._load_demos(fargs, log, pixels, obs_dim, act_dim)
         result["demo_steps"] = sum(len(d) for d in demos)
         result["demo_s_per_step"] = round(
             (time.perf_counter() - t) / result["demo_steps"], 4

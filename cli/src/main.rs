@@ -98,6 +98,9 @@ impl DemoCmd {
         overrides.insert(0, format!("task.name={task:?}"));
         overrides.insert(0, format!("seed={seed}"));
         let cfg = Config::resolve(&preset, &overrides).context("resolving the config")?;
+        // Before the config is logged: an unknown task or a preset made for another one
+        // fails first, in one line.
+        dice_server::train::check_task_dims(&cfg).context("--task / --preset")?;
         tracing::info!(device = %describe(device), "config:\n{}", cfg.to_toml());
         let report = run_demo(
             &cfg,
@@ -226,9 +229,9 @@ struct DemosCmd {
     /// Task id.
     #[arg(long, default_value = "builtin")]
     task: String,
-    /// Successful episodes to keep.
-    #[arg(long, default_value_t = 30)]
-    episodes: usize,
+    /// Successful episodes to keep (at least 1).
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..))]
+    episodes: u64,
     /// Expert action noise (std).
     #[arg(long, default_value_t = 0.5)]
     noise: f32,
@@ -249,7 +252,7 @@ impl DemosCmd {
             seed,
             out,
         } = self;
-        let demos = dice_server::envs::collect_demos(&task, episodes, noise, seed, true)?;
+        let demos = dice_server::envs::collect_demos(&task, episodes as usize, noise, seed, true)?;
         let eps: Vec<_> = demos
             .iter()
             .map(|d| {

@@ -133,3 +133,51 @@ fn demo_checkpoint_holds_the_agent_and_the_pretraining_checkpoints() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_preset_for_another_task_fails_first_naming_the_sizes() {
+    let out = dice(&["--threads", "1", "demo", "--quiet", "--preset", "can"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        err.contains("task.obs_dim") && err.contains("6") && err.contains("23"),
+        "{err}"
+    );
+    // Before the resolved config is logged: the error is the whole output.
+    assert!(!err.contains("[learner]"), "{err}");
+    let out = dice(&["--threads", "1", "demo", "--quiet", "--task", "nosuch"]);
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        !out.status.success() && err.contains("unknown task"),
+        "{err}"
+    );
+    assert!(!err.contains("[learner]"), "{err}");
+}
+
+#[test]
+fn bad_bench_vision_sizes_are_errors_naming_the_field_not_panics() {
+    for (args, field) in [
+        (&["--crop", "20"][..], "vision.crop"),
+        (&["--crop", "50", "--image-size", "40"][..], "vision.crop"),
+        (&["--widths", "0"][..], "vision.width"),
+        (&["--cameras", "0"][..], "cameras"),
+    ] {
+        let mut all = vec!["--threads", "1", "bench", "vision", "--reps", "1"];
+        all.extend_from_slice(args);
+        let out = dice(&all);
+        let err = String::from_utf8(out.stderr).unwrap();
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(
+            err.contains(field) && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
+    }
+}
+
+#[test]
+fn demos_refuses_zero_episodes() {
+    let out = dice(&["demos", "--episodes", "0", "--out", "/dev/null"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(err.contains("--episodes"), "{err}");
+}

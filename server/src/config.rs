@@ -628,6 +628,49 @@ impl VisionConfig {
         !self.cameras.is_empty()
     }
 
+    /// Checks the sizes (positive, a crop the encoder can use) and the camera names
+    /// (distinct, non-empty), naming the field.
+    pub fn validate(&self) -> Result<()> {
+        let pos = |field: &str, n: usize| {
+            if n == 0 {
+                Err(DiceError::invalid(field, "a positive integer", n))
+            } else {
+                Ok(())
+            }
+        };
+        pos("vision.image_size", self.image_size)?;
+        pos("vision.channels", self.channels)?;
+        pos("vision.width", self.width)?;
+        pos("vision.keypoints", self.keypoints)?;
+        // The encoder halves its input five times (stem, max pool, three strided
+        // stages): from a crop of 32 or less its last map is 1 x 1, where the spatial
+        // softmax's keypoints cannot move, so every image gives the same features.
+        if self.crop < MIN_CROP || self.crop > self.image_size {
+            return Err(DiceError::invalid(
+                "vision.crop",
+                format!(
+                    "{MIN_CROP} ..= image_size = {} (the encoder's last feature map must \
+                     be at least 2 x 2)",
+                    self.image_size
+                ),
+                self.crop,
+            ));
+        }
+        if let Some(dup) = self
+            .cameras
+            .iter()
+            .enumerate()
+            .find(|(i, c)| c.is_empty() || self.cameras[..*i].contains(c))
+        {
+            return Err(DiceError::invalid(
+                "vision.cameras",
+                "distinct, non-empty camera names",
+                format!("{:?} (at {})", dup.1, dup.0),
+            ));
+        }
+        Ok(())
+    }
+
     /// Encoder features per state: `cameras * 2 * keypoints` (0 without cameras).
     pub fn feature_dim(&self) -> usize {
         self.cameras.len() * 2 * self.keypoints
@@ -830,36 +873,7 @@ impl Config {
         }
         let v = &self.vision;
         if v.enabled() {
-            pos("vision.image_size", v.image_size)?;
-            pos("vision.channels", v.channels)?;
-            pos("vision.width", v.width)?;
-            pos("vision.keypoints", v.keypoints)?;
-            // The encoder halves its input five times (stem, max pool, three strided
-            // stages): from a crop of 32 or less its last map is 1 x 1, where the spatial
-            // softmax's keypoints cannot move, so every image gives the same features.
-            if v.crop < MIN_CROP || v.crop > v.image_size {
-                return Err(DiceError::invalid(
-                    "vision.crop",
-                    format!(
-                        "{MIN_CROP} ..= image_size = {} (the encoder's last feature map must \
-                         be at least 2 x 2)",
-                        v.image_size
-                    ),
-                    v.crop,
-                ));
-            }
-            if let Some(dup) = v
-                .cameras
-                .iter()
-                .enumerate()
-                .find(|(i, c)| c.is_empty() || v.cameras[..*i].contains(c))
-            {
-                return Err(DiceError::invalid(
-                    "vision.cameras",
-                    "distinct, non-empty camera names",
-                    format!("{:?} (at {})", dup.1, dup.0),
-                ));
-            }
+            v.validate()?;
             if self.prior.kind == PriorKind::External || self.prior.is_imported() {
                 return Err(DiceError::invalid(
                     "vision.cameras",

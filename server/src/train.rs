@@ -7,7 +7,7 @@ use crate::agent::act::{ActMode, ActRequest};
 use crate::agent::Agent;
 use crate::config::Config;
 use crate::envs::{self, collect_demos, Env};
-use crate::error::Result;
+use crate::error::{DiceError, Result};
 use crate::replay::Episode;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -254,9 +254,33 @@ pub fn finetune(agent: &mut Agent, progress: bool) -> Result<f64> {
     Ok(late_succ as f64 / late_eps.max(1) as f64)
 }
 
+/// INVALID_ARGUMENT unless `cfg.task`'s sizes are those of the env it names (a preset
+/// made for another task, e.g. `can` for the builtin task, would otherwise fail later on
+/// the normaliser's data).
+pub fn check_task_dims(cfg: &Config) -> Result<()> {
+    let env = envs::make_env(&cfg.task.name)?;
+    for (field, env_value, cfg_value) in [
+        ("task.obs_dim", env.obs_dim(), cfg.task.obs_dim),
+        ("task.act_dim", env.act_dim(), cfg.task.act_dim),
+    ] {
+        if env_value != cfg_value {
+            return Err(DiceError::invalid(
+                field,
+                format!(
+                    "{env_value}, the {:?} task's (is the preset made for another task?)",
+                    cfg.task.name
+                ),
+                cfg_value,
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// The whole `dice demo` pipeline.
 pub fn run_demo(cfg: &Config, device: Device, opts: &DemoOptions) -> Result<DemoReport> {
     let t0 = Instant::now();
+    check_task_dims(cfg)?;
     let ft = &cfg.finetune;
     let demos = collect_demos(
         &cfg.task.name,

@@ -102,3 +102,9 @@ def test_demos_generate_defaults_are_finetunes(capsys) -> None:
     assert (fine.demo_episodes, fine.demo_noise) == (25, 0.3)  # the measured runs' values
     text = " ".join(help_text(["demos", "generate"], capsys).split())
     assert "finetune's --demo-noise, 0.3" in text and "finetune's --demo-episodes, 25" in text
+
+
+def test_priors_import_help_says_an_existing_out_is_never_overwritten(capsys) -> None:
+    text = " ".join(help_text(["priors", "import"], capsys).split())
+    assert "OUT must be new or empty: an existing folder with files in it is refused" in text
+    assert "an existing one with files in it is refused, never overwritten" in text

@@ -4,6 +4,9 @@
 from __future__ import annotations
 
 import json
+import socket
+import subprocess
+import sys
 from collections.abc import Iterator
 
 import gymnasium as gym
@@ -14,8 +17,16 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from gymnasium.wrappers import TimeLimit
 
 import dice_rl
+from dice_rl.server import read_listening_line
 
-from conftest import RecordingAgent, builtin_expert, new_agent, run_dice, serve_builtin_env
+from conftest import (
+    CHILD_ENV,
+    RecordingAgent,
+    builtin_expert,
+    new_agent,
+    run_dice,
+    serve_builtin_env,
+)
 from recorders import StepCounter
 
 
@@ -497,3 +508,135 @@ def test_runners_refuse_envs_whose_spaces_do_not_match_the_agent(agent):
     envs.close()
     with pytest.raises(ValueError, match=r"observation space shape"):
         dice_rl.EnvRunner(gym.make("Pendulum-v1"), agent)
+
+
+# -- `python -m dice_rl.serve_env`: Close then Reset, the horizon, CLI errors, infos ------
+
+
+def _serve_env_cli(*args: str) -> tuple[subprocess.Popen, str]:
+    """`python -m dice_rl.serve_env ARGS` on port 0; returns the process and its address."""
+    cmd = [sys.executable, "-m", "dice_rl.serve_env", *args, "--addr", "127.0.0.1:0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=CHILD_ENV)
+    try:
+        address, _ = read_listening_line(proc, 120, "dice_rl.serve_env")
+    except BaseException:
+        proc.kill()
+        raise
+    return proc, address
+
+
+@pytest.mark.parametrize(
+    ("args", "horizon", "reset_info"),
+    [
+        (("--task", "dm_control/reacher-easy"), 60, {"success": False}),
+        (("--task", "metaworld/pick-place-v3"), 150, {"success": False}),
+        (("--task", "robosuite/lift"), 150, {"success": False}),
+        (("--env-id", "Pendulum-v1"), 200, {"success": False}),
+    ],
+    ids=["dm_control", "metaworld", "robosuite", "env-id"],
+)
+def test_serve_env_cli_resets_after_close_and_reports_the_horizon(args, horizon, reset_info):
+    # env.proto: Close is idempotent and a Reset afterwards starts a new episode; GetSpec's
+    # max_episode_steps is the step the served env truncates at (the adapter's horizon).
+    proc, address = _serve_env_cli(*args)
+    try:
+        env = dice_rl.RemoteEnv(address)
+        assert env.max_episode_steps == horizon
+        first, info = env.reset(seed=0)
+        assert info == reset_info and type(info["success"]) is bool
+        env.close()  # Close, then the channel
+        closer = dice_rl.RemoteEnv(address)
+        closer.close()  # Close again: idempotent
+        env = dice_rl.RemoteEnv(address)
+        again, info = env.reset(seed=0)  # a fresh simulator behind the same service
+        assert info == reset_info and type(info["success"]) is bool
+        np.testing.assert_allclose(again, first)
+        zeros = np.zeros((horizon + 5, *env.action_space.shape))
+        _, rewards, terminated, truncated, info = env.step_chunk(zeros)
+        assert len(rewards) == horizon and truncated and not terminated
+        assert type(info["success"]) is bool
+        env.close()
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0
+
+
+def test_serve_env_takes_the_horizon_of_an_adapter_and_rebuilds_from_its_factory():
+    from dice_rl import tasks
+
+    def factory() -> gym.Env:
+        return tasks.make_env("dm_control/reacher-easy", horizon=7)
+
+    env = factory()
+    assert env.spec is None  # no Gymnasium spec: the horizon is the adapter's own
+    with dice_rl.serve_env(env, factory=factory) as server:
+        remote = dice_rl.RemoteEnv(server.address)
+        assert remote.max_episode_steps == 7
+        remote.reset(seed=1)
+        remote.close()
+        assert server.env is env  # Close keeps it until a Reset needs a simulator
+        remote = dice_rl.RemoteEnv(server.address)
+        remote.reset(seed=1)
+        assert server.env is not env  # rebuilt by the factory
+        _, rewards, _, truncated, _ = remote.step_chunk(np.zeros((10, 2)))
+        assert len(rewards) == 7 and truncated
+        remote.close()
+    server.env.close()
+
+
+def test_serve_env_cli_errors_are_one_line_naming_the_flag():
+    def run(*args: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "dice_rl.serve_env", *args]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=CHILD_ENV)
+
+    proc = run("--env-id", "NoSuch-v0")
+    assert proc.returncode == 1 and proc.stdout == "" and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == (
+        "serve_env: --env-id NoSuch-v0: Environment `NoSuch` doesn't exist."
+    )
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        addr = f"127.0.0.1:{busy.getsockname()[1]}"
+        proc = run("--env-id", "Pendulum-v1", "--addr", addr)
+    assert proc.returncode == 1 and proc.stdout == "" and "Traceback" not in proc.stderr
+    assert (
+        proc.stderr.strip().splitlines()[-1].startswith(f"serve_env: --addr {addr}: could not bind")
+    )
+    with socket.socket() as busy:  # the library raises OSError, as documented
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        with pytest.raises(OSError, match="could not bind"):
+            dice_rl.serve_env(gym.make("Pendulum-v1"), f"127.0.0.1:{busy.getsockname()[1]}")
+
+
+def test_remote_infos_carry_a_bool_success_on_both_servers():
+    # RemoteEnv gives the local env's info keys and types, whichever server serves it:
+    # `success` is a bool after reset (False) and after step.
+    from dice_rl import tasks
+
+    local = tasks.make_env("dm_control/reacher-easy")
+    local_obs, local_info = local.reset(seed=3)
+    with dice_rl.serve_env(tasks.make_env("dm_control/reacher-easy")) as server:
+        remote = dice_rl.RemoteEnv(server.address)
+        obs, info = remote.reset(seed=3)
+        np.testing.assert_allclose(obs, local_obs)
+        assert info == local_info == {"success": False} and type(info["success"]) is bool
+        action = np.full(2, 0.3, dtype=np.float32)
+        *_, info = remote.step(action)
+        *_, local_step_info = local.step(action)
+        assert info == local_step_info and type(info["success"]) is bool
+        remote.close()
+    server.env.close()
+    local.close()
+    proc, address = serve_builtin_env()  # the Rust Env service sends no reset info
+    try:
+        remote = dice_rl.RemoteEnv(address)
+        _, info = remote.reset(seed=0)
+        assert info == {"success": False} and type(info["success"]) is bool
+        *_, info = remote.step(np.zeros(2))
+        assert type(info["success"]) is bool
+        remote.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import doctest
 import json
+import os
 import re
 import shutil
 from dataclasses import dataclass
@@ -126,7 +127,12 @@ def check_extracted(raw: Path, out: Path, recorded: list[Recorded], task: str) -
 def test_extract_replays_the_adapters_observations_and_ends_at_success(lift_raw, tmp_path, capsys):
     raw, recorded = lift_raw
     out = tmp_path / "lift.hdf5"
-    assert main(extract(raw, out, "robosuite/lift")) == 0
+    old = os.umask(0o022)
+    try:
+        assert main(extract(raw, out, "robosuite/lift")) == 0
+    finally:
+        os.umask(old)
+    assert out.stat().st_mode & 0o777 == 0o644  # as a plain open() makes it, not mkstemp's
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["demos"] == summary["episodes"] == summary["successes"] == 2
     assert summary["failures"] == [] and summary["out"] == str(out)
@@ -245,6 +251,15 @@ def test_bad_input_names_the_field_and_writes_nothing(lift_raw, tmp_path, capsys
     assert err.startswith(f"dice-rl: error: {raw}: ")
     assert re.search(message, err), err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["raw.hdf5"]
+
+
+def test_an_output_in_a_missing_folder_fails_before_the_replay(lift_raw, tmp_path, capsys):
+    out = tmp_path / "nodir" / "lift.hdf5"
+    assert main(extract(lift_raw[0], out, "robosuite/lift")) == 2
+    err = capsys.readouterr().err.strip()
+    want = f"output: {out}: expected an existing folder {out.parent}, got no such folder"
+    assert err == f"dice-rl: error: {want}"
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_upload_and_info_of_a_raw_file_point_to_extract(lift_raw, capsys):

@@ -17,12 +17,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dice_rl import finetune as ft
 from dice_rl import tasks
 from dice_rl.cli import build_parser, main
 from dice_rl.client import Agent, format_overrides
+from dice_rl.demos import Episode, save_episodes
 from dice_rl.evaluation import paired
 from dice_rl.tb import read_scalars
 
@@ -84,6 +86,31 @@ def test_a_misspelt_task_fails_first_naming_the_flag_and_the_close_match(
     assert not out.exists(), "nothing is created before the task is known"
 
 
+def test_bad_inputs_leave_no_output_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    task = ["finetune", "--task", "dm_control/reacher-easy", "--quiet"]
+    out = tmp_path / "run"
+    assert main([*task, "--out", str(out), "--resume"]) == 2
+    assert "state.json not found" in capsys.readouterr().err and not out.exists()
+    assert main([*task, "--out", str(out), "--demos", str(tmp_path / "none.pb")]) == 2
+    assert "no such file" in capsys.readouterr().err and not out.exists()
+    # Demos of the wrong sizes (reacher: 6 obs values, 2 actions) are refused before any
+    # server starts, naming the file, the field and both sizes.
+    rng = np.random.default_rng(0)
+    wrong = tmp_path / "wrong.pb"
+    save_episodes(wrong, [Episode(rng.normal(size=(9, 6)), rng.normal(size=(8, 7)), np.zeros(8))])
+    assert main([*task, "--out", str(out), "--demos", str(wrong)]) == 2
+    err = capsys.readouterr().err
+    assert f"--demos {wrong}: episode 0 has 7-value actions, expected the 2" in err, err
+    assert not out.exists()
+    # An existing folder is left as it was found.
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert main([*task, "--out", str(out), "--demos", str(wrong)]) == 2
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
 def test_preset_is_the_tasks_with_the_size_overlay_and_cpu_overrides_go_first() -> None:
     def parse(*argv: str):
         return build_parser().parse_args(["finetune", "--task", "robosuite/can", *argv])
@@ -94,6 +121,7 @@ def test_preset_is_the_tasks_with_the_size_overlay_and_cpu_overrides_go_first() 
     cpu = format_overrides(ft.CPU_OVERRIDES)
     assert overrides[: len(cpu)] == cpu
     assert "task.obs_dim=23" in overrides and "task.act_dim=7" in overrides
+    assert 'task.name="robosuite/can"' in overrides  # tasks without a preset are named too
     assert overrides[-2:] == ["learner.batch_size=64", "pretrain.steps=7"]  # -s wins
     assert "act.warmup_vector_steps=62" in overrides and "learner.ratio_steps=10000" in cpu
 

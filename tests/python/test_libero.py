@@ -167,7 +167,7 @@ def test_remote_libero_spaces_seeds_and_steps(served: str) -> None:
         obs0, info0 = env.reset(seed=0)
         obs1, info1 = env.reset(seed=1)
         # Numeric info travels per step; the instruction comes once, in the spec's text.
-        assert info0 == {"success": 0.0, "init_state": 0.0}
+        assert info0 == {"success": False, "init_state": 0.0}
         assert info1["init_state"] == 1.0
         assert (
             env.instruction

@@ -9,6 +9,7 @@ integration of the same network from the same latents, within 1e-5.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ import torch
 
 import dice_rl
 from dice_rl import priors
+from dice_rl.cli import main
 
 from conftest import CHILD_ENV, REPO, SMALL
 
@@ -45,6 +47,13 @@ def normalizer(demos: list[dice_rl.Episode]) -> dict[str, dict[str, list[float]]
     return {
         "obs": {"lo": (obs.min(0) - 0.5).tolist(), "hi": (obs.max(0) + 0.25).tolist()},
         "act": {"lo": [-1.5, -1.25], "hi": [1.0, 1.5]},
+    }
+
+
+def normalizer_of_size(obs: int = OBS, act: int = A) -> dict[str, dict[str, list[float]]]:
+    return {
+        "obs": {"lo": [-1.0] * obs, "hi": [1.0] * obs},
+        "act": {"lo": [-1.0] * act, "hi": [1.0] * act},
     }
 
 
@@ -174,7 +183,7 @@ def test_bad_imports_name_the_field_and_leave_nothing(server, demos, tmp_path: P
     (tmp_path / "junk.pt").write_bytes(b"not a model")
     with pytest.raises(ValueError, match=r"expected a TorchScript module or a torch\.save"):
         priors.import_prior(tmp_path / "junk.pt", tmp_path / "x", normalizer=norm)
-    assert not (tmp_path / "x").exists() and not (tmp_path / "x.tmp").exists()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(("x", ".x"))]
     # A server-side agent refuses base chunks but takes latents of the right shape only.
     a = ready_agent(
         server, demos, priors.import_prior(tmp_path / "bare.pt", tmp_path / "ok", normalizer=norm)
@@ -226,3 +235,70 @@ def test_cli_import_then_a_short_lift_finetune_runs_end_to_end(tmp_path: Path) -
     cfg = (out / "config.toml").read_text()
     assert 'net = "torchscript"' in cfg and "normalizer.json" in cfg
     assert "pretrained 0 steps" in (out / "log.txt").read_text()
+
+
+def test_cli_import_never_overwrites_a_folder_and_writes_plain_file_modes(tmp_path, capsys):
+    net, norm = random_net(), normalizer_of_size()
+    torch.save({"model": net.state_dict(), "normalizer": norm}, tmp_path / "p.pt")
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "important.txt").write_text("keep")
+    assert main(["priors", "import", str(tmp_path / "p.pt"), str(precious)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"dice-rl: error: {precious}: expected a new or empty folder"), err
+    assert [p.name for p in precious.iterdir()] == ["important.txt"]
+    assert (precious / "important.txt").read_text() == "keep"
+    (tmp_path / "a_file").write_text("keep")
+    assert main(["priors", "import", str(tmp_path / "p.pt"), str(tmp_path / "a_file")]) == 2
+    assert "a_file: expected a new or empty folder, got a file" in capsys.readouterr().err
+    assert (tmp_path / "a_file").read_text() == "keep"
+    # A new folder, or an empty one, is written; its files get the modes of a plain open().
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    old = os.umask(0o022)
+    try:
+        for out in (tmp_path / "new", empty):
+            assert main(["priors", "import", str(tmp_path / "p.pt"), str(out)]) == 0
+            modes = {p.name: p.stat().st_mode & 0o777 for p in out.iterdir()}
+            assert modes == dict.fromkeys(
+                ["normalizer.json", "prior.safetensors", "prior.toml"], 0o644
+            )
+            assert out.stat().st_mode & 0o777 == 0o755
+    finally:
+        os.umask(old)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "a_file", "empty", "new", "p.pt", "precious",
+    ]  # fmt: skip
+
+
+def test_cli_import_checks_the_normalizer_file_and_names_the_field(tmp_path, capsys):
+    torch.save(random_net().state_dict(), tmp_path / "bare.pt")
+    cases = {
+        '{"obs": {"lo": [0, 0, 0, 0, 0, 0]}, "act": {"lo": [0, 0], "hi": [1, 1]}}': (
+            "normalizer obs.hi: expected a list of bounds, got none (keys lo)"
+        ),
+        '{"obs": {"lo": [0, 0, 0, 0, 0, 0], "hi": [1, 1, 1, 1, 1, 1]}}': (
+            "normalizer act: expected {'lo': [...], 'hi': [...]}, got None"
+        ),
+        '{"obs": {"lo": [0, 0], "hi": [1, 1]}, "act": {"lo": [0, 0], "hi": [1, 1]}}': (
+            "normalizer obs: expected 6 bounds (the network's obs_dim), got 2"
+        ),
+        # Act bounds: act_dim values, and act_dim divides the network's h * A = 8.
+        json.dumps(normalizer_of_size(act=3)): (
+            "normalizer act: expected act_dim bounds (a divisor of the network's chunk_dim 8 "
+            "= task.horizon * task.act_dim), got 3"
+        ),
+        '{"obs": {"lo": ["a"], "hi": [1]}, "act": {"lo": [0, 0], "hi": [1, 1]}}': (
+            "normalizer obs.lo: expected a non-empty 1-D list of finite numbers, got ['a']"
+        ),
+        "[1, 2]": "normalizer: expected {'obs': {'lo', 'hi'}",
+        "{bad": "norm.json: expected a JSON object, got a file that is not JSON",
+    }
+    for text, message in cases.items():
+        (tmp_path / "norm.json").write_text(text)
+        argv = ["priors", "import", str(tmp_path / "bare.pt"), str(tmp_path / "out")]
+        assert main([*argv, "--normalizer", str(tmp_path / "norm.json")]) == 2, text
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("dice-rl: error: "), err
+        assert message in err, err
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["bare.pt", "norm.json"]

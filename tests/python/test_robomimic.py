@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import grpc
 import gymnasium as gym
@@ -397,3 +398,58 @@ def test_generate_follows_the_out_suffix_and_refuses_others(reach, tmp_path, cap
     err = capsys.readouterr().err
     assert "--out: expected a .hdf5 / .h5" in err and "reach.json" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["reach.pb"]
+
+
+def test_convert_env_args_must_be_a_json_object(tmp_path, capsys):
+    pb = tmp_path / "a.pb"
+    dice_rl.save_episodes(pb, synthetic(2))
+    for text, why in (("[1,2]", " (a JSON list)"), ("{bad", ": not JSON (Expecting")):
+        with pytest.raises(SystemExit) as exit_:
+            main(["demos", "convert", str(pb), str(tmp_path / "b.hdf5"), "--env-args", text])
+        assert exit_.value.code == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+        want = f"argument --env-args: expected a JSON object (robomimic's env_args), got {text!r}"
+        assert want + why in err, err
+    with pytest.raises(ValueError, match=r"env_args: expected a mapping .*, got \[1, 2\]"):
+        write_hdf5(tmp_path / "b.hdf5", synthetic(2), env_args=[1, 2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.pb"]
+
+
+def test_outputs_in_a_missing_folder_fail_before_any_work(reach, tmp_path, capsys):
+    pb = tmp_path / "a.pb"
+    dice_rl.save_episodes(pb, synthetic(2))
+    missing = tmp_path / "nodir" / "c.hdf5"
+    assert main(["demos", "convert", str(pb), str(missing)]) == 2
+    err = capsys.readouterr().err.strip()
+    want = f"output: {missing}: expected an existing folder {missing.parent}, got no such folder"
+    assert err == f"dice-rl: error: {want}"
+    assert main(["demos", "convert", str(pb), str(tmp_path / "a.pb" / "c.pb")]) == 2
+    assert "expected an existing folder" in capsys.readouterr().err
+    (tmp_path / "d.hdf5").mkdir()
+    assert main(["demos", "convert", str(pb), str(tmp_path / "d.hdf5")]) == 2
+    assert "d.hdf5: expected a file name, got a folder" in capsys.readouterr().err
+    # generate: refused before the env is made (no rollout runs).
+    argv = ["demos", "generate", "--task", "gym/Reach-v0", "--episodes", "2", "--out"]
+    assert main([*argv, str(missing)]) == 2
+    assert f"--out: {missing}: expected an existing folder" in capsys.readouterr().err
+    assert reach == []
+    # The library names the caller's path too, not a temporary file's.
+    with pytest.raises(FileNotFoundError, match=r"c\.hdf5: expected an existing folder"):
+        write_hdf5(missing, synthetic(2), env_args={})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.pb", "d.hdf5"]
+
+
+def test_written_files_get_the_mode_of_a_plain_open(reach, tmp_path, capsys):
+    old = os.umask(0o022)
+    try:
+        argv = ["demos", "generate", "--task", "gym/Reach-v0", "--episodes", "2", "--out"]
+        assert main([*argv, str(tmp_path / "gen.hdf5")]) == 0
+        assert main([*argv, str(tmp_path / "gen.pb")]) == 0
+        assert main(["demos", "convert", str(tmp_path / "gen.pb"), str(tmp_path / "c.hdf5")]) == 0
+        assert main(["demos", "convert", str(tmp_path / "c.hdf5"), str(tmp_path / "c.pb")]) == 0
+        write_hdf5(tmp_path / "w.hdf5", synthetic(2), env_args={})
+    finally:
+        os.umask(old)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()}
+    assert modes == dict.fromkeys(["gen.hdf5", "gen.pb", "c.hdf5", "c.pb", "w.hdf5"], 0o644)

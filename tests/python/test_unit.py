@@ -245,7 +245,8 @@ def test_remote_reset_is_seeded_and_infos_are_numeric(line_env):
     obs_c, _ = remote.reset(seed=8)
     np.testing.assert_array_equal(obs_a, obs_b)
     assert not np.array_equal(obs_a, obs_c)
-    assert info_a == info_b and set(info_a) == {"start"}
+    assert info_a == info_b and set(info_a) == {"start", "success"}
+    assert info_a["success"] is False
 
 
 def test_step_chunk_stops_at_episode_end_and_reports_success(line_env):
@@ -479,3 +480,21 @@ def test_credentials_never_print_the_token_and_read_pem_files(tmp_path, monkeypa
     monkeypatch.setenv("DICE_TOKEN", "from-env-0123456789")
     env = dice_rl.Credentials.from_env()
     assert env is not None and env.token == "from-env-0123456789" and not env.uses_tls
+
+
+def test_the_documented_submodules_are_attributes_after_a_plain_import() -> None:
+    # A fresh interpreter: in this one, other tests have imported the submodules already.
+    code = (
+        "import sys, dice_rl\n"
+        "assert 'dice_rl.priors' not in sys.modules\n"
+        "print(dice_rl.tasks.make_env.__name__, dice_rl.priors.prior_overrides.__name__,"
+        " dice_rl.evaluation.episode_noise.__name__)\n"
+        "try:\n    dice_rl.no_such_thing\nexcept AttributeError as e:\n    print(e)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.splitlines()
+    assert out == [
+        "make_env prior_overrides episode_noise",
+        "module 'dice_rl' has no attribute 'no_such_thing'",
+    ]

@@ -40,7 +40,12 @@ def main() -> None:
     args = ap.parse_args()
 
     dice = find_binary()
-    work = Path(tempfile.mkdtemp(prefix="dice-example-"))
+    with tempfile.TemporaryDirectory(prefix="dice-example-") as tmp:
+        run(dice, Path(tmp), args)
+
+
+def run(dice: Path, work: Path, args: argparse.Namespace) -> None:
+    """The demos, the simulators and the server under `work`, then the finetune."""
     demos = work / "demos.pb"
     subprocess.run([dice, "demos", "--episodes", "30", "--out", demos], check=True)
     sims = [

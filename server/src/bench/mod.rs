@@ -7,8 +7,8 @@
 use crate::agent::act::{ActMode, ActRequest};
 use crate::agent::normalize::Normalizer;
 use crate::agent::{Agent, Nets};
-use crate::config::Config;
-use crate::error::Result;
+use crate::config::{Config, VisionConfig};
+use crate::error::{DiceError, Result};
 use crate::replay::ChunkTransitions;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -402,6 +402,24 @@ pub fn bench_vision(
     reps: usize,
 ) -> Result<Vec<VisionBench>> {
     use crate::nets::vision::{Crop, ImageEncoder};
+    for (field, n) in [("cameras", cameras), ("batch", batch), ("reps", reps)] {
+        if n == 0 {
+            return Err(DiceError::invalid(field, "a positive integer", n));
+        }
+    }
+    if widths.is_empty() {
+        return Err(DiceError::invalid("widths", "at least one width", "none"));
+    }
+    for &width in widths {
+        VisionConfig {
+            cameras: (0..cameras).map(|i| format!("camera{i}")).collect(),
+            image_size,
+            crop,
+            width,
+            ..VisionConfig::default()
+        }
+        .validate()?;
+    }
     let mut rng = StdRng::seed_from_u64(0);
     let images = |n: i64| -> Vec<Tensor> {
         (0..cameras)

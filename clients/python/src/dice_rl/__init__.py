@@ -55,6 +55,22 @@ from dice_rl.tensor import box_from_spec, to_numpy, to_tensor
 
 __version__ = "0.1.0"
 
+# Submodules the docs name as `dice_rl.<module>.<name>` after a plain `import dice_rl`; each
+# is imported on first use, since some need optional packages (torch, ray, a simulator).
+_SUBMODULES = frozenset({
+    "analyze", "evaluation", "experts", "extract", "finetune", "priors", "ray", "robomimic",
+    "success", "tasks", "vla", "vla_openpi", "vla_pi0",
+})  # fmt: skip
+
+
+def __getattr__(name: str) -> object:
+    if name in _SUBMODULES:
+        import importlib
+
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
     "GYM_IDS",
     "ActMode",

@@ -58,7 +58,7 @@ from tqdm.auto import tqdm
 
 from dice_rl import __version__, analyze, finetune, tasks
 from dice_rl.client import format_overrides
-from dice_rl.demos import Episode, load_episodes, save_episodes
+from dice_rl.demos import Episode, _atomic_file, _check_output, load_episodes, save_episodes
 from dice_rl.errors import DiceError
 from dice_rl.expert_rollout import rollout, rollout_images
 from dice_rl.robomimic import (
@@ -198,12 +198,20 @@ def _dims(path: str, episodes: Sequence[Episode]) -> tuple[int, int]:
 
 
 def _demo_file(path: str, flag: str) -> str:
-    """`path` if its suffix names a demo format (.hdf5 / .h5: robomimic; .pb: dice.v1.Episode)."""
+    """`path` if its suffix names a demo format and a file can be written there.
+
+    .hdf5 / .h5: robomimic; .pb: dice.v1.Episode. Checked before any work, so a missing
+    folder fails at once (not after every rollout).
+    """
     if not (is_hdf5(path) or Path(path).suffix.lower() == ".pb"):
         raise CliError(
             f"{flag}: expected a .hdf5 / .h5 (robomimic layout) or .pb (dice.v1.Episode) file "
             f"name, got {path!r}"
         )
+    try:
+        _check_output(path)
+    except OSError as err:
+        raise CliError(f"{flag}: {err}") from None
     return path
 
 
@@ -212,13 +220,8 @@ def _write(path: str, episodes: Sequence[Episode], **hdf5: Any) -> None:
     if is_hdf5(path):
         write_hdf5(path, episodes, **hdf5)
         return
-    out = Path(path)
-    tmp = out.with_name(f".{out.name}.tmp")
-    try:
+    with _atomic_file(path) as tmp:
         save_episodes(tmp, episodes)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -330,7 +333,7 @@ def _upload(args: argparse.Namespace) -> int:
 def _convert(args: argparse.Namespace) -> int:
     _demo_file(args.output, "output")
     episodes, meta = _read(args.input, args.obs_keys)
-    env_args = json.loads(args.env_args) if args.env_args else meta.get("env_args", {})
+    env_args = args.env_args if args.env_args is not None else meta.get("env_args", {})
     _write(args.output, episodes, env_args=env_args, obs_keys=meta.get("obs_keys"))
     steps = sum(len(e) for e in episodes)
     print(json.dumps({"episodes": len(episodes), "steps": steps, "out": args.output}))
@@ -391,6 +394,22 @@ def _info(args: argparse.Namespace) -> int:
         info["env_args"] = meta["env_args"]
     print(json.dumps(info, indent=2))
     return 0
+
+
+def _env_args(text: str) -> dict[str, Any]:
+    """`--env-args`: a JSON object (robomimic's env_args)."""
+    try:
+        value = json.loads(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(
+            f"expected a JSON object (robomimic's env_args), got {text!r}: not JSON ({err})"
+        ) from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(
+            f"expected a JSON object (robomimic's env_args), got {text!r} (a JSON "
+            f"{type(value).__name__})"
+        )
+    return value
 
 
 def _keys(text: str) -> list[str]:
@@ -469,8 +488,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("output")
     c.add_argument("--obs-keys", type=_keys, default=None, help=keys_help)
     c.add_argument(
-        "--env-args", default=None, help="env_args JSON of an .hdf5 output (default: the input's)"
-    )
+        "--env-args", type=_env_args, default=None,
+        help="env_args of an .hdf5 output, a JSON object (default: the input's)",
+    )  # fmt: skip
     c.set_defaults(run=_convert)
 
     x = demos.add_parser(
@@ -505,7 +525,10 @@ def build_parser() -> argparse.ArgumentParser:
         description=_IMPORT_DOC, epilog=_NO_VARS, formatter_class=fmt,
     )  # fmt: skip
     im.add_argument("src", help="TorchScript file, or a torch.save'd ResMlpFlow state dict")
-    im.add_argument("out", help="folder to write (prior weights, normalizer.json, prior.toml)")
+    im.add_argument(
+        "out", help="new or empty folder to write (prior weights, normalizer.json, prior.toml); "
+        "an existing one with files in it is refused, never overwritten",
+    )  # fmt: skip
     im.add_argument("--normalizer", default=None, help="JSON normalisation statistics")
     im.add_argument("--kind", choices=("flow", "diffusion"), default="flow")
     im.add_argument("--sample-steps", type=int, default=None, help="prior.sample_steps")
@@ -542,7 +565,11 @@ SRC is a TorchScript module whose forward(t [N], obs [N, obs_dim], x [N, h*A]) r
 velocity (flow) or noise estimate (diffusion) on normalised values, or a torch.save'd state
 dict of dice_rl.priors.ResMlpFlow (bare, or under 'state_dict', 'model' or 'ema'). The
 normalisation statistics come from --normalizer or the checkpoint's 'normalizer' entry:
-{"obs": {"lo", "hi"}, "act": {"lo", "hi"}} or obs_min / obs_max / action_min / action_max.
+{"obs": {"lo", "hi"}, "act": {"lo", "hi"}} or obs_min / obs_max / action_min / action_max,
+checked here (with a state dict, against its sizes: obs_dim obs bounds, act_dim act
+bounds, act_dim a divisor of its h*A). OUT must be new or empty: an existing folder with
+files in it is refused, never overwritten; everything is written next to it first and
+renamed into place, so a bad input leaves nothing behind.
 Then: dice-rl finetune --prior OUT ..., or Agent.create(..., prior_overrides(OUT)).
 """
 

@@ -19,8 +19,11 @@ Example:
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -186,6 +189,67 @@ def iter_episodes(path: str | os.PathLike[str]) -> Iterator[agent_pb2.Episode]:
             ) from None
         pos += size
         yield msg
+
+
+def _new_mode(folder: bool = False) -> int:
+    """The mode `open(path, "w")` (`mkdir` for a `folder`) gives: 0o666 (0o777) less the umask.
+
+    For what `tempfile.mkstemp` / `mkdtemp` make (0o600 / 0o700) before it is renamed into
+    place. The umask is read from /proc/self/status where there is one (setting it to read
+    it back is not thread-safe).
+    """
+    mask = None
+    try:
+        with open("/proc/self/status") as f:
+            mask = next((int(ln.split()[1], 8) for ln in f if ln.startswith("Umask:")), None)
+    except OSError:
+        pass
+    if mask is None:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return (0o777 if folder else 0o666) & ~mask
+
+
+def _check_output(path: str | os.PathLike[str]) -> Path:
+    """`path` as a Path, once it is known that a file can be written there.
+
+    Raises:
+        OSError: Its folder does not exist, is not a folder or is not writable, or `path`
+            is a folder (the message names `path`).
+    """
+    target = Path(path)
+    folder = target.parent
+    if not folder.is_dir():
+        error = NotADirectoryError if folder.exists() else FileNotFoundError
+        got = "a file" if folder.exists() else "no such folder"
+        raise error(f"{os.fspath(path)}: expected an existing folder {folder}, got {got}")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise PermissionError(
+            f"{os.fspath(path)}: expected a writable folder {os.fspath(folder)}, got one "
+            "this user cannot write to"
+        )
+    if target.is_dir():
+        raise IsADirectoryError(f"{os.fspath(path)}: expected a file name, got a folder")
+    return target
+
+
+@contextmanager
+def _atomic_file(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """A temporary file next to `path`, renamed onto it when the block succeeds.
+
+    On failure it is removed and `path` is left as it was. The file gets the mode a plain
+    `open(path, "w")` would give (`_new_mode`), not `mkstemp`'s 0o600.
+    """
+    target = _check_output(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, _new_mode())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def load_episodes(path: str | os.PathLike[str]) -> list[Episode]:

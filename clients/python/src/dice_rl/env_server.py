@@ -129,6 +129,24 @@ def numeric_info(info: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def _max_episode_steps(env: gym.Env[Any, Any]) -> int | None:
+    """The step `env` truncates at: `env.spec.max_episode_steps`, else an int `horizon`.
+
+    The `horizon` attribute (on `env` or a wrapper) is the time limit of the simulator
+    adapters of `dice_rl.envs`, which have no Gymnasium spec when made by
+    `dice_rl.tasks.make_env`. None when neither is known.
+    """
+    spec = env.spec
+    if spec is not None and spec.max_episode_steps:
+        return int(spec.max_episode_steps)
+    try:
+        horizon = env.get_wrapper_attr("horizon")
+    except AttributeError:
+        return None
+    ok = isinstance(horizon, int | np.integer) and not isinstance(horizon, bool) and horizon > 0
+    return int(horizon) if ok else None
+
+
 def _box(space: gym.Space[Any], what: str) -> spaces.Box:
     if not isinstance(space, spaces.Box):
         raise TypeError(f"{what} space must be a gymnasium.spaces.Box, got {space}")
@@ -136,10 +154,20 @@ def _box(space: gym.Space[Any], what: str) -> spaces.Box:
 
 
 class _EnvServicer(env_pb2_grpc.EnvServicer):
-    """Serves one env; calls are serialised (a simulator is not thread-safe)."""
+    """Serves one env; calls are serialised (a simulator is not thread-safe).
 
-    def __init__(self, env: gym.Env[Any, Any], env_id: str | None) -> None:
+    A Reset after Close builds a fresh env with `factory` when there is one (the closed env
+    is dropped), else resets the closed env itself.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        env_id: str | None,
+        factory: Callable[[], gym.Env[Any, Any]] | None = None,
+    ) -> None:
         self.env = env
+        self.factory = factory
         obs_box = _box(env.observation_space, "observation")
         act_box = _box(env.action_space, "action")
         self.act_shape = act_box.shape
@@ -153,7 +181,7 @@ class _EnvServicer(env_pb2_grpc.EnvServicer):
             env_id=env_id or (spec.id if spec is not None else type(env.unwrapped).__name__),
             observation=spec_from_box("obs", flat_obs),
             action=spec_from_box("action", flat_act),
-            max_episode_steps=(spec.max_episode_steps or 0) if spec is not None else 0,
+            max_episode_steps=_max_episode_steps(env) or 0,
             text=env_text(env),
         )
         self.lock = threading.Lock()
@@ -170,6 +198,8 @@ class _EnvServicer(env_pb2_grpc.EnvServicer):
     ) -> env_pb2.ResetResponse:
         seed = request.seed if request.HasField("seed") else None
         with self.lock:
+            if self.closed and self.factory is not None:
+                self.env = self.factory()
             obs, info = self.env.reset(seed=seed)
             self.in_episode, self.closed = True, False
         return env_pb2.ResetResponse(
@@ -253,15 +283,20 @@ class EnvServer:
         server: The gRPC server.
         port: The bound port.
         host: The bound host.
-        env: The served env.
+        servicer: What serves the env.
     """
 
-    def __init__(self, server: grpc.Server, host: str, port: int, env: gym.Env[Any, Any]) -> None:
+    def __init__(self, server: grpc.Server, host: str, port: int, servicer: _EnvServicer) -> None:
         self._server = server
-        self.env = env
+        self._servicer = servicer
         self.host = host
         self.port = port
         self._stopped = False
+
+    @property
+    def env(self) -> gym.Env[Any, Any]:
+        """The env served now: `serve_env`'s, or the last one its `factory` built."""
+        return self._servicer.env
 
     @property
     def address(self) -> str:
@@ -273,7 +308,7 @@ class EnvServer:
         return self._server.wait_for_termination(timeout)
 
     def stop(self, grace: float | None = None) -> None:
-        """Stops serving; idempotent. The env is not closed (the caller owns it)."""
+        """Stops serving; idempotent. The env (`.env`) is not closed (the caller owns it)."""
         if not self._stopped:
             self._stopped = True
             self._server.stop(grace).wait()
@@ -297,12 +332,18 @@ def serve_env(
     max_message_bytes: int = 64 * 1024 * 1024,
     tokens: Sequence[str] = (),
     tls: ServerTls | None = None,
+    factory: Callable[[], gym.Env[Any, Any]] | None = None,
 ) -> EnvServer:
     """Serves `env` as the dice.v1 Env service (plus grpc.health.v1) in background threads.
 
     Spaces must be `Box`es (sent flattened as float32 specs); `Step` executes 1..n actions,
     stopping when the episode ends; infos carry the numeric scalar entries; `success` is
-    `info["success"]` or `info["is_success"]` at any executed step.
+    `info["success"]` or `info["is_success"]` at any executed step. `GetSpec`'s
+    `max_episode_steps` is `env.spec.max_episode_steps`, else the env's int `horizon`
+    attribute (the time limit of the adapters of `dice_rl.envs`), else 0 (none known).
+    `Close` closes the env; a `Reset` afterwards starts a new episode on a fresh env from
+    `factory`, or without one on the closed `env` itself (which Gymnasium's own envs
+    allow, the simulator adapters of `dice_rl.envs` do not: serve those with a `factory`).
 
     Args:
         env: The Gymnasium env (owned by the caller: `stop()` does not close it, the
@@ -315,6 +356,12 @@ def serve_env(
             authentication. Clients: `RemoteEnv(..., credentials=Credentials(token=...))`,
             `dice finetune --env-token`.
         tls: Serve TLS only (and require client certificates with `client_ca`).
+        factory: Builds the env anew for a `Reset` after `Close` (the same env as `env`,
+            e.g. `lambda: dice_rl.tasks.make_env(task)`); `.env` is then the new one.
+
+    Raises:
+        OSError: `address` cannot be bound (in use, or not an address of this host).
+        ValueError: A token is shorter than 16 bytes.
 
     Example:
         >>> import gymnasium as gym
@@ -329,7 +376,7 @@ def serve_env(
             f"tokens[{short[0]}]: expected at least {_MIN_TOKEN_BYTES} bytes, "
             f"got {len(tokens[short[0]].encode())}"
         )
-    servicer = _EnvServicer(env, env_id)
+    servicer = _EnvServicer(env, env_id, factory)
     options = [
         ("grpc.max_send_message_length", max_message_bytes),
         ("grpc.max_receive_message_length", max_message_bytes),
@@ -344,27 +391,36 @@ def serve_env(
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     host = address.rpartition(":")[0]
-    if tls is None:
-        bound = server.add_insecure_port(address)
-    else:
-        creds = grpc.ssl_server_credentials(
-            [(tls.private_key, tls.certificate_chain)],
-            root_certificates=tls.client_ca,
-            require_client_auth=tls.client_ca is not None,
-        )
-        bound = server.add_secure_port(address, creds)
+    try:
+        if tls is None:
+            bound = server.add_insecure_port(address)
+        else:
+            creds = grpc.ssl_server_credentials(
+                [(tls.private_key, tls.certificate_chain)],
+                root_certificates=tls.client_ca,
+                require_client_auth=tls.client_ca is not None,
+            )
+            bound = server.add_secure_port(address, creds)
+    except RuntimeError:  # newer grpcio raises where older returned 0
+        bound = 0
     if bound == 0:
-        raise OSError(f"serve_env: could not bind {address}")
+        raise OSError(
+            f"serve_env: could not bind {address} (in use, or not an address of this host)"
+        )
     server.start()
     for name in ("", "dice.v1.Env"):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    return EnvServer(server, host or "127.0.0.1", bound, env)
+    return EnvServer(server, host or "127.0.0.1", bound, servicer)
 
 
 class RemoteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
     """A Gymnasium env backed by a dice.v1 Env service (spaces from `GetSpec`).
 
-    `step` is one round trip; `step_chunk` executes several actions in one.
+    `step` is one round trip; `step_chunk` executes several actions in one. Infos are the
+    served env's numeric scalar entries (floats) plus `info["success"]`, always a bool:
+    False after `reset` unless the served reset info flags a success (as the adapters of
+    `dice_rl.envs` give `{"success": False}` locally), the service's success flag after
+    `step`. So the infos are the same over `dice serve-env` and `dice_rl.serve_env`.
 
     Args:
         address: `host:port` of the Env service (`dice serve-env`, `dice_rl.serve_env`).
@@ -407,18 +463,25 @@ class RemoteEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
-        """Starts an episode; `seed` seeds the remote env (and this object's np_random)."""
+        """Starts an episode; `seed` seeds the remote env (and this object's np_random).
+
+        Returns:
+            The first observation and the reset info, with `info["success"]` a bool
+            (`is_success` of the served info: False unless it flags a success).
+        """
         super().reset(seed=seed)
         req = env_pb2.ResetRequest()
         if seed is not None:
             req.seed = int(seed)
         reply = self._call(self._stub.Reset, req)
-        return np.array(to_numpy(reply.obs)), dict(reply.info)
+        info: dict[str, Any] = dict(reply.info)
+        info["success"] = is_success(info)
+        return np.array(to_numpy(reply.obs)), info
 
     def step(
         self, action: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
-        """Gymnasium `step`; `info["success"]` is the service's success flag."""
+        """Gymnasium `step`; `info["success"]` is the service's success flag (a bool)."""
         obs, rewards, terminated, truncated, info = self.step_chunk(
             np.asarray(action, dtype=np.float32).reshape(1, -1)
         )

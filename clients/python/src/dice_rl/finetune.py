@@ -94,6 +94,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import sys
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -451,12 +452,17 @@ def _make_envs(task: str, n: int, asynchronous: bool, **env_kwargs: Any) -> gym.
 
 
 def _load_demos(
-    args: argparse.Namespace, log: _Log, pixels: tasks.PixelObs | None = None, obs_dim: int = 0
+    args: argparse.Namespace,
+    log: _Log,
+    pixels: tasks.PixelObs | None,
+    obs_dim: int,
+    act_dim: int,
 ) -> list[Episode]:
     """The demos of `--demos`, or `--demo-episodes` successful scripted-expert episodes.
 
-    With `pixels` (`--obs pixels`): their `obs` are the proprio (`obs_dim` values) and they
-    carry the images of `pixels.cameras`; a file without them is refused.
+    A file's episodes must have the env's `obs_dim` and `act_dim` (checked here, before a
+    server starts). With `pixels` (`--obs pixels`): their `obs` are the proprio (`obs_dim`
+    values) and they carry the images of `pixels.cameras`; a file without them is refused.
     """
     if args.demos:
         if not Path(args.demos).is_file():
@@ -472,6 +478,16 @@ def _load_demos(
             episodes = load_episodes(args.demos)
         if pixels is not None:
             _check_pixel_demos(args.demos, episodes, pixels, obs_dim)
+        for i, ep in enumerate(episodes):
+            for key, got, want in (
+                ("obs", ep.obs.shape[-1], obs_dim),
+                ("actions", ep.actions.shape[-1], act_dim),
+            ):
+                if got != want:
+                    raise ValueError(
+                        f"--demos {args.demos}: episode {i} has {got}-value {key}, expected "
+                        f"the {want} of {args.task}"
+                    )
         log(f"demos: {len(episodes)} episodes from {args.demos}")
         return list(episodes)
     env = _quiet_env(args.task, **({} if pixels is None else pixels.env_kwargs))
@@ -833,8 +849,9 @@ def _overrides(
     """The overrides of a new agent, in the order the server applies them.
 
     `CPU_OVERRIDES` (`--size cpu-small`); with `vision` (`--obs pixels`: `vision_overrides`)
-    `PIXEL_OVERRIDES`, `PIXEL_CPU_OVERRIDES` (cpu-small) and `vision`; then dims, num_envs,
-    seed, `-s`, `--pretrain-steps`.
+    `PIXEL_OVERRIDES`, `PIXEL_CPU_OVERRIDES` (cpu-small) and `vision`; then the task's name
+    (a task without a preset of its own would otherwise be named after the base preset's),
+    dims, num_envs, seed, `-s`, `--pretrain-steps`.
     """
     small = args.size == "cpu-small"
     base = dict(CPU_OVERRIDES) if small else {}
@@ -842,8 +859,8 @@ def _overrides(
         base.update({**PIXEL_OVERRIDES, **(PIXEL_CPU_OVERRIDES if small else {}), **vision})
         obs_dim = int(vision["task.obs_dim"])
     base.update({
-        "task.obs_dim": obs_dim, "task.act_dim": act_dim, "finetune.num_envs": args.num_envs,
-        "seed": args.seed,
+        "task.name": args.task, "task.obs_dim": obs_dim, "task.act_dim": act_dim,
+        "finetune.num_envs": args.num_envs, "seed": args.seed,
     })  # fmt: skip
     if args.prior is not None:
         from .priors import prior_overrides  # needs torch: only for an imported prior
@@ -911,12 +928,16 @@ def run(args: argparse.Namespace) -> int:
             "--env-steps, --video >= 0; --video-size >= 16"
         )
     out = Path(args.out or Path("runs") / f"{tasks.parse_task(args.task)[1]}-{args.seed}")
+    # Before OUT is made: a bad argument leaves no folder behind.
+    if args.resume and not (out / "state.json").is_file():
+        raise ValueError(f"--resume: {out / 'state.json'} not found")
+    if args.demos and not args.resume and not Path(args.demos).is_file():
+        raise ValueError(f"--demos {args.demos}: no such file")
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     log, t0 = _Log(out / "log.txt", args.quiet), time.perf_counter()
     state: RunState | None = None  # None until the prior is evaluated (a fresh run)
     if args.resume:
-        if not (out / "state.json").is_file():
-            raise ValueError(f"--resume: {out / 'state.json'} not found")
         state = RunState.from_json(json.loads((out / "state.json").read_text()))
         if state.task != args.task:
             raise ValueError(f"--resume: {out} holds task {state.task!r}, not {args.task!r}")
@@ -958,11 +979,8 @@ def run(args: argparse.Namespace) -> int:
         size = {"width": args.video_size, "height": args.video_size}
         sized = family in ("robosuite", "metaworld", "dm_control")  # gym/ envs: their own
         videos = _Videos(args.task, out / "videos", log, **(size if sized else {}))
-    # A new event file per invocation that drops what earlier files logged from its first
-    # step on: everything for a fresh run, what came after the checkpoint on resume.
     board = None
-    if not args.no_tensorboard:
-        board = _Board(out / "tb", 0 if state is None else int(state.env_steps) + 1)
+    inputs_checked = False  # until the demos are in OUT, a failure removes a new OUT
     try:
         if args.ray:
             # Ray first, before this process holds simulators, GL contexts, subprocess envs
@@ -985,9 +1003,15 @@ def run(args: argparse.Namespace) -> int:
         if videos is not None:
             videos.open()  # before any work: the env renders (and a GL context exists)
         preset, overrides = preset_of(args), _overrides(args, obs_dim, act_dim, vision)
-        demos = [] if state is not None else _load_demos(args, log, pixels, obs_dim)
+        demos = [] if state is not None else _load_demos(args, log, pixels, obs_dim, act_dim)
         if demos:
             save_episodes(out / "demos.pb", demos)
+        inputs_checked = True
+        # A new event file per invocation that drops what earlier files logged from its
+        # first step on: everything for a fresh run, what came after the checkpoint on
+        # resume.
+        if not args.no_tensorboard:
+            board = _Board(out / "tb", 0 if state is None else int(state.env_steps) + 1)
         address = args.server
         # A remote server may want a token or TLS (DICE_TOKEN, DICE_TLS_CA, ...).
         creds = Credentials.from_env() if address is not None else None
@@ -1069,6 +1093,8 @@ def run(args: argparse.Namespace) -> int:
             videos.close()
         if board is not None:
             board.close()
+        if unwinding and created and not inputs_checked:
+            shutil.rmtree(out, ignore_errors=True)  # bad demos: nothing of this run is left
     summary = {
         "task": args.task,
         # The prior on the final evaluation's episodes, as `finetuned_success`.

@@ -31,8 +31,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
+import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -46,6 +48,8 @@ except ModuleNotFoundError as err:  # pragma: no cover - the message is the poin
     raise ModuleNotFoundError(
         "dice_rl.priors needs PyTorch: pip install 'dice-rl[priors]'", name=err.name
     ) from None
+
+from dice_rl.demos import _new_mode
 
 __all__ = [
     "ResMlpFlow",
@@ -159,7 +163,12 @@ def _resmlp_sizes(state: Mapping[str, torch.Tensor]) -> dict[str, int]:
 
 
 def _bounds(value: Any, field: str) -> list[float]:
-    arr = np.asarray(value.cpu() if isinstance(value, torch.Tensor) else value, np.float64)
+    try:
+        arr = np.asarray(value.cpu() if isinstance(value, torch.Tensor) else value, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{field}: expected a non-empty 1-D list of finite numbers, got {value!r}"
+        ) from None
     if arr.ndim != 1 or arr.size == 0 or not np.isfinite(arr).all():
         raise ValueError(f"{field}: expected a non-empty 1-D list of finite numbers, got {arr!r}")
     return [float(v) for v in arr]
@@ -171,9 +180,27 @@ def read_normalizer(spec: Mapping[str, Any]) -> dict[str, dict[str, list[float]]
     From `{"obs": {"lo", "hi"}, "act": {"lo", "hi"}}` or flat `obs_min`, `obs_max`,
     `action_min`, `action_max` (the usual PyTorch checkpoint keys).
     """
-    if "obs" in spec and "act" in spec:
-        obs_lo, obs_hi = spec["obs"]["lo"], spec["obs"]["hi"]
-        act_lo, act_hi = spec["act"]["lo"], spec["act"]["hi"]
+    if not isinstance(spec, Mapping):
+        raise ValueError(
+            "normalizer: expected {'obs': {'lo', 'hi'}, 'act': {'lo', 'hi'}} or a mapping with "
+            f"obs_min, obs_max, action_min, action_max; got {type(spec).__name__} {spec!r}"
+        )
+    if "obs" in spec or "act" in spec:
+        parts = []
+        for what in ("obs", "act"):
+            part = spec.get(what)
+            if not isinstance(part, Mapping):
+                raise ValueError(
+                    f"normalizer {what}: expected {{'lo': [...], 'hi': [...]}}, got {part!r}"
+                )
+            for end in ("lo", "hi"):
+                if end not in part:
+                    raise ValueError(
+                        f"normalizer {what}.{end}: expected a list of bounds, got none (keys "
+                        f"{', '.join(map(str, part)) or 'none'})"
+                    )
+            parts.append((part["lo"], part["hi"]))
+        (obs_lo, obs_hi), (act_lo, act_hi) = parts
     else:
         keys = ("obs_min", "obs_max", "action_min", "action_max")
         missing = [k for k in keys if k not in spec]
@@ -198,6 +225,19 @@ def read_normalizer(spec: Mapping[str, Any]) -> dict[str, dict[str, list[float]]
             )
         out[what] = {"lo": lo_, "hi": hi_}
     return out
+
+
+def _check_new_folder(out: Path) -> None:
+    """`out` must not exist or be an empty folder (`import_prior` never overwrites one)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise FileExistsError(f"{out}: expected a new or empty folder, got a file")
+    if any(out.iterdir()):
+        raise FileExistsError(
+            f"{out}: expected a new or empty folder, got one with files in it (remove it or "
+            "choose another folder; it is never overwritten)"
+        )
 
 
 def _load_source(src: Path, trusted: bool) -> tuple[str, Any]:
@@ -242,7 +282,10 @@ def import_prior(
             dict, bare or under `state_dict` / `model` / `ema`, with the normaliser under
             `normalizer` (either layout of `read_normalizer`) when `normalizer` is None.
         out: The folder to write (created; `prior.safetensors` or `prior.pt`,
-            `normalizer.json`, `prior.toml`). Nothing is left in it when the input is bad.
+            `normalizer.json`, `prior.toml`). It must not exist or be empty: an existing
+            one with files in it is refused, never overwritten. Everything is written to a
+            temporary folder next to it and renamed into place, so nothing is left in it
+            when the input is bad.
         normalizer: The normalisation statistics (a mapping, or a JSON file); None: the
             checkpoint's own.
         kind: `flow` (the network is a velocity) or `diffusion` (a noise estimate).
@@ -252,10 +295,16 @@ def import_prior(
 
     Returns:
         The `prior.*` overrides for `Agent.create` (also in `out/prior.toml`).
+
+    Raises:
+        FileExistsError: `out` is a file or a folder with files in it.
+        ValueError: A bad source or normaliser (the message names the field, e.g.
+            `normalizer obs.hi`, what was expected and what was given).
     """
     src, out = Path(src), Path(out)
     if kind not in ("flow", "diffusion"):
         raise ValueError(f"kind: expected 'flow' or 'diffusion', got {kind!r}")
+    _check_new_folder(out)
     fmt, obj = _load_source(src, trusted)
     state: Mapping[str, torch.Tensor] | None = None
     if fmt == "state_dict":
@@ -274,25 +323,39 @@ def import_prior(
             "or save them in the checkpoint under 'normalizer'"
         )
     if isinstance(normalizer, str | Path):
-        normalizer = json.loads(Path(normalizer).read_text())
+        try:
+            normalizer = json.loads(Path(normalizer).read_text())
+        except ValueError as err:
+            raise ValueError(
+                f"normalizer {normalizer}: expected a JSON object, got a file that is not "
+                f"JSON ({err})"
+            ) from None
     norm = read_normalizer(normalizer)
+    sizes = None if state is None else _resmlp_sizes(state)
+    if sizes is not None:
+        if sizes["obs_dim"] != len(norm["obs"]["lo"]):
+            raise ValueError(
+                f"normalizer obs: expected {sizes['obs_dim']} bounds (the network's "
+                f"obs_dim), got {len(norm['obs']['lo'])}"
+            )
+        act_dim, chunk_dim = len(norm["act"]["lo"]), sizes["chunk_dim"]
+        if chunk_dim % act_dim:
+            raise ValueError(
+                f"normalizer act: expected act_dim bounds (a divisor of the network's "
+                f"chunk_dim {chunk_dim} = task.horizon * task.act_dim), got {act_dim}"
+            )
     overrides: dict[str, Any] = {"prior.kind": kind}
     if sample_steps is not None:
         overrides["prior.sample_steps"] = int(sample_steps)
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        if state is not None:
+        os.chmod(tmp, _new_mode(folder=True))
+        if state is not None and sizes is not None:
             from safetensors.torch import save_file
 
-            sizes = _resmlp_sizes(state)
-            if sizes["obs_dim"] != len(norm["obs"]["lo"]):
-                raise ValueError(
-                    f"normalizer obs: expected {sizes['obs_dim']} bounds (the network's "
-                    f"obs_dim), got {len(norm['obs']['lo'])}"
-                )
             save_file(dice_state_dict(state), str(tmp / "prior.safetensors"))
+            os.chmod(tmp / "prior.safetensors", _new_mode())
             overrides.update(
                 {
                     "prior.net": "res_mlp",
@@ -316,8 +379,9 @@ def import_prior(
                 f"{k.removeprefix('prior.')} = {json.dumps(v)}\n" for k, v in overrides.items()
             )
         )
-        if out.exists():
-            shutil.rmtree(out)
+        _check_new_folder(out)
+        if out.is_dir():
+            out.rmdir()  # empty (an OSError if something was written there meanwhile)
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -59,7 +58,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dice_rl.demos import Episode
+from dice_rl.demos import Episode, _atomic_file
 
 __all__ = [
     "ENV_TYPE_GYM",
@@ -222,56 +221,52 @@ def write_hdf5(
     if images is None and any(ep.images for ep in episodes):
         images = [ep.images for ep in episodes]
     frames = None if images is None else _check_images(images, episodes, [k for k, _ in layout])
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
+    if not isinstance(env_args, Mapping):
+        raise ValueError(
+            f"env_args: expected a mapping (robomimic's env metadata), got {env_args!r}"
+        )
     total = 0
-    try:
-        with h5py.File(tmp, "w") as f:
-            data = f.create_group("data")
-            for i, ep in enumerate(episodes):
-                t = len(ep)
-                g = data.create_group(f"demo_{i}")
-                g.attrs["num_samples"] = t
-                g.create_dataset("actions", data=ep.actions.astype(np.float64))
-                g.create_dataset("rewards", data=ep.rewards.astype(np.float64))
-                dones = np.zeros(t, dtype=np.int64)
-                dones[-1] = int(ep.terminated)
-                g.create_dataset("dones", data=dones)
-                for key, sl in layout:
-                    g.create_dataset(f"obs/{key}", data=ep.obs[:-1, sl].astype(np.float64))
-                    g.create_dataset(f"next_obs/{key}", data=ep.obs[1:, sl].astype(np.float64))
-                for key, a in (frames[i] if frames is not None else {}).items():
-                    chunk = (1, *a.shape[1:])
-                    for name, part in ((f"obs/{key}", a[:-1]), (f"next_obs/{key}", a[1:])):
-                        g.create_dataset(name, data=part, chunks=chunk, compression="gzip")
-                if states is not None:
-                    s = np.asarray(states[i], dtype=np.float64)
-                    if s.ndim != 2 or s.shape[0] != t:
-                        raise ValueError(f"states[{i}]: {s.shape}, expected [{t}, state_dim]")
-                    g.create_dataset("states", data=s)
-                for name in _PROPOSALS:
-                    value = getattr(ep, name)
-                    if value is not None:
-                        g.create_dataset(name, data=value)
-                total += t
-            data.attrs["total"] = total
-            data.attrs["env_args"] = json.dumps(dict(env_args), indent=4)
-            data.attrs[_ORDER_ATTR] = json.dumps([key for key, _ in layout])
-            if mask:
-                names = [f"demo_{i}" for i in range(len(episodes))]
-                n_valid = int(valid_fraction * len(names))
-                valid = np.zeros(len(names), dtype=bool)
-                valid[:n_valid] = True
-                np.random.default_rng(mask_seed).shuffle(valid)
-                train_names = [n for n, v in zip(names, valid, strict=True) if not v]
-                valid_names = [n for n, v in zip(names, valid, strict=True) if v]
-                f.create_dataset("mask/train", data=np.array(train_names, dtype="S"))
-                f.create_dataset("mask/valid", data=np.array(valid_names, dtype="S"))
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with _atomic_file(path) as tmp, h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        for i, ep in enumerate(episodes):
+            t = len(ep)
+            g = data.create_group(f"demo_{i}")
+            g.attrs["num_samples"] = t
+            g.create_dataset("actions", data=ep.actions.astype(np.float64))
+            g.create_dataset("rewards", data=ep.rewards.astype(np.float64))
+            dones = np.zeros(t, dtype=np.int64)
+            dones[-1] = int(ep.terminated)
+            g.create_dataset("dones", data=dones)
+            for key, sl in layout:
+                g.create_dataset(f"obs/{key}", data=ep.obs[:-1, sl].astype(np.float64))
+                g.create_dataset(f"next_obs/{key}", data=ep.obs[1:, sl].astype(np.float64))
+            for key, a in (frames[i] if frames is not None else {}).items():
+                chunk = (1, *a.shape[1:])
+                for name, part in ((f"obs/{key}", a[:-1]), (f"next_obs/{key}", a[1:])):
+                    g.create_dataset(name, data=part, chunks=chunk, compression="gzip")
+            if states is not None:
+                s = np.asarray(states[i], dtype=np.float64)
+                if s.ndim != 2 or s.shape[0] != t:
+                    raise ValueError(f"states[{i}]: {s.shape}, expected [{t}, state_dim]")
+                g.create_dataset("states", data=s)
+            for name in _PROPOSALS:
+                value = getattr(ep, name)
+                if value is not None:
+                    g.create_dataset(name, data=value)
+            total += t
+        data.attrs["total"] = total
+        data.attrs["env_args"] = json.dumps(dict(env_args), indent=4)
+        data.attrs[_ORDER_ATTR] = json.dumps([key for key, _ in layout])
+        if mask:
+            names = [f"demo_{i}" for i in range(len(episodes))]
+            n_valid = int(valid_fraction * len(names))
+            valid = np.zeros(len(names), dtype=bool)
+            valid[:n_valid] = True
+            np.random.default_rng(mask_seed).shuffle(valid)
+            train_names = [n for n, v in zip(names, valid, strict=True) if not v]
+            valid_names = [n for n, v in zip(names, valid, strict=True) if v]
+            f.create_dataset("mask/train", data=np.array(train_names, dtype="S"))
+            f.create_dataset("mask/valid", data=np.array(valid_names, dtype="S"))
     return total
 
 

@@ -3,14 +3,19 @@
 A thin command line over `dice_rl.env_server.serve_env` (which does the serving): it
 serves `gymnasium.make(--env-id)`, or the task env `dice_rl.tasks.make_env(--task)` (e.g.
 `robosuite/lift`, `dm_control/reacher-easy`; checked before anything is built), at
-`--addr`. LIBERO tasks (`libero/libero_object/0`) are served from their own venv:
+`--addr`; a `Reset` after `Close` serves a fresh env built the same way. `GetSpec`'s
+`max_episode_steps` is the step the env truncates at (a task adapter's `horizon`). LIBERO
+tasks (`libero/libero_object/0`) are served from their own venv:
 `.venv-libero/bin/python -m dice_rl.serve_env --task libero/...` (`scripts/setup_libero.sh`).
 (`dice_rl.server` is unrelated: it starts the Rust agent server, `dice serve`, as a
 subprocess.)
 
 Prints exactly one line, ``listening on HOST:PORT`` (flushed), once serving, and stops on
-SIGTERM or SIGINT. ``--token-env NAME`` (repeatable) requires the bearer token held by that
-environment variable; ``--tls-cert/--tls-key`` (and ``--tls-client-ca``) serve TLS only.
+SIGTERM or SIGINT. An env that cannot be built (`--env-id`, `--task`, `--kwarg`) or an
+`--addr` that cannot be bound ends it with one line on stderr, ``serve_env: FLAG VALUE:
+why``, and exit status 1. ``--token-env NAME`` (repeatable) requires the bearer token held
+by that environment variable; ``--tls-cert/--tls-key`` (and ``--tls-client-ca``) serve TLS
+only.
 
 Example:
     .. code-block:: console
@@ -22,11 +27,13 @@ Example:
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import signal
 import sys
 import threading
 import types
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -73,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     tokens = [os.environ[name] for name in args.token_env]
     kwargs = dict(_kwarg(kv) for kv in args.kwarg)
+    factory: Callable[[], gym.Env[Any, Any]]
     if args.task is not None:
         from dice_rl import tasks
 
@@ -80,19 +88,37 @@ def main(argv: list[str] | None = None) -> int:
             tasks.check_task(args.task, "--task")
         except (ValueError, ModuleNotFoundError) as err:
             parser.error(str(err))
-        env, env_id = tasks.make_env(args.task, **kwargs), args.task
+        flag, env_id = "--task", args.task
+        factory = functools.partial(tasks.make_env, args.task, **kwargs)
     else:
-        env, env_id = gym.make(args.env_id, **kwargs), args.env_id
+        flag, env_id = "--env-id", args.env_id
+        factory = functools.partial(gym.make, args.env_id, **kwargs)
+    try:
+        env = factory()
+    except (gym.error.Error, ModuleNotFoundError, ValueError, TypeError) as err:
+        return _fail(f"{flag} {env_id}: {err}")
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    server = _serve_env(env, args.addr, env_id=env_id, tokens=tokens, tls=tls)
+    try:
+        server = _serve_env(env, args.addr, env_id=env_id, tokens=tokens, tls=tls, factory=factory)
+    except TypeError as err:  # a space that is no Box
+        env.close()
+        return _fail(f"{flag} {env_id}: {err}")
+    except OSError:
+        env.close()
+        return _fail(f"--addr {args.addr}: could not bind (in use, or not an address of this host)")
     print(f"listening on {server.address}", flush=True)
     while not stop.wait(0.5):
         pass
     server.stop(grace=1.0)
-    env.close()
+    server.env.close()
     return 0
+
+
+def _fail(message: str) -> int:
+    print(f"serve_env: {message}", file=sys.stderr, flush=True)
+    return 1
 
 
 def _read(path: str) -> bytes:

@@ -9,7 +9,7 @@ Example:
     >>> import dice_rl
     >>> with dice_rl.launch_server() as server:                      # doctest: +SKIP
     ...     dice_rl.server_info(server.address).presets[:2]
-    ['builtin', 'cpu-small']
+    ['default', 'lift']
 """
 
 from __future__ import annotations
