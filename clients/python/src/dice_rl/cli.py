@@ -1,4 +1,4 @@
-"""`dice-rl`: demonstration files from the command line.
+"""`dice-rl`: demonstration files, imported priors, finetuning runs and analyses.
 
 Subcommands (run `dice-rl demos SUBCOMMAND --help` for every option):
 
@@ -530,8 +530,14 @@ def build_parser() -> argparse.ArgumentParser:
         "an existing one with files in it is refused, never overwritten",
     )  # fmt: skip
     im.add_argument("--normalizer", default=None, help="JSON normalisation statistics")
-    im.add_argument("--kind", choices=("flow", "diffusion"), default="flow")
-    im.add_argument("--sample-steps", type=int, default=None, help="prior.sample_steps")
+    im.add_argument(
+        "--kind", choices=("flow", "diffusion"), default="flow",
+        help="the sampler the server integrates the net with",
+    )  # fmt: skip
+    im.add_argument(
+        "--sample-steps", type=int, default=None,
+        help="prior.sample_steps (default: the preset's)",
+    )  # fmt: skip
     im.add_argument(
         "--trusted", action="store_true",
         help="unpickle a state dict fully (numpy arrays in it; runs code: trusted files only)",
