@@ -109,17 +109,22 @@ def builtin_expert(obs: np.ndarray) -> np.ndarray:
     return np.clip((np.array(target) - [x, y]) / 0.1, -1.0, 1.0).astype(np.float32)
 
 
-def serve_builtin_env() -> tuple[subprocess.Popen, str]:
-    """`dice serve-env --task builtin` on port 0; returns the process and its address."""
-    cmd = [str(dice_binary()), *GLOBAL_ARGS, "serve-env", "--task", "builtin"]
-    cmd += ["--addr", "127.0.0.1:0"]
+def start_listening(cmd: list[str], what: str, timeout: float) -> tuple[subprocess.Popen, str]:
+    """Starts `cmd` (a server on port 0) and reads the address of its `listening on` line;
+    the process is killed if none comes within `timeout` seconds."""
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=CHILD_ENV)
     try:
-        address, _ = read_listening_line(proc, 60, "dice serve-env")
+        address, _ = read_listening_line(proc, timeout, what)
     except BaseException:
         proc.kill()
         raise
     return proc, address
+
+
+def serve_builtin_env() -> tuple[subprocess.Popen, str]:
+    """`dice serve-env --task builtin` on port 0; returns the process and its address."""
+    cmd = [str(dice_binary()), *GLOBAL_ARGS, "serve-env", "--task", "builtin"]
+    return start_listening([*cmd, "--addr", "127.0.0.1:0"], "dice serve-env", 60)
 
 
 @pytest.fixture(scope="session")

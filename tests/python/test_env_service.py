@@ -17,7 +17,6 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from gymnasium.wrappers import TimeLimit
 
 import dice_rl
-from dice_rl.server import read_listening_line
 
 from conftest import (
     CHILD_ENV,
@@ -26,6 +25,7 @@ from conftest import (
     new_agent,
     run_dice,
     serve_builtin_env,
+    start_listening,
 )
 from recorders import StepCounter
 
@@ -516,13 +516,7 @@ def test_runners_refuse_envs_whose_spaces_do_not_match_the_agent(agent):
 def _serve_env_cli(*args: str) -> tuple[subprocess.Popen, str]:
     """`python -m dice_rl.serve_env ARGS` on port 0; returns the process and its address."""
     cmd = [sys.executable, "-m", "dice_rl.serve_env", *args, "--addr", "127.0.0.1:0"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=CHILD_ENV)
-    try:
-        address, _ = read_listening_line(proc, 120, "dice_rl.serve_env")
-    except BaseException:
-        proc.kill()
-        raise
-    return proc, address
+    return start_listening(cmd, "dice_rl.serve_env", 120)
 
 
 @pytest.mark.parametrize(
