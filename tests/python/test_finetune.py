@@ -62,6 +62,8 @@ def test_parser_defaults() -> None:
     )  # fmt: skip
     assert (args.eval_episodes, args.eval_every, args.env_steps) == (100, 5000, 20000)
     assert args.final_eval_episodes is None  # = --eval-episodes
+    # The prior: the checkpoint of lowest validation loss (measured on Lift), no rollouts.
+    assert args.select_prior_episodes == 0 and ft.CPU_OVERRIDES["pretrain.select"] == "best_val"
     assert (args.video, args.video_size, args.no_tensorboard) == (0, 256, False)
 
 

@@ -151,8 +151,13 @@ SELECT_SEED = 2_000_000
 """Prior-selection episode i starts from seed SELECT_SEED + i (apart from the evaluation
 seeds, so the reported prior success is not the maximum of the selection's estimates)."""
 CPU_OVERRIDES: dict[str, Any] = {
-    # A 3k-step prior at lr 1e-3 finetunes better than 15k steps at the default lr.
+    # A 3k-step prior at lr 1e-3 finetunes better than 15k steps at the default lr, and
+    # of its checkpoints (every 1k steps) the one of lowest validation loss finetunes best:
+    # on Lift at 3 seeds the 1k one (the lowest at all three) reached 0.880 at 20k env
+    # steps against 0.830 from 3k, on the same demos and 300 episodes: 133 episodes won,
+    # 88 lost, sign test p = 0.003 (bench/RESULTS.md).
     "pretrain.steps": 3000,
+    "pretrain.select": "best_val",
     "pretrain.lr": 1e-3,
     "learner.batch_size": 128,
     "learner.k_actor": 8,
@@ -368,9 +373,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="episodes of the last evaluation (default --eval-episodes; the paper: 300)",
     )  # fmt: skip
     p.add_argument(
-        "--select-prior-episodes", type=int, default=50,
+        "--select-prior-episodes", type=int, default=0,
         help="evaluate every pretraining checkpoint on this many episodes (seeds 2_000_000 + i) "
-        "and keep the most successful as the prior (0: the config's choice)",
+        "and keep the most successful as the prior (0: the config's choice, "
+        "pretrain.select: with --size cpu-small the lowest validation loss)",
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="agent, demo and train-env seed")
     p.add_argument("--out", default=None, help="output dir (default runs/<task-name>-<seed>)")
