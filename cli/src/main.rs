@@ -230,8 +230,8 @@ struct DemosCmd {
     #[arg(long, default_value = "builtin")]
     task: String,
     /// Successful episodes to keep (at least 1).
-    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..))]
-    episodes: u64,
+    #[arg(long, default_value_t = 30, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    episodes: usize,
     /// Expert action noise (std).
     #[arg(long, default_value_t = 0.5)]
     noise: f32,
@@ -252,7 +252,7 @@ impl DemosCmd {
             seed,
             out,
         } = self;
-        let demos = dice_server::envs::collect_demos(&task, episodes as usize, noise, seed, true)?;
+        let demos = dice_server::envs::collect_demos(&task, episodes, noise, seed, true)?;
         let eps: Vec<_> = demos
             .iter()
             .map(|d| {

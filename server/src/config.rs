@@ -618,6 +618,15 @@ impl Default for VisionConfig {
     }
 }
 
+/// INVALID_ARGUMENT naming `field` unless `n` is positive.
+pub fn positive(field: &str, n: usize) -> Result<()> {
+    if n == 0 {
+        Err(DiceError::invalid(field, "a positive integer", n))
+    } else {
+        Ok(())
+    }
+}
+
 /// The smallest `vision.crop`: the image encoder's input is halved five times, and its
 /// spatial-softmax head needs a last feature map of at least 2 x 2.
 pub const MIN_CROP: usize = 33;
@@ -631,17 +640,10 @@ impl VisionConfig {
     /// Checks the sizes (positive, a crop the encoder can use) and the camera names
     /// (distinct, non-empty), naming the field.
     pub fn validate(&self) -> Result<()> {
-        let pos = |field: &str, n: usize| {
-            if n == 0 {
-                Err(DiceError::invalid(field, "a positive integer", n))
-            } else {
-                Ok(())
-            }
-        };
-        pos("vision.image_size", self.image_size)?;
-        pos("vision.channels", self.channels)?;
-        pos("vision.width", self.width)?;
-        pos("vision.keypoints", self.keypoints)?;
+        positive("vision.image_size", self.image_size)?;
+        positive("vision.channels", self.channels)?;
+        positive("vision.width", self.width)?;
+        positive("vision.keypoints", self.keypoints)?;
         // The encoder halves its input five times (stem, max pool, three strided
         // stages): from a crop of 32 or less its last map is 1 x 1, where the spatial
         // softmax's keypoints cannot move, so every image gives the same features.
@@ -756,23 +758,16 @@ impl Config {
 
     /// Checks cross-field constraints, naming the field that breaks one.
     pub fn validate(&self) -> Result<()> {
-        let pos = |field: &str, v: usize| {
-            if v == 0 {
-                Err(DiceError::invalid(field, "a positive integer", v))
-            } else {
-                Ok(())
-            }
-        };
-        pos("task.obs_dim", self.task.obs_dim)?;
-        pos("task.act_dim", self.task.act_dim)?;
-        pos("task.horizon", self.task.horizon)?;
-        pos("learner.batch_size", self.learner.batch_size)?;
-        pos("learner.n_step", self.learner.n_step)?;
-        pos("learner.k_actor", self.learner.k_actor)?;
-        pos("learner.k_target", self.learner.k_target)?;
-        pos("critic.ensemble_size", self.critic.ensemble_size)?;
-        pos("act.k", self.act.k)?;
-        pos("prior.sample_steps", self.prior.sample_steps)?;
+        positive("task.obs_dim", self.task.obs_dim)?;
+        positive("task.act_dim", self.task.act_dim)?;
+        positive("task.horizon", self.task.horizon)?;
+        positive("learner.batch_size", self.learner.batch_size)?;
+        positive("learner.n_step", self.learner.n_step)?;
+        positive("learner.k_actor", self.learner.k_actor)?;
+        positive("learner.k_target", self.learner.k_target)?;
+        positive("critic.ensemble_size", self.critic.ensemble_size)?;
+        positive("act.k", self.act.k)?;
+        positive("prior.sample_steps", self.prior.sample_steps)?;
         if self.prior.kind == PriorKind::External && self.replay.proposal_cache == 0 {
             // The server cannot sample an external prior: TD targets and actor losses read
             // the client's proposals stored with each transition.

@@ -7,7 +7,7 @@
 use crate::agent::act::{ActMode, ActRequest};
 use crate::agent::normalize::Normalizer;
 use crate::agent::{Agent, Nets};
-use crate::config::{Config, VisionConfig};
+use crate::config::{positive, Config, VisionConfig};
 use crate::error::{DiceError, Result};
 use crate::replay::ChunkTransitions;
 use rand::rngs::StdRng;
@@ -403,9 +403,7 @@ pub fn bench_vision(
 ) -> Result<Vec<VisionBench>> {
     use crate::nets::vision::{Crop, ImageEncoder};
     for (field, n) in [("cameras", cameras), ("batch", batch), ("reps", reps)] {
-        if n == 0 {
-            return Err(DiceError::invalid(field, "a positive integer", n));
-        }
+        positive(field, n)?;
     }
     if widths.is_empty() {
         return Err(DiceError::invalid("widths", "at least one width", "none"));
